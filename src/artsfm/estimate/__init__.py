@@ -1,0 +1,1 @@
+"""Estimators: the paper's method, the OpenCV per-link baseline and their shared pieces."""

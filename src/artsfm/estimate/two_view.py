@@ -1,0 +1,59 @@
+"""Rigid relative motion of one link between two frames from its point tracks (OpenCV 5-point)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+MIN_POINTS = 5
+
+
+@dataclass(frozen=True)
+class TwoViewMotion:
+    """Motion ``x_b ~ R x_a + t`` of a rigid set of points; ``t`` has unit length (scale unknown).
+
+    ok: False when it could not be estimated; ``reason`` then says why and R, t are NaN.
+    inliers: (n,) bool mask of the correspondences consistent with the motion.
+    """
+
+    ok: bool
+    rotation: np.ndarray
+    translation: np.ndarray
+    inliers: np.ndarray
+    reason: str = ""
+
+
+def _failure(n: int, reason: str) -> TwoViewMotion:
+    return TwoViewMotion(False, np.full((3, 3), np.nan), np.full(3, np.nan), np.zeros(n, bool), reason)
+
+
+def relative_motion(xy_a, xy_b, threshold: float, seed: int = 0) -> TwoViewMotion:
+    """Essential matrix (USAC MAGSAC, 5-point) and the pose that puts the points in front.
+
+    xy_a, xy_b: (n, 2) undistorted normalized coordinates of the same points in two frames
+    threshold: inlier distance in normalized units (pixels / focal length)
+    """
+    xy_a = np.ascontiguousarray(xy_a, dtype=np.float64).reshape(-1, 2)
+    xy_b = np.ascontiguousarray(xy_b, dtype=np.float64).reshape(-1, 2)
+    n = len(xy_a)
+    if n < MIN_POINTS:
+        return _failure(n, f"{n} correspondences; the 5-point method needs {MIN_POINTS}")
+    cv2.setRNGSeed(seed)
+    eye = np.eye(3)
+    e, mask = cv2.findEssentialMat(xy_a, xy_b, eye, method=cv2.USAC_MAGSAC, prob=0.999, threshold=threshold)
+    if e is None or e.shape[0] < 3:
+        e, mask = cv2.findEssentialMat(xy_a, xy_b, eye, method=cv2.RANSAC, prob=0.999, threshold=threshold)
+    if e is None or e.shape[0] < 3:
+        return _failure(n, "no essential matrix fits the correspondences")
+    best = None
+    for k in range(e.shape[0] // 3):
+        mask_k = None if mask is None else mask.copy()
+        count, r, t, mask_k = cv2.recoverPose(e[3 * k:3 * k + 3], xy_a, xy_b, eye, mask=mask_k)
+        if best is None or count > best[0]:
+            best = (count, r, t.ravel(), mask_k)
+    count, r, t, mask_k = best
+    if count < MIN_POINTS:
+        return _failure(n, f"only {count} correspondences are consistent with one motion")
+    return TwoViewMotion(True, r, t / np.linalg.norm(t), mask_k.ravel() > 0)

@@ -1,0 +1,88 @@
+"""What an estimation returns: the structure, the motion, the points and how it went.
+
+This is the in-memory form of result.json (../docs/formats.md); a truth file has the same form.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .model import KinematicTree
+
+
+@dataclass
+class Result:
+    """Articulated structure and motion in the reference camera frame.
+
+    tree: the kinematic tree (link 0 is the base)
+    reference_frame: frame whose camera coordinates and configuration hold the structure
+    scale_gauge: the rule that fixes the global scale
+    joint_axis, joint_point: (L, 3) unit axis and canonical point of the joint of each link;
+        row 0 (base) and undetermined joints are NaN
+    joint_reason: (L,) why a joint is undetermined, else None
+    axis_std_deg, point_std: (L,) one standard deviation, NaN where not estimated
+    frames: (F,) solved frames, increasing, the reference included
+    base_rotation: (F, 3, 3), base_translation: (F, 3) base pose of each frame
+    angles: (F, L) joint angles in radians (column 0 is 0), angles_std: (F, L) or None
+    point_tracks: (P,) track ids, point_links: (P,) link index, points: (P, 3)
+    status: "ok" or "failed"; message: why it failed
+    diagnostics: method, reprojection_rmse_px, failed_frames, outlier_tracks, ... (result.json)
+    """
+
+    tree: KinematicTree
+    reference_frame: int
+    scale_gauge: str
+    joint_axis: np.ndarray
+    joint_point: np.ndarray
+    frames: np.ndarray
+    base_rotation: np.ndarray
+    base_translation: np.ndarray
+    angles: np.ndarray
+    point_tracks: tuple[str, ...] = ()
+    point_links: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    joint_reason: tuple[str | None, ...] | None = None
+    axis_std_deg: np.ndarray | None = None
+    point_std: np.ndarray | None = None
+    angles_std: np.ndarray | None = None
+    status: str = "ok"
+    message: str = ""
+    diagnostics: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.joint_reason is None:
+            self.joint_reason = (None,) * len(self.tree)
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+    def frame_index(self, frame: int) -> int:
+        """Row of ``frame`` in the per-frame arrays; raises KeyError if it was not solved."""
+        hits = np.nonzero(self.frames == frame)[0]
+        if len(hits) == 0:
+            raise KeyError(f"frame {frame} is not in the result")
+        return int(hits[0])
+
+    def cam_from_ref_base(self) -> np.ndarray:
+        """Base pose of each solved frame, (F, 4, 4)."""
+        out = np.zeros((len(self.frames), 4, 4))
+        out[:, :3, :3] = self.base_rotation
+        out[:, :3, 3] = self.base_translation
+        out[:, 3, 3] = 1.0
+        return out
+
+    def link_poses(self) -> np.ndarray:
+        """``cam_from_ref`` of every link in every solved frame, (F, L, 4, 4).
+
+        Undetermined joints (NaN axis) are treated as rigid (angle 0).
+        """
+        from .model import forward_kinematics
+
+        axes = np.nan_to_num(self.joint_axis.copy(), nan=0.0)
+        axes[~np.isfinite(self.joint_axis).all(axis=1)] = (0.0, 0.0, 1.0)
+        pts = np.nan_to_num(self.joint_point, nan=0.0)
+        angles = np.nan_to_num(self.angles, nan=0.0)
+        return forward_kinematics(self.tree, self.cam_from_ref_base(), axes, pts, angles)
