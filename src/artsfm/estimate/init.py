@@ -1,0 +1,92 @@
+"""Initial values from the tracks alone: per-link two-view motions and joints in closed form."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..geometry import so3
+from .two_view import relative_motion
+
+
+@dataclass(frozen=True)
+class LinkMotions:
+    """Each link's rigid motion from the reference frame to every frame, estimated alone.
+
+    rotation: (F, L, 3, 3), translation: (F, L, 3) unit length (scale unknown), NaN where not ok
+    ok: (F, L) bool; common: (F, L) number of tracks seen in both frames
+    reason: (F, L) why a motion failed ("" where ok)
+    """
+
+    rotation: np.ndarray
+    translation: np.ndarray
+    ok: np.ndarray
+    common: np.ndarray
+    reason: np.ndarray
+
+
+def per_link_motions(rays, track_link, n_links: int, ref: int, threshold: float) -> LinkMotions:
+    """OpenCV 5-point motion of every link between frame row ``ref`` and every other frame.
+
+    rays: (F, P, 3) normalized rays, NaN where unobserved; track_link: (P,) link index or -1
+    threshold: inlier distance in normalized units
+    """
+    n_frames = rays.shape[0]
+    rotation = np.full((n_frames, n_links, 3, 3), np.nan)
+    translation = np.full((n_frames, n_links, 3), np.nan)
+    ok = np.zeros((n_frames, n_links), bool)
+    common = np.zeros((n_frames, n_links), np.int64)
+    reason = np.full((n_frames, n_links), "", dtype=object)
+    seen = np.all(np.isfinite(rays), axis=-1)
+    rotation[ref] = np.eye(3)
+    ok[ref] = True
+    for f in range(n_frames):
+        for link in range(n_links):
+            both = seen[ref] & seen[f] & (track_link == link)
+            common[f, link] = both.sum()
+            if f == ref:
+                continue
+            motion = relative_motion(rays[ref, both, :2], rays[f, both, :2], threshold, seed=f)
+            ok[f, link] = motion.ok
+            reason[f, link] = motion.reason
+            if motion.ok:
+                rotation[f, link] = motion.rotation
+                translation[f, link] = motion.translation
+    return LinkMotions(rotation, translation, ok, common, reason)
+
+
+def signed_angle(rotation, axis) -> np.ndarray:
+    """Angle of the rotation about ``axis`` closest to ``rotation``.
+
+    rotation: (..., 3, 3), axis: (..., 3) unit -> (...)
+    """
+    rotation = np.asarray(rotation, dtype=np.float64)
+    axis = np.asarray(axis, dtype=np.float64)
+    sin = np.einsum("...i,...i->...", axis, so3.vee(rotation))
+    along = np.einsum("...i,...ij,...j->...", axis, rotation, axis)
+    cos = 0.5 * (np.trace(rotation, axis1=-2, axis2=-1) - along)
+    return np.arctan2(sin, cos)
+
+
+def joint_from_two_motions(rot_parent, t_parent, rot_child, t_child):
+    """A point on the joint line and the translation scales of the two links, in closed form.
+
+    rot_parent, rot_child: (3, 3); t_parent, t_child: (3,) unit translations of the two links.
+    The joint point moves with both links: ``(R_p - R_c) q = b t_c - a t_p``. With ``q`` across
+    the axis this homogeneous system in (q, a, b) has a one-dimensional solution, fixed here by
+    ``a = 1`` (the parent's translation is the unit of length).
+    returns: axis (3,) unit in reference coordinates, q (3,), b (scale of the child's
+        translation), ok (False where the solution is degenerate)
+    """
+    axis, angle = so3.axis_angle(rot_parent.T @ rot_child)
+    if not np.isfinite(angle) or angle < 1e-6:
+        return np.full(3, np.nan), np.full(3, np.nan), np.nan, False
+    basis = np.linalg.svd(axis[None, :])[2][1:].T  # (3, 2) orthonormal, across the axis
+    m = np.column_stack([(rot_parent - rot_child) @ basis, t_parent, -t_child])
+    null = np.linalg.svd(m)[2][-1]
+    if abs(null[2]) < 1e-12:
+        return axis, np.full(3, np.nan), np.nan, False
+    null = null / null[2]
+    return axis, basis @ null[:2], float(null[3]), True
+
