@@ -9,6 +9,7 @@ import pytest
 from rich.console import Console
 
 from artsfm.camera import Camera
+from artsfm.evaluate import rereference
 from artsfm.geometry import so3
 from artsfm.model import KinematicTree, forward_kinematics
 from artsfm.observations import Observations
@@ -16,7 +17,6 @@ from artsfm.report import (
     joint_table,
     render_joint_table,
     reprojection_residuals,
-    scale_to_truth,
     write_figures,
 )
 from artsfm.result import Result
@@ -185,13 +185,24 @@ def test_joint_table_defaults_to_the_frame_of_largest_motion(scene):
 def test_joint_table_errors_vanish_up_to_scale_and_axis_sign(scene):
     truth, _, _ = scene
     estimate = rescaled_and_flipped(truth, 0.25, 2)
-    assert scale_to_truth(estimate, truth) == pytest.approx(4.0)
     rows = joint_table(estimate, truth)
+    assert [r["flipped"] for r in rows] == [False, True]
     for row, i in zip(rows, (1, 2)):
         np.testing.assert_allclose(row["axis"], estimate.joint_axis[i])
         np.testing.assert_allclose(row["truth_axis"], truth.joint_axis[i])
         np.testing.assert_allclose(row["truth_point"], truth.joint_point[i])
         assert row["scale"] == pytest.approx(4.0)
+        assert row["axis_error_deg"] == pytest.approx(0.0, abs=1e-6)
+        assert row["point_error"] == pytest.approx(0.0, abs=1e-9)
+        assert row["angle_error_deg"] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_a_truth_with_another_reference_frame_is_re_expressed_in_the_estimates(scene):
+    truth, _, _ = scene
+    rows = joint_table(rescaled_and_flipped(truth, 0.5, 1), rereference(truth, 2), frame=4)
+    for row, i in zip(rows, (1, 2)):
+        np.testing.assert_allclose(row["truth_point"], truth.joint_point[i], atol=1e-9)
+        assert row["truth_angle_deg"] == pytest.approx(np.degrees(truth.angles[3, i]))
         assert row["axis_error_deg"] == pytest.approx(0.0, abs=1e-6)
         assert row["point_error"] == pytest.approx(0.0, abs=1e-9)
         assert row["angle_error_deg"] == pytest.approx(0.0, abs=1e-9)

@@ -22,6 +22,7 @@ from matplotlib.ticker import MaxNLocator
 from rich.table import Table
 
 from .camera import Camera
+from .evaluate import Evaluation, evaluate, rereference
 from .geometry import se3
 from .observations import Observations
 from .result import Result
@@ -161,54 +162,42 @@ def _float_or_none(x) -> float | None:
 # --------------------------------------------------------------------------- truth alignment
 
 
-def scale_to_truth(result: Result, truth: Result) -> float:
-    """Global scale s minimising ``sum |s p_est - p_truth|^2`` over the points of common tracks.
+@dataclass(frozen=True)
+class Comparison:
+    """A truth made comparable with an estimate (the alignment of :func:`artsfm.evaluate.evaluate`).
 
-    Without common tracks the determined joint points of same-named joints are used; 1.0 if there
-    is nothing to compare. The scale acts about the reference camera centre, the only similarity
-    one camera leaves free once both results share the reference frame.
+    truth: the truth re-expressed in the estimate's reference frame
+    scale: s with s * estimate ~ truth (least squares over common points); 1.0 if nothing to compare
+    signs: (L,) per estimated link, -1 where its joint was flipped, (n, theta) -> (-n, -theta), to
+        agree with the truth's axis, else +1
+    truth_link: (L,) index of the same-named link in ``truth.tree``, -1 where there is none
+    evaluation: the full :class:`artsfm.evaluate.Evaluation`
     """
-    est, tru = _common_points(result, truth)
-    if len(est) == 0:
-        est, tru = _common_joint_points(result, truth)
-    denominator = float(np.sum(est * est))
-    return float(np.sum(est * tru)) / denominator if denominator > 0 else 1.0
+
+    truth: Result
+    scale: float
+    signs: np.ndarray
+    truth_link: np.ndarray
+    evaluation: Evaluation
 
 
-def _common_points(result: Result, truth: Result) -> tuple[np.ndarray, np.ndarray]:
-    """Points of the tracks both results reconstructed, (k, 3) each, in matching order."""
-    truth_row = {t: i for i, t in enumerate(truth.point_tracks)}
-    pairs = [(i, truth_row[t]) for i, t in enumerate(result.point_tracks) if t in truth_row]
-    est_rows = np.array([i for i, _ in pairs], dtype=np.int64)
-    tru_rows = np.array([j for _, j in pairs], dtype=np.int64)
-    return (np.asarray(result.points, np.float64).reshape(-1, 3)[est_rows],
-            np.asarray(truth.points, np.float64).reshape(-1, 3)[tru_rows])
-
-
-def _common_joint_points(result: Result, truth: Result) -> tuple[np.ndarray, np.ndarray]:
-    truth_link = _truth_links(result, truth)
-    rows = [i for i in result.tree.joints if truth_link[i] > 0]
-    est = result.joint_point[rows].reshape(-1, 3)
-    tru = truth.joint_point[truth_link[rows]].reshape(-1, 3)
-    ok = np.all(np.isfinite(est), axis=1) & np.all(np.isfinite(tru), axis=1)
-    return est[ok], tru[ok]
-
-
-def _truth_links(result: Result, truth: Result) -> np.ndarray:
-    """(L,) index of the same-named link in the truth's tree, -1 where the truth has none."""
+def compare(result: Result, truth: Result) -> Comparison:
+    """Align ``truth`` with ``result``; raises ValueError if the truth lacks the result's reference."""
+    if truth.reference_frame != result.reference_frame:
+        if result.reference_frame not in truth.frames:
+            raise ValueError(f"the truth has no frame {result.reference_frame}, the result's reference")
+        truth = rereference(truth, result.reference_frame)
+    evaluation = evaluate(result, truth)
     names = truth.tree.names
-    return np.array([names.index(n) if n in names else -1 for n in result.tree.names], np.int64)
-
-
-def _axis_signs(result: Result, truth: Result) -> np.ndarray:
-    """(L,) +1 or -1: the sign that makes each estimated axis agree with the truth's axis.
-
-    +1 where there is no truth axis to compare with.
-    """
-    truth_link = _truth_links(result, truth)
-    truth_axis = np.where(truth_link[:, None] >= 0, truth.joint_axis[truth_link], np.nan)
-    dots = np.sum(result.joint_axis * truth_axis, axis=1)
-    return np.where(dots < 0, -1.0, 1.0)
+    flipped = {j.link for j in evaluation.joints if j.flipped}
+    return Comparison(
+        truth=truth,
+        scale=evaluation.scale if np.isfinite(evaluation.scale) else 1.0,
+        signs=np.array([-1.0 if n in flipped else 1.0 for n in result.tree.names]),
+        truth_link=np.array([names.index(n) if n in names else -1 for n in result.tree.names],
+                            dtype=np.int64),
+        evaluation=evaluation,
+    )
 
 
 def _wrap_deg(a):
@@ -229,21 +218,19 @@ def joint_table(result: Result, truth: Result | None = None, frame: int | None =
     Each row has ``joint`` (child link name), ``parent``, ``frame``, ``axis`` and ``point``
     (estimated, reference coordinates, as lists), ``angle_deg`` and ``reason`` (why the joint is
     undetermined, else None). Undetermined values, and angles of unsolved frames, are None.
-    With a truth it also has ``truth_axis``, ``truth_point``, ``truth_angle_deg``, ``scale``
-    (global scale applied to the estimate before comparing points), ``axis_error_deg`` (angle
-    between the lines, so the sign of n does not count), ``point_error`` (distance between the
-    canonical joint points, truth units) and ``angle_error_deg`` (after matching the sign of the
-    angle to the sign of the axis).
+    With a truth (aligned by :func:`compare`) it also has ``truth_axis``, ``truth_point``,
+    ``truth_angle_deg``, ``scale`` (global scale applied to the estimate before comparing
+    points), ``flipped`` (the estimate's (n, theta) was negated to agree with the truth),
+    ``axis_error_deg`` (after the flip), ``point_error`` (distance between the scaled estimated
+    and the true canonical joint points, truth units) and ``angle_error_deg`` (after the flip).
     """
+    comparison = None if truth is None else compare(result, truth)
     if frame is None:
-        frame = _largest_motion_frame(result, truth)
+        frame = _largest_motion_frame(result, None if comparison is None else comparison.truth)
     rows = [_estimate_row(result, i, frame) for i in result.tree.joints]
-    if truth is not None:
-        scale = scale_to_truth(result, truth)
-        truth_link = _truth_links(result, truth)
-        signs = _axis_signs(result, truth)
+    if comparison is not None:
         for row, i in zip(rows, result.tree.joints):
-            row.update(_truth_entries(result, truth, i, truth_link[i], frame, scale, signs[i]))
+            row.update(_truth_entries(result, comparison, i, frame))
     return rows
 
 
@@ -267,23 +254,26 @@ def _estimate_row(result: Result, i: int, frame: int | None) -> dict:
     }
 
 
-def _truth_entries(result, truth, i, ti, frame, scale, sign) -> dict:
-    """Truth values of joint i (truth link ti, -1 if absent) and the errors of the estimate."""
+def _truth_entries(result: Result, comparison: Comparison, i: int, frame: int | None) -> dict:
+    """Truth values of estimated joint i and the errors of the estimate."""
+    truth, ti, sign = comparison.truth, comparison.truth_link[i], comparison.signs[i]
     axis = truth.joint_axis[ti] if ti > 0 else np.full(3, np.nan)
     point = truth.joint_point[ti] if ti > 0 else np.full(3, np.nan)
     angle = _angle_deg(truth, ti, frame) if ti > 0 else None
     estimate_angle = _angle_deg(result, i, frame)
-    cos = abs(float(np.dot(result.joint_axis[i], axis)))
-    point_error = float(np.linalg.norm(scale * result.joint_point[i] - point))
+    errors = {j.link: j for j in comparison.evaluation.joints}
+    name = result.tree.names[i]
+    axis_error = errors[name].axis_error_deg if name in errors else np.nan
     angle_error = (None if angle is None or estimate_angle is None
                    else float(_wrap_deg(sign * estimate_angle - angle)))
     return {
         "truth_axis": _vector_or_none(axis),
         "truth_point": _vector_or_none(point),
         "truth_angle_deg": angle,
-        "scale": scale,
-        "axis_error_deg": _float_or_none(np.degrees(np.arccos(min(cos, 1.0)))),
-        "point_error": _float_or_none(point_error),
+        "scale": comparison.scale,
+        "flipped": bool(sign < 0),
+        "axis_error_deg": _float_or_none(axis_error),
+        "point_error": _float_or_none(np.linalg.norm(comparison.scale * result.joint_point[i] - point)),
         "angle_error_deg": angle_error,
     }
 
@@ -324,7 +314,8 @@ def _joint_lines(row: dict, with_truth: bool) -> list[list[str]]:
     angle_label = "angle (deg)" if row["frame"] is None else f"angle @ frame {row['frame']} (deg)"
     lines = [
         ["axis", _format_vector(row["axis"], row["reason"]),
-         _format_vector(row.get("truth_axis")), _format_number(row.get("axis_error_deg"), "°")],
+         _format_vector(row.get("truth_axis")),
+         _format_number(row.get("axis_error_deg"), "°") + (" (−n, −θ)" if row.get("flipped") else "")],
         ["point", _format_vector(row["point"], row["reason"]),
          _format_vector(row.get("truth_point")), _format_number(row.get("point_error"))],
         [angle_label, _format_number(row["angle_deg"]),
@@ -384,12 +375,13 @@ def _plot_coords(p) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def structure_figure(result: Result, truth: Result | None = None) -> Figure:
     """3D kinematic structure at the reference frame; the truth in a second panel when given.
 
-    The estimate is scaled to the truth (:func:`scale_to_truth`) and both panels share limits.
+    The estimate is scaled to the truth (:func:`compare`) and both panels share limits.
     """
-    scale = 1.0 if truth is None else scale_to_truth(result, truth)
+    comparison = None if truth is None else compare(result, truth)
+    scale = 1.0 if comparison is None else comparison.scale
     panels = [(result, scale, "Estimate" if truth is None else f"Estimate (scale × {scale:.3g})")]
-    if truth is not None:
-        panels.append((truth, 1.0, "Truth"))
+    if comparison is not None:
+        panels.append((comparison.truth, 1.0, "Truth"))
     centre, half = _cube([_structure_extent(r, s) for r, s, _ in panels])
     fig = Figure(figsize=(6.2 * len(panels), 6.4), layout="constrained")
     colours = _link_colours(max(len(r.tree) for r, _, _ in panels))
@@ -488,20 +480,14 @@ def angles_figure(result: Result, truth: Result | None = None) -> Figure:
     fig = Figure(figsize=(8.5, 4.8), layout="constrained")
     ax = fig.add_subplot()
     colours = _link_colours(len(result.tree))
-    signs = np.ones(len(result.tree)) if truth is None else _axis_signs(result, truth)
-    truth_link = None if truth is None else _truth_links(result, truth)
+    comparison = None if truth is None else compare(result, truth)
     for i in result.tree.joints:
-        name = result.tree.names[i]
-        label = f"{name} estimate" + (" (−θ: axis sign flipped)" if signs[i] < 0 else "")
-        degrees = np.degrees(signs[i] * result.angles[:, i])
-        ax.plot(result.frames, degrees, color=colours[i], marker="o", markersize=4, label=label)
-        if result.angles_std is not None:
-            band = np.degrees(result.angles_std[:, i])
-            ax.fill_between(result.frames, degrees - band, degrees + band, color=colours[i],
-                            alpha=0.2, linewidth=0, label=f"{name} ±1σ")
-        if truth_link is not None and truth_link[i] > 0:
-            ax.plot(truth.frames, np.degrees(truth.angles[:, truth_link[i]]), color=colours[i],
-                    linestyle="--", linewidth=1.5, label=f"{name} truth")
+        sign = 1.0 if comparison is None else comparison.signs[i]
+        _plot_estimated_angles(ax, result, i, sign, colours[i])
+        if comparison is not None and comparison.truth_link[i] > 0:
+            t = comparison.truth
+            ax.plot(t.frames, np.degrees(t.angles[:, comparison.truth_link[i]]), color=colours[i],
+                    linestyle="--", linewidth=1.5, label=f"{result.tree.names[i]} truth")
     ax.axvline(result.reference_frame, color="0.6", linewidth=0.8, linestyle=":")
     ax.set_xlabel("frame")
     ax.set_ylabel("joint angle (deg)")
@@ -509,6 +495,17 @@ def angles_figure(result: Result, truth: Result | None = None) -> Figure:
     ax.grid(True, alpha=0.3)
     fig.legend(loc="outside right upper", fontsize="small")
     return fig
+
+
+def _plot_estimated_angles(ax, result: Result, i: int, sign: float, colour) -> None:
+    name = result.tree.names[i]
+    degrees = np.degrees(sign * result.angles[:, i])
+    label = f"{name} estimate" + (" (−θ: axis sign flipped)" if sign < 0 else "")
+    ax.plot(result.frames, degrees, color=colour, marker="o", markersize=4, label=label)
+    if result.angles_std is not None:
+        band = np.degrees(result.angles_std[:, i])
+        ax.fill_between(result.frames, degrees - band, degrees + band, color=colour, alpha=0.2,
+                        linewidth=0, label=f"{name} ±1σ")
 
 
 def residuals_figure(residuals: Residuals) -> Figure:
