@@ -1,0 +1,271 @@
+"""The per-link OpenCV baseline: what one would do without artsfm.
+
+Every link's motion from the reference frame to every other frame is estimated on its own with
+the 5-point essential matrix (:func:`two_view.relative_motion`), polished on its inliers by
+least squares on the Sampson distance; the articulation is read off
+afterwards: a joint's axis and angles from the relative rotations of the two links it connects,
+and its position from the per-frame constraint that the joint point moves with both links.
+Nothing is refined jointly; that is the point of comparison with the paper's method.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from ..camera import Camera
+from ..geometry import so3
+from ..model import KinematicTree
+from ..observations import Observations
+from ..result import Result
+from .two_view import relative_motion
+
+METHOD = "opencv-per-link"
+GAUGE_UNIT = "baseline: unit base translation per frame; no common scale"
+GAUGE_JOINTS = (
+    "baseline: per-frame translation scales from the joint constraints; "
+    "the mean base translation length over the solved frames is 1"
+)
+NO_JOINT_POINTS = "the per-link baseline does not determine joint positions"
+
+# Relative to the largest singular value: below this the joint system has a second null direction.
+_RANK_TOL = 1e-9
+
+
+def reconstruct_per_link_opencv(
+    observations: Observations,
+    camera: Camera,
+    tree: KinematicTree,
+    reference_frame: int | None = None,
+    *,
+    threshold_px: float = 2.0,
+    seed: int = 0,
+) -> Result:
+    """Articulated structure and motion from independent per-link two-view motions.
+
+    observations: tracks labelled with the link names of ``tree`` (unlabelled tracks are unused)
+    reference_frame: default the smallest frame observed
+    threshold_px: inlier distance of the essential-matrix fit, in pixels
+    seed: OpenCV RNG seed of every fit, so that a run is repeatable
+
+    Returns a :class:`Result` whose joint axes are the angle-weighted mean rotation axes of the
+    child-relative-to-parent rotations, angles (F, L) the angles of the closest rotations about
+    those axes, and base rotations those of the base link's fit. Where the joint constraints fix
+    one common scale the joint points (L, 3) and base translations (F, 3) share it (see
+    ``scale_gauge``); otherwise base translations are unit directions and joint points NaN.
+    A frame in which any link cannot be fitted is left out and listed in
+    ``diagnostics["failed_frames"]``.
+    """
+    start = time.perf_counter()
+    frames, uv = observations.dense()
+    n_links = len(tree)
+    ref = int(frames.min()) if reference_frame is None and len(frames) else reference_frame
+    if ref not in set(frames.tolist()):
+        return _failed(tree, ref, f"reference frame {ref} has no observations", start)
+    ref_row = int(np.searchsorted(frames, ref))
+
+    link_of = {name: i for i, name in enumerate(tree.names)}
+    track_link = np.array([link_of.get(name, -1) for name in observations.track_links], dtype=np.int64)
+    xy = camera.normalized_from_pixels(uv)  # (F, P, 2)
+    seen = np.all(np.isfinite(xy), axis=-1)
+
+    rotation = np.full((len(frames), n_links, 3, 3), np.nan)
+    translation = np.full((len(frames), n_links, 3), np.nan)
+    rotation[ref_row] = np.eye(3)
+    translation[ref_row] = 0.0
+    failed_frames = []
+    threshold = threshold_px / camera.pixel_scale
+    for row, frame in enumerate(frames):
+        if row == ref_row:
+            continue
+        reasons = []
+        for link in range(n_links):
+            both = seen[ref_row] & seen[row] & (track_link == link)
+            motion = relative_motion(xy[ref_row, both], xy[row, both], threshold, seed)
+            if motion.ok:
+                inl = motion.inliers
+                rotation[row, link], translation[row, link] = refine_motion(
+                    xy[ref_row, both][inl], xy[row, both][inl], motion.rotation, motion.translation
+                )
+            else:
+                reasons.append(f"link '{tree.names[link]}': {motion.reason}")
+        if reasons:
+            failed_frames.append({"frame": int(frame), "reason": "; ".join(reasons)})
+
+    solved = np.all(np.isfinite(rotation), axis=(1, 2, 3))
+    if solved.sum() < 2:
+        detail = failed_frames[0]["reason"] if failed_frames else "only the reference frame is observed"
+        return _failed(tree, ref, f"no frame besides the reference could be solved ({detail})", start,
+                       failed_frames)
+    rotation, translation = rotation[solved], translation[solved]
+    ref_row = int(np.searchsorted(frames[solved], ref))
+    moving = np.arange(len(rotation)) != ref_row
+
+    axes = np.full((n_links, 3), np.nan)
+    angles = np.zeros((len(rotation), n_links))
+    joint_reason: list[str | None] = [None] * n_links
+    for child in tree.joints:
+        parent = tree.parents[child]
+        relative = np.swapaxes(rotation[:, parent], -1, -2) @ rotation[:, child]
+        axis = mean_rotation_axis(relative[moving])
+        if axis is None:
+            joint_reason[child] = "the joint did not move in any solved frame"
+            continue
+        axes[child] = axis
+        angles[:, child] = angle_about_axis(relative, axis)
+
+    points, scales = joint_points(tree, rotation[moving], translation[moving], axes)
+    if scales is None:
+        base_translation = translation[:, 0]
+        gauge = GAUGE_UNIT
+        for child in tree.joints:
+            if joint_reason[child] is None:
+                joint_reason[child] = NO_JOINT_POINTS
+    else:
+        unit = np.mean(scales[:, 0])
+        points = points / unit
+        base_translation = np.zeros((len(rotation), 3))
+        base_translation[moving] = (scales[:, 0] / unit)[:, None] * translation[moving, 0]
+        gauge = GAUGE_JOINTS
+
+    return Result(
+        tree=tree,
+        reference_frame=ref,
+        scale_gauge=gauge,
+        joint_axis=axes,
+        joint_point=points,
+        joint_reason=tuple(joint_reason),
+        frames=frames[solved],
+        base_rotation=rotation[:, 0],
+        base_translation=base_translation,
+        angles=angles,
+        diagnostics={
+            "method": METHOD,
+            "runtime_s": time.perf_counter() - start,
+            "failed_frames": failed_frames,
+        },
+    )
+
+
+def refine_motion(xy_a, xy_b, rotation, translation):
+    """Rotation and unit translation minimizing the Sampson distances of the correspondences.
+
+    xy_a, xy_b: (n, 2) normalized coordinates, n >= 5; rotation (3, 3), translation (3,) unit:
+    the starting motion ``x_b ~ R x_a + t``. Returns the polished (3, 3), (3,).
+
+    OpenCV's MAGSAC estimate is off by ~1e-6 rad even on exact data; the polish makes each link's
+    motion the least-squares one, so the baseline is not handicapped by its RANSAC.
+    """
+    a = np.column_stack([xy_a, np.ones(len(xy_a))])
+    b = np.column_stack([xy_b, np.ones(len(xy_b))])
+    tangent = np.linalg.svd(translation[None, :])[2][1:].T  # (3, 2) across t
+
+    def motion(x):
+        t = translation + tangent @ x[3:]
+        return so3.exp(x[:3]) @ rotation, t / np.linalg.norm(t)
+
+    def sampson(x):
+        r, t = motion(x)
+        e = so3.skew(t) @ r
+        ea, eb = a @ e.T, b @ e  # (n, 3): E x_a and E^T x_b
+        algebraic = np.einsum("ni,ni->n", b, ea)
+        return algebraic / np.sqrt(np.sum(ea[:, :2] ** 2 + eb[:, :2] ** 2, axis=1))
+
+    fit = least_squares(sampson, np.zeros(5), method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15)
+    return motion(fit.x)
+
+
+def mean_rotation_axis(rotations) -> np.ndarray | None:
+    """Angle-weighted mean rotation axis of rotations about (nearly) one axis.
+
+    rotations: (F, 3, 3) -> (3,) unit, or None if none of them rotates.
+
+    The axis is the principal direction of ``sum theta n n^T``, which ignores the sign ambiguity
+    of each (n, theta); the sign is then chosen so that the angles are mostly positive.
+    """
+    w = so3.log(rotations)  # (F, 3)
+    theta = np.linalg.norm(w, axis=-1)
+    if not np.any(theta > 0.0):
+        return None
+    weighted = w[theta > 0.0] / np.sqrt(theta[theta > 0.0])[:, None]
+    axis = np.linalg.eigh(weighted.T @ weighted)[1][:, -1]
+    return -axis if np.sum(w @ axis) < 0.0 else axis
+
+
+def angle_about_axis(rotations, axis) -> np.ndarray:
+    """Signed angle of the rotation about ``axis`` closest (Frobenius) to each rotation.
+
+    rotations: (..., 3, 3), axis: (3,) unit -> (...)
+
+    Maximizing ``tr(R^T Rot(n, a))`` over a gives ``a = atan2(2 n.vee(R), tr R - n^T R n)``.
+    """
+    sin = 2.0 * so3.vee(rotations) @ axis
+    cos = np.trace(rotations, axis1=-2, axis2=-1) - np.einsum("i,...ij,j->...", axis, rotations, axis)
+    return np.arctan2(sin, cos)
+
+
+def joint_points(tree: KinematicTree, rotation, translation, axes):
+    """Joint points and per-frame translation scales that make every joint move with both links.
+
+    rotation: (F, L, 3, 3), translation: (F, L, 3) unit per-link motions of the non-reference
+    frames; axes: (L, 3) joint axes (NaN rows are joints that did not move)
+    returns: points (L, 3) (the point of each axis nearest the reference camera centre; NaN for
+        the base) and scales (F, L) with ``T_i(t) = scales[t, i] * translation[t, i]``, both in one
+        arbitrary common unit; or (NaN points, None) when the constraints do not fix them.
+
+    A joint point q moves with its parent p and its child c: ``R_p q + a_p t_p = R_c q + a_c t_c``
+    in every frame. All joints share the links' scales, so the unknowns (q across each axis, all
+    scales) solve one homogeneous system whose one-dimensional null space is the global scale.
+    """
+    n_frames, n_links = translation.shape[:2]
+    points = np.full((n_links, 3), np.nan)
+    joints = [c for c in tree.joints if np.all(np.isfinite(axes[c]))]
+    if len(joints) != len(tree.joints) or not joints or n_frames == 0:
+        return points, None
+    # q_k = basis_k @ y_k: the point on the axis closest to the origin, the only one fixed.
+    bases = [np.linalg.svd(axes[c][None, :])[2][1:].T for c in joints]  # (3, 2) each
+    n_q = 2 * len(joints)
+    system = np.zeros((3 * n_frames * len(joints), n_q + n_frames * n_links))
+    frame_rows = np.arange(n_frames)
+    for k, (child, basis) in enumerate(zip(joints, bases)):
+        parent = tree.parents[child]
+        rows = 3 * (k * n_frames + frame_rows)[:, None] + np.arange(3)  # (F, 3)
+        block = (rotation[:, parent] - rotation[:, child]) @ basis  # (F, 3, 2)
+        system[rows[..., None], 2 * k + np.arange(2)] = block
+        system[rows, n_q + frame_rows[:, None] * n_links + parent] = translation[:, parent]
+        system[rows, n_q + frame_rows[:, None] * n_links + child] = -translation[:, child]
+    _, singular, vt = np.linalg.svd(system, full_matrices=False)
+    if singular[-2] <= _RANK_TOL * singular[0]:
+        return points, None
+    null = -vt[-1] if np.sum(vt[-1, n_q:]) < 0.0 else vt[-1]
+    scales = null[n_q:].reshape(n_frames, n_links)
+    # recoverPose put each link in front of the camera, so every true scale is positive.
+    if not np.all(scales > 0.0):
+        return points, None
+    for k, (child, basis) in enumerate(zip(joints, bases)):
+        points[child] = basis @ null[2 * k:2 * k + 2]
+    return points, scales
+
+
+def _failed(tree: KinematicTree, ref, message: str, start: float, failed_frames=()) -> Result:
+    n = len(tree)
+    return Result(
+        tree=tree,
+        reference_frame=-1 if ref is None else int(ref),
+        scale_gauge=GAUGE_UNIT,
+        joint_axis=np.full((n, 3), np.nan),
+        joint_point=np.full((n, 3), np.nan),
+        frames=np.zeros(0, dtype=np.int64),
+        base_rotation=np.zeros((0, 3, 3)),
+        base_translation=np.zeros((0, 3)),
+        angles=np.zeros((0, n)),
+        status="failed",
+        message=message,
+        diagnostics={
+            "method": METHOD,
+            "runtime_s": time.perf_counter() - start,
+            "failed_frames": list(failed_frames),
+        },
+    )
