@@ -284,10 +284,16 @@ def test_write_scene(tmp_path):
     io = pytest.importorskip("artsfm.io")
     if not all(hasattr(io, f) for f in ("write_observations", "write_camera", "write_model", "write_result")):
         pytest.skip("artsfm.io writers are not available yet")
-    paths = write_scene(simulate_paper(0, n_frames=3), tmp_path / "scene")
+    scene = simulate_scene(SceneConfig(n_frames=4, mislabel_fraction=0.1, outlier_fraction=0.05), 0)
+    paths = write_scene(scene, tmp_path / "scene")
     for name in ("observations.csv", "camera.json", "model.json", "truth.json"):
         assert paths[name] == tmp_path / "scene" / name
         assert paths[name].stat().st_size > 0
-    if hasattr(io, "read_observations"):
-        back = io.read_observations(paths["observations.csv"])
-        assert len(back.frame) == 3 * 45 - 21
+    obs = io.read_observations(paths["observations.csv"])
+    np.testing.assert_allclose(obs.uv, scene.observations.uv, rtol=1e-12)
+    assert obs.track_links == scene.observations.track_links
+    assert io.read_camera(paths["camera.json"]) == scene.camera
+    assert io.read_model(paths["model.json"]) == scene.tree
+    truth = io.read_result(paths["truth.json"])
+    np.testing.assert_allclose(truth.joint_point[1:], scene.truth.joint_point[1:], rtol=1e-12)
+    assert truth.diagnostics["outlier_tracks"] == scene.truth.diagnostics["outlier_tracks"]
