@@ -181,3 +181,14 @@ def test_evaluates_a_noisy_estimate_of_a_general_scene():
     ev = evaluate(estimate, truth)
     assert ev.scale == pytest.approx(1.0, abs=0.01)
     _assert_zero(ev, tol=0.05)
+
+
+def test_without_a_scale_the_scale_free_errors_remain(truth):
+    estimate = replace(truth, point_tracks=(), point_links=np.zeros(0, np.int64), points=np.zeros((0, 3)),
+                       joint_point=np.full_like(truth.joint_point, np.nan))
+    ev = evaluate(estimate, truth)
+    assert ev.scale_source == "none" and np.isnan(ev.scale)
+    assert ev.joint("link1").axis_error_deg == pytest.approx(0.0, abs=1e-9)
+    assert np.isnan(ev.joint("link1").line_distance)
+    assert ev.base_translation_direction_error_deg == pytest.approx(0.0, abs=1e-9)
+    assert np.isnan(ev.base_translation_scale_error)

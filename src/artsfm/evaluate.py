@@ -50,7 +50,7 @@ class Evaluation:
     common_frames: (F,) frames in both; missing_frames: truth frames the result lacks
     missing_joints, undetermined_joints: link names
     base_rotation_error_mean_deg, base_rotation_error_max_deg: angle of R_est^T R_true
-    base_translation_direction_error_deg: mean angle between s T_est and T_true over the common
+    base_translation_direction_error_deg: mean angle between T_est and T_true over the common
         frames where the true base translation is not zero
     base_translation_scale_error: mean of | |s T_est| / |T_true| - 1 | over the same frames
     angle_rmse_deg: RMSE over all joint angles of the "ok" joints and the common frames
@@ -204,12 +204,13 @@ def evaluate(result: Result, truth: Result) -> Evaluation:
         so3.log(np.swapaxes(result.base_rotation[rows_est], -1, -2) @ truth.base_rotation[rows_true]),
         axis=-1,
     ))
-    t_est = scale * result.base_translation[rows_est]
+    # the direction needs no scale, so it is reported even when the scale is unknown
+    t_est = result.base_translation[rows_est]
     t_true = truth.base_translation[rows_true]
     t_norm = np.linalg.norm(t_true, axis=-1)
     moved = t_norm > 1e-9 * median_depth
     direction_error = np.degrees(_angle_between(t_est[moved], t_true[moved]))
-    scale_error = np.abs(np.linalg.norm(t_est[moved], axis=-1) / t_norm[moved] - 1.0)
+    scale_error = np.abs(scale * np.linalg.norm(t_est[moved], axis=-1) / t_norm[moved] - 1.0)
 
     return Evaluation(
         joints=tuple(joints),
