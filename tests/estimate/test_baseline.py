@@ -24,10 +24,11 @@ JOINT_POINTS = np.array([[0.0, 0.0, 0.0], [-0.8, -0.8, 3.5], [0.8, 0.8, 3.5]])
 DEPTH = 3.5
 
 
-def chain_scene(seed, n_frames=10, points_per_link=15, noise_px=0.0):
-    """Observations of a chain like the paper's, and its truth.
+def chain_scene(seed, n_frames=10, points_per_link=15, noise_px=0.0, still=()):
+    """Observations of a chain like the paper's, and its truth; the joints in ``still`` never move.
 
-    returns: observations, truth dict with axes (L, 3), angles (F, L), base (F, 4, 4)
+    returns: observations, truth dict with axes (L, 3), angles (F, L), base (F, 4, 4),
+        points (P, 3) in reference coordinates and their links (P,)
     """
     rng = np.random.default_rng(seed)
     lows = (-2.5, -0.8, 0.8)
@@ -44,6 +45,7 @@ def chain_scene(seed, n_frames=10, points_per_link=15, noise_px=0.0):
     axes /= np.linalg.norm(axes, axis=1, keepdims=True)
     angles = np.zeros((n_frames, 3))
     angles[1:, 1:] = rng.uniform(-0.6, 0.6, (n_frames - 1, 2))
+    angles[:, list(still)] = 0.0
     centre = np.array([0.0, 0.0, DEPTH])
     rot = so3.exp(0.15 * rng.normal(size=(n_frames, 3)))
     rot[0] = np.eye(3)
@@ -56,22 +58,19 @@ def chain_scene(seed, n_frames=10, points_per_link=15, noise_px=0.0):
     obs = Observations.from_dense(
         np.arange(n_frames), uv, [str(i) for i in range(len(xyz))], [TREE.names[i] for i in link]
     )
-    return obs, {"axes": axes, "angles": angles, "base": base}
+    return obs, {"axes": axes, "angles": angles, "base": base, "points": xyz, "links": link}
 
 
 def errors(result, truth):
-    """Axis error (deg) and angle RMSE (deg) per joint, over the solved frames, (2,) each."""
+    """Axis error (deg) and angle RMSE (deg) per joint over the solved frames, (2,) each; NaN for
+    an undetermined joint."""
     axis_deg, angle_deg = [], []
     for j in TREE.joints:
         cos = truth["axes"][j] @ result.joint_axis[j]
-        axis_deg.append(np.degrees(np.arccos(min(1.0, abs(cos)))))
+        axis_deg.append(np.degrees(np.arccos(np.minimum(1.0, np.abs(cos)))))
         diff = np.sign(cos) * result.angles[:, j] - truth["angles"][result.frames, j]
         angle_deg.append(np.degrees(np.sqrt(np.mean(diff**2))))
     return np.array(axis_deg), np.array(angle_deg)
-
-
-def _across_axis(p, n):
-    return p - (p @ n) * n
 
 
 @pytest.fixture(scope="module")
@@ -91,37 +90,53 @@ def test_noise_free_recovers_axes_and_angles(exact):
     assert np.all(result.angles[0] == 0.0)
 
 
-def test_noise_free_base_pose_and_joint_lines_up_to_one_scale(exact):
+def test_noise_free_structure_and_base_pose_up_to_one_scale(exact):
     result, truth = exact
     np.testing.assert_allclose(result.base_rotation, truth["base"][:, :3, :3], atol=1e-7)
     assert result.scale_gauge == GAUGE_JOINTS
-    t_true, t_est = truth["base"][:, :3, 3], result.base_translation
-    assert np.mean(np.linalg.norm(t_est[1:], axis=1)) == pytest.approx(1.0)
-    scale = np.sum(t_true * t_est) / np.sum(t_est * t_est)
-    np.testing.assert_allclose(scale * t_est, t_true, atol=1e-6)
+    assert result.point_tracks == tuple(str(i) for i in range(len(truth["points"])))
+    np.testing.assert_array_equal(result.point_links, truth["links"])
+    assert np.median(result.points[:, 2]) == pytest.approx(1.0, abs=1e-12)
+    assert result.diagnostics["untriangulated_tracks"] == []
+    scale = np.median(truth["points"][:, 2])
+    np.testing.assert_allclose(scale * result.points, truth["points"], atol=1e-6 * DEPTH)
+    np.testing.assert_allclose(scale * result.base_translation, truth["base"][:, :3, 3], atol=1e-6 * DEPTH)
     for j in TREE.joints:
-        n = truth["axes"][j]
-        np.testing.assert_allclose(
-            _across_axis(scale * result.joint_point[j], n), _across_axis(JOINT_POINTS[j], n),
-            atol=1e-6 * DEPTH,
-        )
+        n, centroid = truth["axes"][j], truth["points"][truth["links"] == j].mean(axis=0)
+        canonical = JOINT_POINTS[j] + n * (n @ (centroid - JOINT_POINTS[j]))
+        np.testing.assert_allclose(scale * result.joint_point[j], canonical, atol=1e-6 * DEPTH)
         assert result.joint_reason[j] is None
 
 
 def test_noise_grows_errors_within_a_band():
-    # Medians over 10 scenes. Measured on 20 seeds: at +-1 px uniform noise the axis error has a
-    # median of about 5 deg and the angle RMSE about 3 deg, at +-0.2 px about 0.8 and 0.5 deg
-    # (roughly linear in the noise, as first-order error propagation predicts); the bands below
-    # allow three times that.
+    # Medians over the 20 joints of 10 scenes. Measured on 20 seeds: at +-1 px uniform noise the
+    # axis error has a median of about 5 deg and the angle RMSE about 3 deg, at +-0.2 px about 0.8
+    # and 0.5 deg (roughly linear in the noise, as first-order error propagation predicts); the
+    # bands allow three times that. A joint whose few small angles drown in the per-link errors
+    # may be undetermined, which seed 9 at 1 px is (its first joint stays within 0.25 rad).
     def medians(noise_px):
-        runs = [errors(reconstruct_per_link_opencv(o, CAMERA, TREE), t)
-                for o, t in (chain_scene(seed, noise_px=noise_px) for seed in range(10))]
-        return np.median([r[0] for r in runs]), np.median([r[1] for r in runs])
+        runs = np.array([errors(reconstruct_per_link_opencv(o, CAMERA, TREE), t)
+                         for o, t in (chain_scene(seed, noise_px=noise_px) for seed in range(10))])
+        assert np.sum(np.isnan(runs[:, 0])) <= 1
+        return np.nanmedian(runs[:, 0]), np.nanmedian(runs[:, 1])
 
     low_axis, low_angle = medians(0.2)
     high_axis, high_angle = medians(1.0)
     assert 1e-3 < low_axis < high_axis < 15.0
     assert 1e-3 < low_angle < high_angle < 10.0
+
+
+def test_joint_that_never_moves_is_undetermined_and_the_rest_still_solves():
+    obs, truth = chain_scene(8, still=[2])
+    result = reconstruct_per_link_opencv(obs, CAMERA, TREE)
+    assert result.ok and result.scale_gauge == GAUGE_JOINTS
+    assert np.all(np.isnan(result.joint_axis[2])) and np.all(np.isnan(result.joint_point[2]))
+    assert "not distinguishable" in result.joint_reason[2]
+    assert np.all(result.angles[:, 2] == 0.0)
+    axis_deg, angle_deg = errors(result, truth)
+    assert np.radians(axis_deg[0]) < 1e-6 and np.radians(angle_deg[0]) < 1e-6
+    scale = np.median(truth["points"][:, 2])
+    np.testing.assert_allclose(scale * result.points, truth["points"], atol=1e-6 * DEPTH)
 
 
 def test_link_with_too_few_tracks_fails_its_frames():

@@ -4,7 +4,8 @@ Every link's motion from the reference frame to every other frame is estimated o
 the 5-point essential matrix (:func:`two_view.relative_motion`), polished on its inliers by
 least squares on the Sampson distance; the articulation is read off
 afterwards: a joint's axis and angles from the relative rotations of the two links it connects,
-and its position from the per-frame constraint that the joint point moves with both links.
+and its position from the per-frame constraint that the joint point moves with both links, which
+also ties the links' unknown translation scales together so that the points can be triangulated.
 Nothing is refined jointly; that is the point of comparison with the paper's method.
 """
 
@@ -16,20 +17,23 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from ..camera import Camera
-from ..geometry import so3
+from ..geometry import se3, so3
 from ..model import KinematicTree
 from ..observations import Observations
 from ..result import Result
+from .triangulate import triangulate_tracks
 from .two_view import relative_motion
 
 METHOD = "opencv-per-link"
 GAUGE_UNIT = "baseline: unit base translation per frame; no common scale"
 GAUGE_JOINTS = (
     "baseline: per-frame translation scales from the joint constraints; "
-    "the mean base translation length over the solved frames is 1"
+    "median depth of the reconstructed points at the reference frame is 1"
 )
 NO_JOINT_POINTS = "the per-link baseline does not determine joint positions"
 
+# Exact data give per-link rotations to ~1e-12 rad; a smaller relative angle is no motion.
+_ROUNDING_RAD = 1e-9
 # Relative to the largest singular value: below this the joint system has a second null direction.
 _RANK_TOL = 1e-9
 
@@ -53,8 +57,9 @@ def reconstruct_per_link_opencv(
     Returns a :class:`Result` whose joint axes are the angle-weighted mean rotation axes of the
     child-relative-to-parent rotations, angles (F, L) the angles of the closest rotations about
     those axes, and base rotations those of the base link's fit. Where the joint constraints fix
-    one common scale the joint points (L, 3) and base translations (F, 3) share it (see
-    ``scale_gauge``); otherwise base translations are unit directions and joint points NaN.
+    one common scale, the joint points (L, 3), base translations (F, 3) and the triangulated
+    points (P, 3) share it (see ``scale_gauge``); otherwise base translations are unit directions,
+    joint points NaN and there are no points.
     A frame in which any link cannot be fitted is left out and listed in
     ``diagnostics["failed_frames"]``.
     """
@@ -110,13 +115,15 @@ def reconstruct_per_link_opencv(
         parent = tree.parents[child]
         relative = np.swapaxes(rotation[:, parent], -1, -2) @ rotation[:, child]
         axis = mean_rotation_axis(relative[moving])
-        if axis is None:
-            joint_reason[child] = "the joint did not move in any solved frame"
+        if axis is None or not rotates_about(relative[moving], axis):
+            joint_reason[child] = "the joint's rotation is not distinguishable from the per-link errors"
             continue
         axes[child] = axis
         angles[:, child] = angle_about_axis(relative, axis)
 
-    points, scales = joint_points(tree, rotation[moving], translation[moving], axes)
+    on_axis, scales = joint_points(tree, rotation[moving], translation[moving], axes)
+    diagnostics = {"method": METHOD, "failed_frames": failed_frames}
+    structure = {}
     if scales is None:
         base_translation = translation[:, 0]
         gauge = GAUGE_UNIT
@@ -124,29 +131,57 @@ def reconstruct_per_link_opencv(
             if joint_reason[child] is None:
                 joint_reason[child] = NO_JOINT_POINTS
     else:
-        unit = np.mean(scales[:, 0])
-        points = points / unit
-        base_translation = np.zeros((len(rotation), 3))
-        base_translation[moving] = (scales[:, 0] / unit)[:, None] * translation[moving, 0]
+        scaled = np.zeros_like(translation)
+        scaled[moving] = scales[..., None] * translation[moving]
+        rays = np.concatenate([xy, np.ones(xy.shape[:-1] + (1,))], axis=-1)[solved]
+        xyz, _ = triangulate_tracks(rays, track_link, se3.make(rotation, scaled))
+        kept = np.nonzero(np.all(np.isfinite(xyz), axis=1))[0]
+        unit = np.median(xyz[kept, 2]) if len(kept) else np.nan
+        if not unit > 0.0:
+            return _failed(tree, ref, "the triangulated points are not in front of the camera", start,
+                           failed_frames)
+        xyz /= unit
+        base_translation = scaled[:, 0] / unit
         gauge = GAUGE_JOINTS
-
+        structure = {
+            "point_tracks": tuple(observations.track_ids[p] for p in kept),
+            "point_links": track_link[kept],
+            "points": xyz[kept],
+            "joint_point": canonical_joint_points(tree, axes, on_axis / unit, xyz[kept], track_link[kept]),
+        }
+        diagnostics["untriangulated_tracks"] = [
+            observations.track_ids[p] for p in np.setdiff1d(np.nonzero(track_link >= 0)[0], kept)
+        ]
+    diagnostics["runtime_s"] = time.perf_counter() - start
     return Result(
         tree=tree,
         reference_frame=ref,
         scale_gauge=gauge,
         joint_axis=axes,
-        joint_point=points,
+        joint_point=structure.pop("joint_point", on_axis),
         joint_reason=tuple(joint_reason),
         frames=frames[solved],
         base_rotation=rotation[:, 0],
         base_translation=base_translation,
         angles=angles,
-        diagnostics={
-            "method": METHOD,
-            "runtime_s": time.perf_counter() - start,
-            "failed_frames": failed_frames,
-        },
+        diagnostics=diagnostics,
+        **structure,
     )
+
+
+def canonical_joint_points(tree: KinematicTree, axes, on_axis, points, point_links) -> np.ndarray:
+    """The point of each joint axis closest to the centroid of its child link's points (the spec).
+
+    axes, on_axis: (L, 3) unit axis and any point on it; points: (P, 3); point_links: (P,)
+    returns: (L, 3); a joint whose child has no point keeps ``on_axis``
+    """
+    out = on_axis.copy()
+    for child in tree.joints:
+        mine = points[point_links == child]
+        if len(mine):
+            offset = mine.mean(axis=0) - on_axis[child]
+            out[child] = on_axis[child] + axes[child] * (axes[child] @ offset)
+    return out
 
 
 def refine_motion(xy_a, xy_b, rotation, translation):
@@ -194,6 +229,20 @@ def mean_rotation_axis(rotations) -> np.ndarray | None:
     return -axis if np.sum(w @ axis) < 0.0 else axis
 
 
+def rotates_about(rotations, axis) -> bool:
+    """Whether rotations (F, 3, 3) turn about ``axis`` (3,) by more than their scatter off it.
+
+    A joint that did not move still shows the per-link errors as small rotations about random
+    axes; it counts as moving when its largest angle about the axis is over three times the RMS
+    rotation across the axis, and over the rounding of the two per-link fits.
+    """
+    w = so3.log(rotations)
+    along = w @ axis
+    across = w - along[:, None] * axis
+    scatter = np.sqrt(np.mean(np.sum(across**2, axis=1)))
+    return bool(np.max(np.abs(along)) > max(3.0 * scatter, _ROUNDING_RAD))
+
+
 def angle_about_axis(rotations, axis) -> np.ndarray:
     """Signed angle of the rotation about ``axis`` closest (Frobenius) to each rotation.
 
@@ -210,32 +259,37 @@ def joint_points(tree: KinematicTree, rotation, translation, axes):
     """Joint points and per-frame translation scales that make every joint move with both links.
 
     rotation: (F, L, 3, 3), translation: (F, L, 3) unit per-link motions of the non-reference
-    frames; axes: (L, 3) joint axes (NaN rows are joints that did not move)
+    frames; axes: (L, 3) joint axes, NaN rows for joints that did not move (taken as rigid)
     returns: points (L, 3) (the point of each axis nearest the reference camera centre; NaN for
-        the base) and scales (F, L) with ``T_i(t) = scales[t, i] * translation[t, i]``, both in one
-        arbitrary common unit; or (NaN points, None) when the constraints do not fix them.
+        the base and rigid joints) and scales (F, L) with ``T_i(t) = scales[t, i] *
+        translation[t, i]``, both in one arbitrary common unit; or (NaN points, None) when the
+        constraints do not fix them.
 
     A joint point q moves with its parent p and its child c: ``R_p q + a_p t_p = R_c q + a_c t_c``
-    in every frame. All joints share the links' scales, so the unknowns (q across each axis, all
-    scales) solve one homogeneous system whose one-dimensional null space is the global scale.
+    in every frame (a rigid joint: ``a_p t_p = a_c t_c``). All joints share the links' scales, so
+    the unknowns (q across each axis, all scales) solve one homogeneous system whose
+    one-dimensional null space is the global scale.
     """
     n_frames, n_links = translation.shape[:2]
     points = np.full((n_links, 3), np.nan)
-    joints = [c for c in tree.joints if np.all(np.isfinite(axes[c]))]
-    if len(joints) != len(tree.joints) or not joints or n_frames == 0:
+    moving = [c for c in tree.joints if np.all(np.isfinite(axes[c]))]
+    if not moving or n_frames == 0:
         return points, None
-    # q_k = basis_k @ y_k: the point on the axis closest to the origin, the only one fixed.
-    bases = [np.linalg.svd(axes[c][None, :])[2][1:].T for c in joints]  # (3, 2) each
-    n_q = 2 * len(joints)
-    system = np.zeros((3 * n_frames * len(joints), n_q + n_frames * n_links))
+    # q = basis @ y with y across the axis: the one point of the axis the constraints fix.
+    basis = {c: np.linalg.svd(axes[c][None, :])[2][1:].T for c in moving}  # (3, 2) each
+    q_column = {c: 2 * k for k, c in enumerate(moving)}
+    n_q = 2 * len(moving)
+    system = np.zeros((3 * n_frames * len(tree.joints), n_q + n_frames * n_links))
     frame_rows = np.arange(n_frames)
-    for k, (child, basis) in enumerate(zip(joints, bases)):
+    scale_column = n_q + frame_rows[:, None] * n_links  # (F, 1), plus the link index
+    for k, child in enumerate(tree.joints):
         parent = tree.parents[child]
         rows = 3 * (k * n_frames + frame_rows)[:, None] + np.arange(3)  # (F, 3)
-        block = (rotation[:, parent] - rotation[:, child]) @ basis  # (F, 3, 2)
-        system[rows[..., None], 2 * k + np.arange(2)] = block
-        system[rows, n_q + frame_rows[:, None] * n_links + parent] = translation[:, parent]
-        system[rows, n_q + frame_rows[:, None] * n_links + child] = -translation[:, child]
+        if child in basis:
+            block = (rotation[:, parent] - rotation[:, child]) @ basis[child]  # (F, 3, 2)
+            system[rows[..., None], q_column[child] + np.arange(2)] = block
+        system[rows, scale_column + parent] = translation[:, parent]
+        system[rows, scale_column + child] = -translation[:, child]
     _, singular, vt = np.linalg.svd(system, full_matrices=False)
     if singular[-2] <= _RANK_TOL * singular[0]:
         return points, None
@@ -244,8 +298,8 @@ def joint_points(tree: KinematicTree, rotation, translation, axes):
     # recoverPose put each link in front of the camera, so every true scale is positive.
     if not np.all(scales > 0.0):
         return points, None
-    for k, (child, basis) in enumerate(zip(joints, bases)):
-        points[child] = basis @ null[2 * k:2 * k + 2]
+    for child in moving:
+        points[child] = basis[child] @ null[q_column[child]:q_column[child] + 2]
     return points, scales
 
 
