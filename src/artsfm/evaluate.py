@@ -248,17 +248,15 @@ def evaluation_table(evaluation: Evaluation) -> list[dict]:
             {"item": item, "metric": "angle RMSE", "value": j.angle_rmse_deg, "unit": "deg"},
         ]
     e = evaluation
-    rows += [
-        {"item": "base", "metric": "rotation error (mean)", "value": e.base_rotation_error_mean_deg, "unit": "deg"},
-        {"item": "base", "metric": "rotation error (max)", "value": e.base_rotation_error_max_deg, "unit": "deg"},
-        {"item": "base", "metric": "translation direction error", "value": e.base_translation_direction_error_deg,
-         "unit": "deg"},
-        {"item": "base", "metric": "translation scale error", "value": e.base_translation_scale_error,
-         "unit": "relative"},
-        {"item": "all joints", "metric": "angle RMSE", "value": e.angle_rmse_deg, "unit": "deg"},
-        {"item": "scale", "metric": f"estimate to truth ({e.scale_source})", "value": e.scale, "unit": ""},
-        {"item": "frames", "metric": "common", "value": len(e.common_frames), "unit": ""},
-        {"item": "frames", "metric": "missing", "value": ", ".join(map(str, e.missing_frames)) or "none",
-         "unit": ""},
+    summary = [
+        ("base", "rotation error (mean)", e.base_rotation_error_mean_deg, "deg"),
+        ("base", "rotation error (max)", e.base_rotation_error_max_deg, "deg"),
+        ("base", "translation direction error", e.base_translation_direction_error_deg, "deg"),
+        ("base", "translation scale error", e.base_translation_scale_error, "relative"),
+        ("all joints", "angle RMSE", e.angle_rmse_deg, "deg"),
+        ("scale", f"estimate to truth ({e.scale_source})", e.scale, ""),
+        ("frames", "common", len(e.common_frames), ""),
+        ("frames", "missing", ", ".join(map(str, e.missing_frames)) or "none", ""),
     ]
+    rows += [{"item": i, "metric": m, "value": v, "unit": u} for i, m, v, u in summary]
     return rows

@@ -86,6 +86,7 @@ class SceneConfig:
     link_length: float = 1.0
 
     def camera(self) -> Camera:
+        """The configured camera, principal point at the image centre."""
         return Camera(
             self.width, self.height, self.fx, self.fx,
             (self.width - 1) / 2.0, (self.height - 1) / 2.0, tuple(self.distortion),
@@ -429,7 +430,8 @@ def simulate_scene(config: SceneConfig, seed: int) -> SimulatedScene:
     axes = np.zeros((config.n_links, 3))
     axes[1:] = _random_directions(rng, config.n_links - 1)
     angles = np.zeros((n_frames, config.n_links))
-    angles[:, 1:] = _smooth_channels(rng, n_frames, np.radians(config.joint_amplitude_deg), config.n_links - 1)
+    angles[:, 1:] = _smooth_channels(rng, n_frames, np.radians(config.joint_amplitude_deg),
+                                     config.n_links - 1)
     if config.static_base:
         rotvec = np.zeros((n_frames, 3))
         shift = np.zeros((n_frames, 3))
@@ -446,7 +448,9 @@ def simulate_scene(config: SceneConfig, seed: int) -> SimulatedScene:
     fi, ti = np.nonzero(visible)
 
     outside_reference = np.nonzero(fi != 0)[0]
-    dropped = outside_reference[_choose(rng, len(outside_reference), config.missing_fraction, "missing_fraction")]
+    dropped = outside_reference[
+        _choose(rng, len(outside_reference), config.missing_fraction, "missing_fraction")
+    ]
     keep = np.ones(len(fi), dtype=bool)
     keep[dropped] = False
     fi, ti = fi[keep], ti[keep]
@@ -486,7 +490,8 @@ def write_scene(scene: SimulatedScene, directory) -> dict[str, Path]:
 
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
-    paths = {name: directory / name for name in ("observations.csv", "camera.json", "model.json", "truth.json")}
+    names = ("observations.csv", "camera.json", "model.json", "truth.json")
+    paths = {name: directory / name for name in names}
     write_observations(paths["observations.csv"], scene.observations)
     write_camera(paths["camera.json"], scene.camera)
     write_model(paths["model.json"], scene.tree)
