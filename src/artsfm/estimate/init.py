@@ -17,6 +17,7 @@ class LinkMotions:
     rotation: (F, L, 3, 3), translation: (F, L, 3) unit length (scale unknown), NaN where not ok
     ok: (F, L) bool; common: (F, L) number of tracks seen in both frames
     reason: (F, L) why a motion failed ("" where ok)
+    noise: (F, L) image noise estimated from the fit, normalized units (NaN where unknown)
     """
 
     rotation: np.ndarray
@@ -24,6 +25,7 @@ class LinkMotions:
     ok: np.ndarray
     common: np.ndarray
     reason: np.ndarray
+    noise: np.ndarray
 
 
 def per_link_motions(rays, track_link, n_links: int, ref: int, threshold: float) -> LinkMotions:
@@ -38,6 +40,7 @@ def per_link_motions(rays, track_link, n_links: int, ref: int, threshold: float)
     ok = np.zeros((n_frames, n_links), bool)
     common = np.zeros((n_frames, n_links), np.int64)
     reason = np.full((n_frames, n_links), "", dtype=object)
+    noise = np.full((n_frames, n_links), np.nan)
     seen = np.all(np.isfinite(rays), axis=-1)
     rotation[ref] = np.eye(3)
     ok[ref] = True
@@ -50,10 +53,11 @@ def per_link_motions(rays, track_link, n_links: int, ref: int, threshold: float)
             motion = relative_motion(rays[ref, both, :2], rays[f, both, :2], threshold, seed=f)
             ok[f, link] = motion.ok
             reason[f, link] = motion.reason
+            noise[f, link] = motion.noise
             if motion.ok:
                 rotation[f, link] = motion.rotation
                 translation[f, link] = motion.translation
-    return LinkMotions(rotation, translation, ok, common, reason)
+    return LinkMotions(rotation, translation, ok, common, reason, noise)
 
 
 def signed_angle(rotation, axis) -> np.ndarray:
@@ -74,19 +78,16 @@ def joint_from_two_motions(rot_parent, t_parent, rot_child, t_child):
 
     rot_parent, rot_child: (3, 3); t_parent, t_child: (3,) unit translations of the two links.
     The joint point moves with both links: ``(R_p - R_c) q = b t_c - a t_p``. With ``q`` across
-    the axis this homogeneous system in (q, a, b) has a one-dimensional solution, fixed here by
-    ``a = 1`` (the parent's translation is the unit of length).
-    returns: axis (3,) unit in reference coordinates, q (3,), b (scale of the child's
-        translation), ok (False where the solution is degenerate)
+    the axis this homogeneous system in (q, a, b) has a one-dimensional solution; it is returned
+    with unit norm and the sign that makes the larger of a, b positive (either link may barely
+    translate, so neither scale can be the unit).
+    returns: axis (3,) unit in reference coordinates, q (3,), a, b, ok (False where degenerate)
     """
     axis, angle = so3.axis_angle(rot_parent.T @ rot_child)
     if not np.isfinite(angle) or angle < 1e-6:
-        return np.full(3, np.nan), np.full(3, np.nan), np.nan, False
+        return np.full(3, np.nan), np.full(3, np.nan), np.nan, np.nan, False
     basis = np.linalg.svd(axis[None, :])[2][1:].T  # (3, 2) orthonormal, across the axis
     m = np.column_stack([(rot_parent - rot_child) @ basis, t_parent, -t_child])
     null = np.linalg.svd(m)[2][-1]
-    if abs(null[2]) < 1e-12:
-        return axis, np.full(3, np.nan), np.nan, False
-    null = null / null[2]
-    return axis, basis @ null[:2], float(null[3]), True
-
+    null = null * np.sign(null[2] if abs(null[2]) > abs(null[3]) else null[3])
+    return axis, basis @ null[:2], float(null[2]), float(null[3]), True

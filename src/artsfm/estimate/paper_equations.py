@@ -11,6 +11,7 @@ import numpy as np
 
 from ..geometry import se3, so3
 from ..model import KinematicTree, forward_kinematics
+from .epipolar import sampson
 
 
 # --- Eq. 14: joint structure of two links over two frames -----------------------------------
@@ -21,14 +22,17 @@ def eq14_unpack(x, rot_parent_init, rot_child_init):
 
 
 def _epipolar_joint(rot, delta, j, j2, rays_a, rays_b):
-    """Residual ``P'^T ([j']x R - R [j]x) P`` (Eq. 5 and 8) and its Jacobian (m, 3+3+3)."""
-    rp = rays_a @ rot.T
-    rx = np.cross(j, rays_a) @ rot.T
-    r = np.einsum("mi,mi->m", rays_b, np.cross(j2, rp)) - np.einsum("mi,mi->m", rays_b, rx)
-    d_delta = (-np.cross(np.cross(rays_b, j2), rp) + np.cross(rays_b, rx)) @ so3.left_jacobian(delta)
-    d_j = -np.cross(rays_a, rays_b @ rot)
-    d_j2 = np.cross(rp, rays_b)
-    return r, d_delta, d_j, d_j2
+    """Residual of ``P'^T ([j']x R - R [j]x) P = 0`` (Eq. 5 and 8) and its Jacobian (m, 3+3+3).
+
+    ``[j']x R - R [j]x = [T]x R`` with the link's translation ``T = j' - R j``; the residual is
+    Sampson-weighted (:func:`sampson`).
+    """
+    lj = so3.left_jacobian(delta)
+    rj = rot @ j
+    r, d_omega, d_trans = sampson(rot, j2 - rj, rays_a, rays_b)
+    # dT = dj' - R dj + [R j]x J d(delta); omega = J d(delta)
+    d_delta = (d_omega + d_trans @ so3.skew(rj)) @ lj
+    return r, d_delta, -d_trans @ rot, d_trans
 
 
 def _degeneracy(rot, delta, j, j2, sigma):
@@ -101,9 +105,8 @@ def ancestors_matrix(tree: KinematicTree) -> np.ndarray:
 def eq26(x, tree, axes, points, rot_base_init, rays_ref, rays_cur, link, moves):
     """Epipolar residuals of every link in one frame (Eq. 25-26) and their Jacobian.
 
-    ``E_i = [t_i]x R_i`` from the product of exponentials, with ``t_i = T_i / |T_i|``: the
-    essential matrix of each link is normalized because its scale is arbitrary; unnormalized,
-    the residuals all vanish at the trivial motion T_base = 0, theta = 0.
+    ``E_i = [T_i]x R_i`` from the product of exponentials, Sampson-weighted (:func:`sampson`):
+    unweighted, the residuals all vanish at the trivial motion T_base = 0, theta = 0.
 
     x: (6 + N,) parameters (see :func:`motion_unpack`)
     axes, points: (L, 3) joint axes and points in reference coordinates
@@ -114,21 +117,16 @@ def eq26(x, tree, axes, points, rot_base_init, rays_ref, rays_cur, link, moves):
     base, angles = motion_unpack(x, tree, rot_base_init)
     g = forward_kinematics(tree, base, axes, points, angles)  # (L, 4, 4)
     rot, trans = g[link, :3, :3], g[link, :3, 3]
-    a = np.einsum("mij,mj->mi", rot, rays_ref)
-    norm = np.maximum(np.linalg.norm(trans, axis=1), 1e-12)
-    t_unit = trans / norm[:, None]
-    axp = np.cross(a, rays_cur)
-    r = np.einsum("mi,mi->m", t_unit, axp)
-    dr_dt = (axp - t_unit * r[:, None]) / norm[:, None]
-    dr_da = np.cross(rays_cur, t_unit)
+    r, d_omega, d_trans = sampson(rot, trans, rays_ref, rays_cur)
     jac = np.zeros((len(r), len(x)))
-    jac[:, 0:3] = (np.cross(trans - base[:3, 3], dr_dt) + np.cross(a, dr_da)) @ so3.left_jacobian(x[0:3])
-    jac[:, 3:6] = dr_dt
+    # base rotation: omega = J d(delta), dT = omega x (T - T_base); base translation: dT = dT_base
+    jac[:, 0:3] = (d_omega + np.cross(trans - base[:3, 3], d_trans)) @ so3.left_jacobian(x[0:3])
+    jac[:, 3:6] = d_trans
+    # joint k: omega = n' d(theta), dT = n' x (T - q') d(theta), with the joint line (n', q') now
     parent = np.array([max(p, 0) for p in tree.parents])
     axis_now = np.einsum("lij,lj->li", g[parent, :3, :3], axes)  # (L, 3)
     point_now = se3.apply(g[parent], points)  # (L, 3)
-    d_trans = np.cross(axis_now[None], trans[:, None, :] - point_now[None])  # (m, L, 3)
-    d_a = np.cross(axis_now[None], a[:, None, :])
-    d_theta = np.einsum("mi,mli->ml", dr_dt, d_trans) + np.einsum("mi,mli->ml", dr_da, d_a)
+    d_theta = np.einsum("mi,li->ml", d_omega, axis_now) + np.einsum(
+        "mi,mli->ml", d_trans, np.cross(axis_now[None], trans[:, None, :] - point_now[None]))
     jac[:, 6:] = (d_theta * moves[link])[:, 1:]
     return r, jac

@@ -7,6 +7,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .epipolar import sampson
+
 MIN_POINTS = 5
 
 
@@ -16,6 +18,8 @@ class TwoViewMotion:
 
     ok: False when it could not be estimated; ``reason`` then says why and R, t are NaN.
     inliers: (n,) bool mask of the correspondences consistent with the motion.
+    noise: estimated image noise, normalized units: RMS Sampson residual of the inliers
+        corrected for the 5 degrees of freedom of the fit.
     """
 
     ok: bool
@@ -23,6 +27,7 @@ class TwoViewMotion:
     translation: np.ndarray
     inliers: np.ndarray
     reason: str = ""
+    noise: float = np.nan
 
 
 def _failure(n: int, reason: str) -> TwoViewMotion:
@@ -56,4 +61,9 @@ def relative_motion(xy_a, xy_b, threshold: float, seed: int = 0) -> TwoViewMotio
     count, r, t, mask_k = best
     if count < MIN_POINTS:
         return _failure(n, f"only {count} correspondences are consistent with one motion")
-    return TwoViewMotion(True, r, t / np.linalg.norm(t), mask_k.ravel() > 0)
+    t = t / np.linalg.norm(t)
+    inliers = mask_k.ravel() > 0
+    rays = [np.column_stack([xy[inliers], np.ones(count)]) for xy in (xy_a, xy_b)]
+    residual = sampson(r, t, *rays)[0]
+    noise = float(np.sqrt(residual @ residual / (count - MIN_POINTS))) if count > MIN_POINTS else np.nan
+    return TwoViewMotion(True, r, t, inliers, noise=noise)
