@@ -54,6 +54,7 @@ def tree_from_links(links: Value, pairs: list[tuple[str, str | None]]) -> Kinema
     """The tree of the (name, parent) pairs read from the list ``links``; errors name the element.
 
     links: the list the pairs came from, in the same order, used for the key paths of errors.
+    The links keep their order if it is parents first (base first); else they are reordered.
     """
     items = links.items()
     if not pairs:
@@ -74,10 +75,30 @@ def tree_from_links(links: Value, pairs: list[tuple[str, str | None]]) -> Kinema
                 f"{', '.join(first_index)}"
             )
     try:
-        return KinematicTree.from_parent_names(pairs)
+        tree = KinematicTree.from_parent_names(pairs)
     except ModelError as e:  # a cycle: the checks above leave nothing else
         detached = _first_detached(pairs)
         raise (links if detached is None else items[detached]["parent"]).error(str(e)) from None
+    in_order = _in_given_order(pairs)
+    return tree if in_order is None else in_order
+
+
+def _in_given_order(pairs: list[tuple[str, str | None]]) -> KinematicTree | None:
+    """The tree in the order of ``pairs`` if that is already base first and parents first, else None.
+
+    Keeping that order makes write/read round trips exact for every tree, not only for trees in
+    the depth-first order of KinematicTree.from_parent_names.
+    """
+    (base, root_parent), *rest = pairs
+    if root_parent is not None:
+        return None
+    index, parents = {base: 0}, [-1]
+    for name, parent in rest:
+        if parent not in index:
+            return None
+        parents.append(index[parent])
+        index[name] = len(index)
+    return KinematicTree(tuple(index), tuple(parents))
 
 
 def _first_detached(pairs: list[tuple[str, str | None]]) -> int | None:

@@ -193,7 +193,8 @@ def _unit_axis(value: Value) -> np.ndarray:
     norm = float(np.linalg.norm(axis))
     if abs(norm - 1.0) > ROTATION_TOLERANCE:
         raise value.error(f"must be a unit vector; its length is {norm:.9g}")
-    return axis / norm
+    # An axis that is unit to round-off is kept bit for bit, so that a write/read round trip is exact.
+    return axis if abs(norm - 1.0) < 1e-12 else axis / norm
 
 
 def _std(value: Value | None) -> float:
