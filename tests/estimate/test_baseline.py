@@ -112,13 +112,11 @@ def test_noise_grows_errors_within_a_band():
     # Medians over the 20 joints of 10 scenes. Measured on 20 seeds: at +-1 px uniform noise the
     # axis error has a median of about 5 deg and the angle RMSE about 3 deg, at +-0.2 px about 0.8
     # and 0.5 deg (roughly linear in the noise, as first-order error propagation predicts); the
-    # bands allow three times that. A joint whose few small angles drown in the per-link errors
-    # may be undetermined, which seed 9 at 1 px is (its first joint stays within 0.25 rad).
+    # bands allow three times that.
     def medians(noise_px):
         runs = np.array([errors(reconstruct_per_link_opencv(o, CAMERA, TREE), t)
                          for o, t in (chain_scene(seed, noise_px=noise_px) for seed in range(10))])
-        assert np.sum(np.isnan(runs[:, 0])) <= 1
-        return np.nanmedian(runs[:, 0]), np.nanmedian(runs[:, 1])
+        return np.median(runs[:, 0]), np.median(runs[:, 1])
 
     low_axis, low_angle = medians(0.2)
     high_axis, high_angle = medians(1.0)
@@ -131,7 +129,7 @@ def test_joint_that_never_moves_is_undetermined_and_the_rest_still_solves():
     result = reconstruct_per_link_opencv(obs, CAMERA, TREE)
     assert result.ok and result.scale_gauge == GAUGE_JOINTS
     assert np.all(np.isnan(result.joint_axis[2])) and np.all(np.isnan(result.joint_point[2]))
-    assert "not distinguishable" in result.joint_reason[2]
+    assert "did not move" in result.joint_reason[2]
     assert np.all(result.angles[:, 2] == 0.0)
     axis_deg, angle_deg = errors(result, truth)
     assert np.radians(axis_deg[0]) < 1e-6 and np.radians(angle_deg[0]) < 1e-6

@@ -115,50 +115,39 @@ def reconstruct_per_link_opencv(
         parent = tree.parents[child]
         relative = np.swapaxes(rotation[:, parent], -1, -2) @ rotation[:, child]
         axis = mean_rotation_axis(relative[moving])
-        if axis is None or not rotates_about(relative[moving], axis):
-            joint_reason[child] = "the joint's rotation is not distinguishable from the per-link errors"
+        if axis is None:
+            joint_reason[child] = "the joint did not move in any solved frame"
             continue
         axes[child] = axis
         angles[:, child] = angle_about_axis(relative, axis)
 
     on_axis, scales = joint_points(tree, rotation[moving], translation[moving], axes)
     diagnostics = {"method": METHOD, "failed_frames": failed_frames}
-    structure = {}
-    if scales is None:
+    structure = None
+    if scales is not None:
+        scaled = np.zeros_like(translation)
+        scaled[moving] = scales[..., None] * translation[moving]
+        rays = np.concatenate([xy, np.ones(xy.shape[:-1] + (1,))], axis=-1)[solved]
+        structure = _scaled_structure(tree, rays, track_link, se3.make(rotation, scaled), axes, on_axis)
+    if structure is None:
         base_translation = translation[:, 0]
         gauge = GAUGE_UNIT
+        structure = {"joint_point": np.full((n_links, 3), np.nan)}
         for child in tree.joints:
             if joint_reason[child] is None:
                 joint_reason[child] = NO_JOINT_POINTS
     else:
-        scaled = np.zeros_like(translation)
-        scaled[moving] = scales[..., None] * translation[moving]
-        rays = np.concatenate([xy, np.ones(xy.shape[:-1] + (1,))], axis=-1)[solved]
-        xyz, _ = triangulate_tracks(rays, track_link, se3.make(rotation, scaled))
-        kept = np.nonzero(np.all(np.isfinite(xyz), axis=1))[0]
-        unit = np.median(xyz[kept, 2]) if len(kept) else np.nan
-        if not unit > 0.0:
-            return _failed(tree, ref, "the triangulated points are not in front of the camera", start,
-                           failed_frames)
-        xyz /= unit
-        base_translation = scaled[:, 0] / unit
+        base_translation = scaled[:, 0] / structure.pop("unit")
         gauge = GAUGE_JOINTS
-        structure = {
-            "point_tracks": tuple(observations.track_ids[p] for p in kept),
-            "point_links": track_link[kept],
-            "points": xyz[kept],
-            "joint_point": canonical_joint_points(tree, axes, on_axis / unit, xyz[kept], track_link[kept]),
-        }
-        diagnostics["untriangulated_tracks"] = [
-            observations.track_ids[p] for p in np.setdiff1d(np.nonzero(track_link >= 0)[0], kept)
-        ]
+        left_out = np.setdiff1d(np.nonzero(track_link >= 0)[0], structure["point_tracks"])
+        diagnostics["untriangulated_tracks"] = [observations.track_ids[p] for p in left_out]
+        structure["point_tracks"] = tuple(observations.track_ids[p] for p in structure["point_tracks"])
     diagnostics["runtime_s"] = time.perf_counter() - start
     return Result(
         tree=tree,
         reference_frame=ref,
         scale_gauge=gauge,
         joint_axis=axes,
-        joint_point=structure.pop("joint_point", on_axis),
         joint_reason=tuple(joint_reason),
         frames=frames[solved],
         base_rotation=rotation[:, 0],
@@ -167,6 +156,28 @@ def reconstruct_per_link_opencv(
         diagnostics=diagnostics,
         **structure,
     )
+
+
+def _scaled_structure(tree, rays, track_link, cam_from_ref_link, axes, on_axis) -> dict | None:
+    """Points and canonical joint points with the median point depth at the reference as unit.
+
+    rays: (F, P, 3); track_link: (P,); cam_from_ref_link: (F, L, 4, 4) scaled per-link poses;
+    axes, on_axis: (L, 3) in the poses' unit. Returns Result fields (point_tracks as indices)
+    and "unit", the median depth in the poses' unit; None when the points are not in front.
+    """
+    xyz, _ = triangulate_tracks(rays, track_link, cam_from_ref_link)
+    kept = np.nonzero(np.all(np.isfinite(xyz), axis=1))[0]
+    unit = np.median(xyz[kept, 2]) if len(kept) else np.nan
+    if not unit > 0.0:
+        return None
+    points = xyz[kept] / unit
+    return {
+        "unit": unit,
+        "point_tracks": kept,
+        "point_links": track_link[kept],
+        "points": points,
+        "joint_point": canonical_joint_points(tree, axes, on_axis / unit, points, track_link[kept]),
+    }
 
 
 def canonical_joint_points(tree: KinematicTree, axes, on_axis, points, point_links) -> np.ndarray:
@@ -215,32 +226,20 @@ def refine_motion(xy_a, xy_b, rotation, translation):
 def mean_rotation_axis(rotations) -> np.ndarray | None:
     """Angle-weighted mean rotation axis of rotations about (nearly) one axis.
 
-    rotations: (F, 3, 3) -> (3,) unit, or None if none of them rotates.
+    rotations: (F, 3, 3) -> (3,) unit, or None if none of them rotates beyond rounding. With
+    noisy motions a joint that did not move gets an axis fitted to the noise: the per-link
+    baseline cannot tell the two apart.
 
     The axis is the principal direction of ``sum theta n n^T``, which ignores the sign ambiguity
     of each (n, theta); the sign is then chosen so that the angles are mostly positive.
     """
     w = so3.log(rotations)  # (F, 3)
     theta = np.linalg.norm(w, axis=-1)
-    if not np.any(theta > 0.0):
+    if not np.any(theta > _ROUNDING_RAD):
         return None
     weighted = w[theta > 0.0] / np.sqrt(theta[theta > 0.0])[:, None]
     axis = np.linalg.eigh(weighted.T @ weighted)[1][:, -1]
     return -axis if np.sum(w @ axis) < 0.0 else axis
-
-
-def rotates_about(rotations, axis) -> bool:
-    """Whether rotations (F, 3, 3) turn about ``axis`` (3,) by more than their scatter off it.
-
-    A joint that did not move still shows the per-link errors as small rotations about random
-    axes; it counts as moving when its largest angle about the axis is over three times the RMS
-    rotation across the axis, and over the rounding of the two per-link fits.
-    """
-    w = so3.log(rotations)
-    along = w @ axis
-    across = w - along[:, None] * axis
-    scatter = np.sqrt(np.mean(np.sum(across**2, axis=1)))
-    return bool(np.max(np.abs(along)) > max(3.0 * scatter, _ROUNDING_RAD))
 
 
 def angle_about_axis(rotations, axis) -> np.ndarray:
