@@ -44,13 +44,17 @@ class PaperOptions:
     """structure_frame: frame index of the structure step's second frame (None: automatic).
     inlier_px: inlier threshold of the per-link essential matrices, pixels.
     sigma: width of the degeneracy terms (Eq. 13), in units of z0^2.
+    max_rmse_px, max_rmse_noise: a solution whose reprojection RMSE exceeds both this many pixels
+        and this many times the image noise is reported as a failure.
     """
 
     structure_frame: int | None = None
     inlier_px: float = 3.0
     sigma: float = 1e-4
     max_nfev: int = 200
-    structure_candidates: int = 3
+    structure_candidates: int = 5
+    max_rmse_px: float = 5.0
+    max_rmse_noise: float = 10.0
 
 
 @dataclass(frozen=True)
@@ -77,6 +81,15 @@ def _failed(tree, reference_frame, message, diagnostics) -> Result:
     )
 
 
+def _pooled_noise(motions, f) -> float:
+    """Image noise of frame row f pooled over the links' fits (5 degrees of freedom each)."""
+    dof = np.maximum(motions.common[f] - 5, 0)
+    good = np.isfinite(motions.noise[f]) & (dof > 0)
+    if not good.any():
+        return 1.0
+    return float(np.sqrt(np.sum(motions.noise[f, good] ** 2 * dof[good]) / dof[good].sum()))
+
+
 def _rank_structure_frames(tree, motions, ref) -> list[int]:
     """Frame rows for the structure step, best first.
 
@@ -90,7 +103,7 @@ def _rank_structure_frames(tree, motions, ref) -> list[int]:
             continue
         rot = motions.rotation[f]
         turns = [so3.axis_angle(rot[tree.parents[i]].T @ rot[i])[1] for i in tree.joints]
-        noise = np.nanmax(motions.noise[f]) if np.isfinite(motions.noise[f]).any() else 1.0
+        noise = _pooled_noise(motions, f)
         score = min(turns) * np.sqrt(motions.common[f].min()) / max(noise, 1e-12)
         if score > 0:
             scored.append((score, f))
@@ -338,15 +351,25 @@ def reconstruct_paper(
         result = _assemble(data, observations, camera, axes, points, _motion(data, axes, points, options),
                            dict(diagnostics, structure_frame=int(frames[second]), structure_residual_rms=rms))
         rmse = result.diagnostics.get("reprojection_rmse_px", np.inf)
-        tried.append({"frame": int(frames[second]), "reprojection_rmse_px": rmse})
+        tried.append({"frame": int(frames[second]), "reprojection_rmse_px": rmse} if result.ok
+                     else {"frame": int(frames[second]), "reason": result.message})
         # The frames that fail, then the reprojection error, decide between structure frames.
         key = (len(result.diagnostics.get("failed_frames", [])), rmse) if result.ok else (np.inf, np.inf)
         if best is None or key < best[0]:
             best = (key, result)
     if best is None or not best[1].ok:
-        why = "; ".join(f"frame {t['frame']}: {t.get('reason', 'failed')}" for t in tried)
+        why = "; ".join(f"frame {t['frame']}: {t['reason']}" for t in tried)
         return _failed(tree, ref_frame, f"structure step: {why}", dict(diagnostics, structure_candidates=tried))
     result = best[1]
+    # A solution far off the tracks is no answer; the noise comes from the per-link fits.
+    noise_px = np.sqrt(2.0) * camera.pixel_scale * np.nanmedian(motions.noise) if np.isfinite(motions.noise).any() else 1.0
+    limit = max(options.max_rmse_px, options.max_rmse_noise * noise_px)
+    if not result.diagnostics["reprojection_rmse_px"] <= limit:
+        return _failed(tree, ref_frame, (
+            f"no structure frame gives a consistent solution: the best reprojection RMSE is "
+            f"{result.diagnostics['reprojection_rmse_px']:.1f} px, more than {limit:.1f} px "
+            f"({options.max_rmse_noise:g} x the noise of {noise_px:.2f} px seen by the per-link fits)"),
+            dict(diagnostics, structure_candidates=tried))
     result.diagnostics["structure_candidates"] = tried
     result.diagnostics["runtime_s"] = time.perf_counter() - start
     return result
