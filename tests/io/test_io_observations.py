@@ -122,7 +122,8 @@ def test_repeated_column(write_file):
     [
         ("1.5,1,2,3", "frame '1.5' is not an integer; needs an integer >= 0"),
         ("x,1,2,3", "frame 'x' is not an integer"),
-        ("-2,1,2,3", "frame -2 is out of range; needs an integer >= 0"),
+        ("-2,1,2,3", "frame -2 is negative; needs an integer >= 0"),
+        ("9223372036854775808,1,2,3", "frame 9223372036854775808 is too large; needs an integer below 2**63"),
         ("0,1,abc,3", "column 'u' is not a number: 'abc'; needs a pixel coordinate"),
         ("0,1,,3", "column 'u' is not a number: ''"),
         ("0,1,nan,3", "column 'u' is 'nan'; needs a finite pixel coordinate"),

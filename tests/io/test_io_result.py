@@ -91,8 +91,7 @@ def test_written_file_follows_the_spec(tmp_path):
                                                   "reason": "the joint never moved"}
     frame = doc["frames"][0]
     assert set(frame) == {"frame", "base", "angles", "angles_std"}
-    assert list(frame["angles"]) == list(TREE.names[1:])  # no entry for the base
-    assert frame["angles"]["head"] is None
+    assert list(frame["angles"]) == [n for n in TREE.names[1:] if n != "head"]  # none for the base, none unknown
     assert "head" not in frame["angles_std"]
     assert doc["points"][0] == {"track": "007", "link": "base", "xyz": result.points[0].tolist()}
 

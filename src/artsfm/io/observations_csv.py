@@ -195,8 +195,10 @@ def _frame(field: str, number: int, source: str) -> int:
         raise InputError(
             source, f"line {number}", f"frame {field.strip()!r} is not an integer; needs an integer >= 0"
         ) from None
-    if not 0 <= frame <= _INT64_MAX:
-        raise InputError(source, f"line {number}", f"frame {frame} is out of range; needs an integer >= 0 (and < 2**63)")
+    if frame < 0:
+        raise InputError(source, f"line {number}", f"frame {frame} is negative; needs an integer >= 0")
+    if frame > _INT64_MAX:
+        raise InputError(source, f"line {number}", f"frame {frame} is too large; needs an integer below 2**63")
     return frame
 
 

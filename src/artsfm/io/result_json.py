@@ -2,8 +2,8 @@
 
 Schema ``artsfm.result/1`` of the formats spec. The writer produces exactly that schema; the reader
 also accepts files from other tools: links in any order (as long as they form a tree), optional
-keys left out (``*_std``, ``points``, ``diagnostics``, ``format``), and a null or missing angle,
-which means unknown (NaN).
+keys left out (``*_std``, ``points``, ``diagnostics``, ``format``), and a missing or null angle,
+which means unknown (NaN). The writer leaves out unknown angles.
 """
 
 from __future__ import annotations
@@ -28,8 +28,8 @@ ROTATION_TOLERANCE = 1e-6
 def write_result(path, result: Result) -> None:
     """Write ``result`` as result.json (schema artsfm.result/1).
 
-    NaN angles are written as null; ``*_std`` entries only where finite; ``status`` and ``message``
-    are not part of the file. Raises TypeError if ``diagnostics`` holds a value JSON cannot hold.
+    Angles and ``*_std`` entries are written only where finite (a left-out angle is unknown);
+    ``status`` and ``message`` are not part of the file. Raises TypeError if ``diagnostics`` holds a value JSON cannot hold.
     """
     write_text_atomic(path, json_text(_document(result)))
 
@@ -110,18 +110,19 @@ def _link_document(result: Result, i: int) -> dict:
 
 
 def _frame_document(result: Result, k: int) -> dict:
-    names = result.tree.names
-    joints = result.tree.joints
     doc = {
         "frame": int(result.frames[k]),
         "base": {"rotation": _floats(result.base_rotation[k]), "translation": _floats(result.base_translation[k])},
-        "angles": {names[i]: _float_or_none(result.angles[k, i]) for i in joints},
+        "angles": _finite_by_name(result.angles[k], result.tree),
     }
-    if result.angles_std is not None:
-        std = {names[i]: float(result.angles_std[k, i]) for i in joints if math.isfinite(result.angles_std[k, i])}
-        if std:
-            doc["angles_std"] = std
+    if result.angles_std is not None and np.any(np.isfinite(result.angles_std[k, 1:])):
+        doc["angles_std"] = _finite_by_name(result.angles_std[k], result.tree)
     return doc
+
+
+def _finite_by_name(values: np.ndarray, tree: KinematicTree) -> dict:
+    """The finite values (L,) of the joints by link name; the base (column 0) has none."""
+    return {tree.names[i]: float(values[i]) for i in tree.joints if math.isfinite(values[i])}
 
 
 def _floats(a) -> list:
