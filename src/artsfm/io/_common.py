@@ -110,7 +110,10 @@ class Value:
     # --- structure -------------------------------------------------------------------------
 
     def child(self, key) -> "Value":
-        path = f"{self.path}[{key}]" if isinstance(key, int) else (f"{self.path}.{key}" if self.path else str(key))
+        if isinstance(key, int):
+            path = f"{self.path}[{key}]"
+        else:
+            path = f"{self.path}.{key}" if self.path else str(key)
         return Value(self.data[key], self.source, path)
 
     def mapping(self) -> dict:

@@ -69,7 +69,7 @@ class _CalibrationLoader(yaml.SafeLoader):
 
     PyYAML rather than cv2.FileStorage: FileStorage reports a malformed file as a bare SystemError
     without line or key, and gives empty nodes for missing keys, so precise messages are not
-    possible; PyYAML gives line numbers and reads ROS files too.
+    possible; PyYAML gives line numbers, and one code path then checks YAML and JSON alike.
     """
 
 
@@ -106,7 +106,6 @@ def _parse_yaml(text: str, source: str) -> object:
 
 
 def _camera_from_camera_json(doc: Value) -> Camera:
-    distortion = doc.get("distortion")
     return Camera(
         width=doc["width"].integer(minimum=1),
         height=doc["height"].integer(minimum=1),
@@ -114,7 +113,7 @@ def _camera_from_camera_json(doc: Value) -> Camera:
         fy=_focal(doc["fy"]),
         cx=doc["cx"].number(),
         cy=doc["cy"].number(),
-        distortion=() if distortion is None else _distortion([v.number() for v in distortion.items()], distortion),
+        distortion=_camera_json_distortion(doc.get("distortion")),
     )
 
 
@@ -133,6 +132,10 @@ def _camera_from_calibration(doc: Value) -> Camera:
         fx=float(fx), fy=float(fy), cx=float(k[0, 2]), cy=float(k[1, 2]),
         distortion=_calibration_distortion(doc),
     )
+
+
+def _camera_json_distortion(value: Value | None) -> tuple[float, ...]:
+    return () if value is None else _distortion([v.number() for v in value.items()], value)
 
 
 def _focal(value: Value) -> float:
@@ -177,7 +180,9 @@ def _opencv_matrix(value: Value) -> np.ndarray:
     cols = value["cols"].integer(minimum=0)
     data = value["data"].items()
     if len(data) != rows * cols:
-        raise value["data"].error(f"has {len(data)} values; needs rows x cols = {rows} x {cols} = {rows * cols}")
+        raise value["data"].error(
+            f"has {len(data)} values; needs rows x cols = {rows} x {cols} = {rows * cols}"
+        )
     return np.array([v.number() for v in data], dtype=np.float64).reshape(rows, cols)
 
 

@@ -7,7 +7,9 @@ from ..model import KinematicTree
 from ..observations import Observations
 
 
-def check_observations_against_model(obs: Observations, tree: KinematicTree, obs_source, model_source) -> list[str]:
+def check_observations_against_model(
+    obs: Observations, tree: KinematicTree, obs_source, model_source
+) -> list[str]:
     """Check that every link label in ``obs`` names a link of ``tree``.
 
     Returns the ids of the tracks without a label: with a model they are simply unknown, and the
@@ -19,6 +21,7 @@ def check_observations_against_model(obs: Observations, tree: KinematicTree, obs
         if link is not None and link not in known:
             raise InputError(
                 str(obs_source), f"track '{track}'",
-                f"link '{link}' is not a link of the model {model_source}; its links are {', '.join(tree.names)}",
+                f"link '{link}' is not a link of the model {model_source}; "
+                f"its links are {', '.join(tree.names)}",
             )
     return [track for track, link in zip(obs.track_ids, obs.track_links) if link is None]

@@ -63,7 +63,9 @@ def write_observations(path, obs: Observations) -> None:
     """
     # Track id and link are quoted once per track rather than once per row: writing 1e6 rows
     # through csv.writer takes seconds.
-    track_cells = [_csv_line([t, "" if link is None else link]) for t, link in zip(obs.track_ids, obs.track_links)]
+    track_cells = [
+        _csv_line([track, "" if link is None else link]) for track, link in zip(obs.track_ids, obs.track_links)
+    ]
     with atomic_open(path) as f:
         f.write(_csv_line(KNOWN_COLUMNS) + "\n")
         f.writelines(
@@ -105,7 +107,9 @@ def _columns(line: int, header: list[str], source: str) -> _Columns:
     names = [h.strip() for h in header]
     for name in KNOWN_COLUMNS:
         if names.count(name) > 1:
-            raise InputError(source, f"line {line}", f"column '{name}' appears {names.count(name)} times in the header")
+            raise InputError(
+                source, f"line {line}", f"column '{name}' appears {names.count(name)} times in the header"
+            )
     missing = [c for c in REQUIRED_COLUMNS if c not in names]
     if missing:
         raise InputError(source, f"line {line}", _missing_columns_message(missing, names))
@@ -175,7 +179,8 @@ def _parse_rows(records, columns: _Columns, source: str) -> Observations:
                 track_links[k], link_lines[k] = link, number
     if not lines:
         raise InputError(
-            source, None, f"no data rows after the header (line {columns.header_line}); needs one row per observation"
+            source, None,
+            f"no data rows after the header (line {columns.header_line}); needs one row per observation",
         )
     obs = Observations(
         frame=np.frombuffer(frames, dtype=np.int64).copy(),
@@ -207,7 +212,8 @@ def _pixel(field: str, column: str, number: int, source: str) -> float:
         x = float(field)
     except ValueError:
         raise InputError(
-            source, f"line {number}", f"column '{column}' is not a number: {field.strip()!r}; needs a pixel coordinate"
+            source, f"line {number}",
+            f"column '{column}' is not a number: {field.strip()!r}; needs a pixel coordinate",
         ) from None
     if not math.isfinite(x):
         raise InputError(

@@ -29,13 +29,17 @@ def write_result(path, result: Result) -> None:
     """Write ``result`` as result.json (schema artsfm.result/1).
 
     Angles and ``*_std`` entries are written only where finite (a left-out angle is unknown);
-    ``status`` and ``message`` are not part of the file. Raises TypeError if ``diagnostics`` holds a value JSON cannot hold.
+    ``status`` and ``message`` are not part of the file. Raises TypeError if ``diagnostics``
+    holds a value that JSON cannot hold.
     """
     write_text_atomic(path, json_text(_document(result)))
 
 
 def read_result(path) -> Result:
-    """Read a result.json or truth.json file into a Result (tree ordered parents first).
+    """Read a result.json or truth.json file into a Result.
+
+    The links keep the file's order if it is parents first, else they are put in that order and
+    every per-link array follows.
 
     Raises InputError naming the file, the key path (e.g. ``frames[3].base.rotation``) and the
     problem.
@@ -50,7 +54,9 @@ def read_result(path) -> Result:
     frames = _frames(doc["frames"], tree)
     reference = doc["reference_frame"].integer(minimum=0)
     if reference not in frames.numbers:
-        raise doc["reference_frame"].error(f"frame {reference} is not among the frames; the reference frame must be solved")
+        raise doc["reference_frame"].error(
+            f"frame {reference} is not among the frames; the reference frame must be solved"
+        )
     tracks, point_links, xyz = _points(doc.get("points"), tree)
     diagnostics = doc.get("diagnostics")
     return Result(
@@ -112,7 +118,8 @@ def _link_document(result: Result, i: int) -> dict:
 def _frame_document(result: Result, k: int) -> dict:
     doc = {
         "frame": int(result.frames[k]),
-        "base": {"rotation": _floats(result.base_rotation[k]), "translation": _floats(result.base_translation[k])},
+        "base": {"rotation": _floats(result.base_rotation[k]),
+                 "translation": _floats(result.base_translation[k])},
         "angles": _finite_by_name(result.angles[k], result.tree),
     }
     if result.angles_std is not None and np.any(np.isfinite(result.angles_std[k, 1:])):
@@ -185,8 +192,11 @@ def _joint(link: Value, is_base: bool) -> _Joint:
         reason = joint.get("reason")
         return _Joint(*_NO_JOINT, reason="no reason given" if reason is None else reason.string())
     if axis is None or point is None:
-        raise joint.error("has one of axis and point but not the other; needs both, or both null (undetermined)")
-    return _Joint(_unit_axis(axis), point.vector(3), None, _std(joint.get("axis_std_deg")), _std(joint.get("point_std")))
+        raise joint.error(
+            "has one of axis and point but not the other; needs both, or both null (undetermined)"
+        )
+    return _Joint(_unit_axis(axis), point.vector(3), None,
+                  _std(joint.get("axis_std_deg")), _std(joint.get("point_std")))
 
 
 def _unit_axis(value: Value) -> np.ndarray:
@@ -229,7 +239,9 @@ def _frames(value: Value, tree: KinematicTree) -> _Frames:
     translation = np.array([f["base"]["translation"].vector(3) for f in items]).reshape(n, 3)
     angles = np.array([_angles(f.get("angles"), tree) for f in items]).reshape(n, links)
     has_std = any(f.has("angles_std") for f in items)
-    angles_std = np.array([_angles(f.get("angles_std"), tree) for f in items]).reshape(n, links) if has_std else None
+    angles_std = (
+        np.array([_angles(f.get("angles_std"), tree) for f in items]).reshape(n, links) if has_std else None
+    )
     order = np.argsort(numbers, kind="stable")
     repeated = np.nonzero(numbers[order][1:] == numbers[order][:-1])[0]
     if len(repeated):
@@ -243,7 +255,9 @@ def _rotation(value: Value) -> np.ndarray:
     r = value.matrix(3, 3)
     error = float(np.abs(r.T @ r - np.eye(3)).max())
     if error > ROTATION_TOLERANCE:
-        raise value.error(f"is not a rotation matrix: |R^T R - I| = {error:.3g}; needs <= {ROTATION_TOLERANCE:g}")
+        raise value.error(
+            f"is not a rotation matrix: |R^T R - I| = {error:.3g}; needs <= {ROTATION_TOLERANCE:g}"
+        )
     if np.linalg.det(r) < 0:
         raise value.error("is a reflection (determinant -1); needs a rotation (determinant +1)")
     return r
