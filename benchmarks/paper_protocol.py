@@ -73,19 +73,21 @@ def run_trial(job: tuple[str, str, int]) -> dict:
     cv2.setNumThreads(1)
     row = {"scenario": scenario, "method": method, "seed": seed, "cause": None,
            "angle_rmse_deg": np.nan, "axis_error_deg": np.nan, "line_distance": np.nan,
-           "base_rotation_deg": np.nan, "time_s": np.nan}
+           "base_rotation_deg": np.nan, "time_s": np.nan, "cpu_s": np.nan}
     scene = simulate_paper(seed, **SCENARIOS[scenario][1])
-    start = time.perf_counter()
+    start, start_cpu = time.perf_counter(), time.process_time()
     try:
         result = _reconstruct(method, scene)
     except ImportError as exc:
         row["cause"] = f"unavailable ({exc})"
         return row
     except Exception as exc:  # a crash is one failed trial, not a failed benchmark
-        row["time_s"] = time.perf_counter() - start
+        result = None
         row["cause"] = f"raised {type(exc).__name__}"
-        return row
     row["time_s"] = time.perf_counter() - start
+    row["cpu_s"] = time.process_time() - start_cpu
+    if result is None:
+        return row
     if not result.ok:
         row["cause"] = "status failed"
         return row
@@ -125,7 +127,7 @@ def summarize(rows: list[dict]) -> dict:
                 if r["cause"]:
                     causes[r["cause"]] = causes.get(r["cause"], 0) + 1
             col = {k: [r[k] for r in mine] for k in
-                   ("angle_rmse_deg", "axis_error_deg", "line_distance", "base_rotation_deg", "time_s")}
+                   ("angle_rmse_deg", "axis_error_deg", "line_distance", "base_rotation_deg", "time_s", "cpu_s")}
             out[scenario, method] = {
                 "trials": len(mine),
                 "failures": sum(causes.values()),
@@ -138,6 +140,7 @@ def summarize(rows: list[dict]) -> dict:
                 "line_count": int(np.sum(np.isfinite(col["line_distance"]))),
                 "base_rot_median": _stat(col["base_rotation_deg"], np.median),
                 "time_median": _stat(col["time_s"], np.median),
+                "cpu_median": _stat(col["cpu_s"], np.median),
             }
     return out
 
@@ -145,7 +148,7 @@ def summarize(rows: list[dict]) -> dict:
 def markdown_table(summary: dict) -> str:
     head = ("| scen. | method | failure rate | angle RMSE median / mean (deg) | axis error median (deg) "
             "| joint line distance median (of depth) | base rotation error median (deg) "
-            "| time / reconstruction median (s) | failure causes |")
+            "| time / reconstruction median, wall / CPU (s) | failure causes |")
     lines = [head, "|" + "---|" * 9]
     for (scenario, method), s in summary.items():
         causes = ", ".join(f"{k}: {v}" for k, v in sorted(s["causes"].items())) or "none"
@@ -155,7 +158,7 @@ def markdown_table(summary: dict) -> str:
         lines.append(
             f"| {scenario} | {method} | {s['failures']}/{s['trials']} ({100.0 * s['failures'] / max(s['trials'], 1):.0f}%) "
             f"| {_fmt(s['rmse_median'])} / {_fmt(s['rmse_mean'])} | {_fmt(s['axis_median'])} | {line} "
-            f"| {_fmt(s['base_rot_median'])} | {_fmt(s['time_median'], 3)} | {causes} |"
+            f"| {_fmt(s['base_rot_median'])} | {_fmt(s['time_median'], 3)} / {_fmt(s['cpu_median'], 3)} | {causes} |"
         )
     lines += ["", "| scen. | paper / baseline angle RMSE, median | paper / baseline angle RMSE, mean |",
               "|---|---|---|"]
@@ -175,7 +178,7 @@ def _commit() -> str:
         return "unknown"
 
 
-def section(table: str, args, elapsed_s: float) -> str:
+def section(table: str, args, elapsed_s: float, load: tuple[float, float, float]) -> str:
     import cv2
 
     command = "python benchmarks/paper_protocol.py " + " ".join(shlex.quote(a) for a in sys.argv[1:])
@@ -185,7 +188,9 @@ def section(table: str, args, elapsed_s: float) -> str:
 Command: `{command}`
 Date: {datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")}; commit {_commit()}
 Machine: {platform.machine()}, {os.cpu_count()} cores, {args.workers} worker processes, Python
-{platform.python_version()}, NumPy {np.__version__}, OpenCV {cv2.__version__}; wall time {elapsed_s:.0f} s.
+{platform.python_version()}, NumPy {np.__version__}, OpenCV {cv2.__version__}; wall time {elapsed_s:.0f} s;
+load average {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} (1 / 5 / 15 min) at the end. Wall times grow when
+other jobs share the cores; CPU times (of the worker process) do not.
 
 {args.trials} seeded trials per scenario (seeds {args.seed}..{args.seed + args.trials - 1}) of
 `simulate_paper` (three-link chain, 10 frames, reference frame 0), each reconstructed by both
@@ -198,7 +203,7 @@ from its result, or a joint is undetermined, or the joint-angle RMSE exceeds {FA
 Error columns are over every trial that produced joint angles (failed ones by missing frames or
 large error included); angle RMSE is over all joints and common frames, axis error and joint line
 distance are averaged over the two joints of a trial (line distance relative to the median true
-depth, after the one least-squares scale), time is the wall time of one reconstruction.
+depth, after the one least-squares scale), times are those of one reconstruction.
 
 {table}
 """
@@ -228,7 +233,7 @@ def main(argv=None) -> int:
     elapsed = time.perf_counter() - start
     table = markdown_table(summarize(rows))
     print(table)
-    write_section(args.out, section(table, args, elapsed))
+    write_section(args.out, section(table, args, elapsed, os.getloadavg()))
     return 0
 
 
