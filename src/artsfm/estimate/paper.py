@@ -24,7 +24,6 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from ..camera import Camera
 from ..geometry import se3, so3
@@ -32,6 +31,7 @@ from ..model import KinematicTree, forward_kinematics
 from ..observations import Observations
 from ..result import Result
 from . import paper_equations as eqs
+from .solve import levenberg_marquardt
 from .init import LinkMotions, joint_from_two_motions, per_link_motions, signed_angle
 from .triangulate import triangulate_tracks
 
@@ -46,13 +46,17 @@ class PaperOptions:
     sigma: width of the degeneracy terms (Eq. 13), in units of z0^2.
     max_rmse_px, max_rmse_noise: a solution whose reprojection RMSE exceeds both this many pixels
         and this many times the image noise is reported as a failure.
+    motion_sweeps: passes that restart every frame's Eq. 26 from its solved neighbours. They lower
+        the epipolar cost, but on the paper's protocol (60 seeds) they made the choice of the
+        structure frame worse (median angle RMSE 7.1 deg against 5.8 deg without), so they are off.
     """
 
     structure_frame: int | None = None
     inlier_px: float = 3.0
     sigma: float = 1e-4
-    max_nfev: int = 200
-    structure_candidates: int = 5
+    max_nfev: int = 100
+    structure_candidates: int = 10
+    motion_sweeps: int = 0
     max_rmse_px: float = 5.0
     max_rmse_noise: float = 10.0
 
@@ -133,13 +137,7 @@ def _solve_pair(rays, track_link, parent, child, ref, second, motions, options) 
     link_rays = tuple((rays[ref, seen & (track_link == l)], rays[second, seen & (track_link == l)]) for l in (parent, child))
     rot_init = (rot_p, rot_c)
 
-    def fun(x):
-        return eqs.eq14(x, link_rays, rot_init, 1.0, c, options.sigma)[0]
-
-    def jac(x):
-        return eqs.eq14(x, link_rays, rot_init, 1.0, c, options.sigma)[1]
-
-    sol = least_squares(fun, x0, jac=jac, method="lm", max_nfev=options.max_nfev, x_scale="jac")
+    sol = levenberg_marquardt(lambda x: eqs.eq14(x, link_rays, rot_init, 1.0, c, options.sigma), x0, options.max_nfev)
     rot_p, rot_c, j, j2 = eqs.eq14_unpack(sol.x, *rot_init)
     axis, angle = so3.axis_angle(rot_p.T @ rot_c)  # Eq. 15
     n_epi = sum(len(a) for a, _ in link_rays)
@@ -171,13 +169,8 @@ def _frame_motion(x_candidates, tree, axes, points, rays_ref, rays_cur, link, mo
     """Best of several Levenberg-Marquardt runs of Eq. 26 for one frame."""
     best = None
     for rot_init, x0 in x_candidates:
-        def fun(x):
-            return eqs.eq26(x, tree, axes, points, rot_init, rays_ref, rays_cur, link, moves)[0]
-
-        def jac(x):
-            return eqs.eq26(x, tree, axes, points, rot_init, rays_ref, rays_cur, link, moves)[1]
-
-        sol = least_squares(fun, x0, jac=jac, method="lm", max_nfev=options.max_nfev, x_scale="jac")
+        sol = levenberg_marquardt(
+            lambda x, r=rot_init: eqs.eq26(x, tree, axes, points, r, rays_ref, rays_cur, link, moves), x0, options.max_nfev)
         if np.isfinite(sol.x).all() and (best is None or sol.cost < best[1].cost):
             best = (rot_init, sol)
     return best
@@ -235,18 +228,37 @@ def _structure(data: _Data, second: int, options: PaperOptions):
 
 def _motion(data: _Data, axes, points, options: PaperOptions):
     """Eq. 26 for every frame; returns cam_from_ref_link (F, L, 4, 4) (NaN where unsolved),
-    angles (F, L), solved (F,), failed frames and the function evaluations per frame."""
+    angles (F, L), solved (F,), failed frames and the function evaluations per frame.
+
+    Each frame starts from the per-link motions and from the nearest solved frame; then sweeps
+    restart every frame from its solved neighbours and keep what lowers its cost, since a frame
+    solved early from a poor start can sit in a local minimum its neighbours are not in.
+    """
     tree, rays, track_link, ref, motions = data.tree, data.rays, data.track_link, data.ref, data.motions
     n_frames = len(data.frames)
     axes_fk, points_fk = np.nan_to_num(axes), np.nan_to_num(points)
     moves = eqs.ancestors_matrix(tree)
     seen = np.all(np.isfinite(rays), axis=-1) & (track_link >= 0)[None]
-    cam_from_ref_link = np.full((n_frames, len(tree), 4, 4), np.nan)
-    cam_from_ref_link[ref] = np.eye(4)
+    base_pose = np.full((n_frames, 4, 4), np.nan)
+    base_pose[ref] = np.eye(4)
     angles = np.zeros((n_frames, len(tree)))
-    solved = np.zeros(n_frames, bool)
-    solved[ref] = True
+    cost = np.full(n_frames, np.inf)
     failed_frames, nfev = [], []
+    problem = {}
+
+    def solve(f, candidates):
+        best = _frame_motion(candidates, tree, axes_fk, points_fk, *problem[f], moves, options)
+        if best is None or not best[1].cost < cost[f]:
+            return False
+        rot_init, sol = best
+        base_pose[f], angles[f] = eqs.motion_unpack(sol.x, tree, rot_init)
+        cost[f] = sol.cost
+        nfev.append(int(sol.nfev))
+        return True
+
+    def start_from(g):
+        return base_pose[g, :3, :3], np.concatenate([np.zeros(3), base_pose[g, :3, 3], angles[g, 1:]])
+
     for f in list(range(ref + 1, n_frames)) + list(range(ref - 1, -1, -1)):
         both = seen[ref] & seen[f]
         link = track_link[both]
@@ -254,31 +266,34 @@ def _motion(data: _Data, axes, points, options: PaperOptions):
         if why:
             failed_frames.append({"frame": int(data.frames[f]), "reason": why})
             continue
-        rays_ref, rays_cur = rays[ref, both], rays[f, both]
-        near = np.nonzero(solved)[0]
-        warm = near[np.argmin(np.abs(near - f))]
-        warm_rot = cam_from_ref_link[warm, 0, :3, :3]
+        problem[f] = (rays[ref, both], rays[f, both], link)
+        near = np.array([g for g in range(n_frames) if np.isfinite(cost[g])])
+        warm = near[np.argmin(np.abs(near - f))] if len(near) else ref
         # The reference frame is no warm start: at T_base = 0 the base residuals are undefined.
-        candidates = [] if warm == ref else [
-            (warm_rot, np.concatenate([np.zeros(3), cam_from_ref_link[warm, 0, :3, 3], angles[warm, 1:]]))]
+        candidates = [] if warm == ref else [start_from(warm)]
         rot_ok = motions.ok[f]
-        rot_base = motions.rotation[f, 0] if rot_ok[0] else warm_rot
+        rot_base = motions.rotation[f, 0] if rot_ok[0] else base_pose[warm, :3, :3]
         theta = angles[warm].copy()
         for i in tree.joints:
             p = tree.parents[i]
             if rot_ok[i] and rot_ok[p]:
                 theta[i] = signed_angle(motions.rotation[f, p].T @ motions.rotation[f, i], axes[i])
-        t_base = _base_translation(tree, axes_fk, points_fk, rot_base, theta, rays_ref, rays_cur, link)
+        t_base = _base_translation(tree, axes_fk, points_fk, rot_base, theta, *problem[f])
         candidates.append((rot_base, np.concatenate([np.zeros(3), t_base, theta[1:]])))
-        best = _frame_motion(candidates, tree, axes_fk, points_fk, rays_ref, rays_cur, link, moves, options)
-        if best is None:
+        if not solve(f, candidates):
             failed_frames.append({"frame": int(data.frames[f]), "reason": "Eq. 26 did not converge"})
-            continue
-        rot_init, sol = best
-        base, angles[f] = eqs.motion_unpack(sol.x, tree, rot_init)
-        cam_from_ref_link[f] = forward_kinematics(tree, base, axes_fk, points_fk, angles[f])
-        solved[f] = True
-        nfev.append(int(sol.nfev))
+            del problem[f]
+    for _ in range(options.motion_sweeps):
+        improved = False
+        for f in sorted(problem):
+            neighbours = [g for g in (f - 1, f + 1) if g in problem]
+            improved |= bool(neighbours) and solve(f, [start_from(g) for g in neighbours])
+        if not improved:
+            break
+    solved = np.isfinite(cost)
+    solved[ref] = True
+    cam_from_ref_link = np.full((n_frames, len(tree), 4, 4), np.nan)
+    cam_from_ref_link[solved] = forward_kinematics(tree, base_pose[solved], axes_fk, points_fk, angles[solved])
     return cam_from_ref_link, angles, solved, sorted(failed_frames, key=lambda d: d["frame"]), nfev
 
 
