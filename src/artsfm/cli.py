@@ -98,20 +98,22 @@ def simulate(outdir, scenario, seed, n_frames, n_links, points_per_link, noise_p
     _err.print(f"wrote {', '.join(str(p) for p in paths.values())}")
 
 
+# Input files are plain paths: the readers report a missing file or a directory in one line (exit 2);
+# click's own check (dir_okay=False) would print a usage block instead.
 @main.command()
-@click.argument("observations", type=click.Path(dir_okay=False, path_type=Path))
-@click.option("--camera", required=True, type=click.Path(dir_okay=False, path_type=Path),
+@click.argument("observations", type=click.Path(path_type=Path))
+@click.option("--camera", required=True, type=click.Path(path_type=Path),
               help="camera.json or an OpenCV calibration file (YAML/JSON).")
-@click.option("--model", type=click.Path(dir_okay=False, path_type=Path), default=None,
+@click.option("--model", type=click.Path(path_type=Path), default=None,
               help="model.json; without it the topology is found from the motion.")
-@click.option("--output", "-o", required=True, type=click.Path(dir_okay=False, path_type=Path), help="result.json to write.")
+@click.option("--output", "-o", required=True, type=click.Path(path_type=Path), help="result.json to write.")
 @click.option("--method", type=click.Choice(["paper", "opencv"]), default="paper", show_default=True,
               help="paper: Zhang & Liu; opencv: each link alone (baseline).")
 @click.option("--reference-frame", type=int, default=None, help="Default: the smallest frame index.")
 @click.option("--structure-frame", type=int, default=None, help="paper: second frame of the structure step (default: automatic).")
 @click.option("--report", "report_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Write figures (PNG) to this folder.")
-@click.option("--truth", type=click.Path(dir_okay=False, path_type=Path), default=None,
+@click.option("--truth", type=click.Path(path_type=Path), default=None,
               help="A truth.json to show beside the estimate in the report.")
 @click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors.")
 @_exits
@@ -126,6 +128,8 @@ def reconstruct(observations, camera, model, output, method, reference_frame, st
     from . import io
     from .pipeline import reconstruct as run
 
+    if output.is_dir():
+        raise InputError(str(output), "--output", "is a directory; needs the name of the result file")
     obs = io.read_observations(observations)
     cam = io.read_camera(camera)
     tree = None
@@ -139,6 +143,7 @@ def reconstruct(observations, camera, model, output, method, reference_frame, st
     if not result.ok:
         click.echo(f"artsfm: estimation failed: {result.message}", err=True)
         sys.exit(EXIT_FAILED)
+    output.parent.mkdir(parents=True, exist_ok=True)
     io.write_result(output, result)
     if not quiet:
         _summary(result, output)
@@ -151,8 +156,8 @@ def reconstruct(observations, camera, model, output, method, reference_frame, st
 
 
 @main.command()
-@click.argument("result", type=click.Path(dir_okay=False, path_type=Path))
-@click.argument("truth", type=click.Path(dir_okay=False, path_type=Path))
+@click.argument("result", type=click.Path(path_type=Path))
+@click.argument("truth", type=click.Path(path_type=Path))
 @_exits
 def evaluate(result, truth):
     """Compare a result with the ground truth: joint axes, joint lines, angles, base motion.
