@@ -269,10 +269,6 @@ def test_topology_from_data_recovers_a_noise_light_chain():
         assert edges(tree) == edges(scene.tree), f"seed {seed}: {edges(tree)} != {edges(scene.tree)}"
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "estimate/two_view.relative_motion keeps MAGSAC's essential matrix unpolished: on exact data it "
-    "returns link rotations 20-40 deg off with every point an 'inlier' at 0.4-0.6 px (threshold 3 px), "
-    "and these seeds get a wrong tree; polishing on the inliers (baseline.refine_motion) gives 20/20"))
 @pytest.mark.parametrize("seed", [3, 11])
 def test_topology_from_data_recovers_a_noise_free_chain(seed):
     scene = simulate_scene(SceneConfig(n_links=3, topology="chain", noise_px=0.0, points_per_link=30), seed)

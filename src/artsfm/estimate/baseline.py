@@ -1,8 +1,8 @@
 """The per-link OpenCV baseline: what one would do without artsfm.
 
 Every link's motion from the reference frame to every other frame is estimated on its own with
-the 5-point essential matrix (:func:`two_view.relative_motion`), polished on its inliers by
-least squares on the Sampson distance; the articulation is read off
+the 5-point essential matrix polished on its inliers by least squares on the Sampson distance
+(:func:`two_view.relative_motion`); the articulation is read off
 afterwards: a joint's axis and angles from the relative rotations of the two links it connects,
 and its position from the per-frame constraint that the joint point moves with both links, which
 also ties the links' unknown translation scales together so that the points can be triangulated.
@@ -14,7 +14,6 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from ..camera import Camera
 from ..geometry import se3, so3
@@ -90,10 +89,7 @@ def reconstruct_per_link_opencv(
             both = seen[ref_row] & seen[row] & (track_link == link)
             motion = relative_motion(xy[ref_row, both], xy[row, both], threshold, seed)
             if motion.ok:
-                inl = motion.inliers
-                rotation[row, link], translation[row, link] = refine_motion(
-                    xy[ref_row, both][inl], xy[row, both][inl], motion.rotation, motion.translation
-                )
+                rotation[row, link], translation[row, link] = motion.rotation, motion.translation
             else:
                 reasons.append(f"link '{tree.names[link]}': {motion.reason}")
         if reasons:
@@ -193,34 +189,6 @@ def canonical_joint_points(tree: KinematicTree, axes, on_axis, points, point_lin
             offset = mine.mean(axis=0) - on_axis[child]
             out[child] = on_axis[child] + axes[child] * (axes[child] @ offset)
     return out
-
-
-def refine_motion(xy_a, xy_b, rotation, translation):
-    """Rotation and unit translation minimizing the Sampson distances of the correspondences.
-
-    xy_a, xy_b: (n, 2) normalized coordinates, n >= 5; rotation (3, 3), translation (3,) unit:
-    the starting motion ``x_b ~ R x_a + t``. Returns the polished (3, 3), (3,).
-
-    OpenCV's MAGSAC estimate is off by ~1e-6 rad even on exact data; the polish makes each link's
-    motion the least-squares one, so the baseline is not handicapped by its RANSAC.
-    """
-    a = np.column_stack([xy_a, np.ones(len(xy_a))])
-    b = np.column_stack([xy_b, np.ones(len(xy_b))])
-    tangent = np.linalg.svd(translation[None, :])[2][1:].T  # (3, 2) across t
-
-    def motion(x):
-        t = translation + tangent @ x[3:]
-        return so3.exp(x[:3]) @ rotation, t / np.linalg.norm(t)
-
-    def sampson(x):
-        r, t = motion(x)
-        e = so3.skew(t) @ r
-        ea, eb = a @ e.T, b @ e  # (n, 3): E x_a and E^T x_b
-        algebraic = np.einsum("ni,ni->n", b, ea)
-        return algebraic / np.sqrt(np.sum(ea[:, :2] ** 2 + eb[:, :2] ** 2, axis=1))
-
-    fit = least_squares(sampson, np.zeros(5), method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15)
-    return motion(fit.x)
 
 
 def mean_rotation_axis(rotations) -> np.ndarray | None:

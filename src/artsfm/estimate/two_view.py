@@ -7,7 +7,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ..geometry import so3
 from .epipolar import sampson
+from .solve import levenberg_marquardt
 
 MIN_POINTS = 5
 
@@ -61,9 +63,27 @@ def relative_motion(xy_a, xy_b, threshold: float, seed: int = 0) -> TwoViewMotio
     count, r, t, mask_k = best
     if count < MIN_POINTS:
         return _failure(n, f"only {count} correspondences are consistent with one motion")
-    t = t / np.linalg.norm(t)
     inliers = mask_k.ravel() > 0
     rays = [np.column_stack([xy[inliers], np.ones(count)]) for xy in (xy_a, xy_b)]
-    residual = sampson(r, t, *rays)[0]
+    r, t, residual = polish(r, t.ravel() / np.linalg.norm(t), *rays)
     noise = float(np.sqrt(residual @ residual / (count - MIN_POINTS))) if count > MIN_POINTS else np.nan
     return TwoViewMotion(True, r, t, inliers, noise=noise)
+
+
+def polish(rotation, translation, rays_a, rays_b):
+    """The motion minimizing the Sampson distances of the inliers, from the RANSAC estimate.
+
+    MAGSAC returns the model of its best minimal sample; with a loose threshold every point is an
+    inlier and that model can be degrees off (seen: 20-40 deg on exact data). Parameters: a left
+    rotation increment and a step across the unit translation (the distance ignores |t|).
+    returns: rotation (3, 3), unit translation (3,), Sampson residuals (n,)
+    """
+    across = np.linalg.svd(translation[None, :])[2][1:].T  # (3, 2)
+
+    def fun(x):
+        res, d_omega, d_trans = sampson(so3.exp(x[:3]) @ rotation, translation + across @ x[3:], rays_a, rays_b)
+        return res, np.column_stack([d_omega @ so3.left_jacobian(x[:3]), d_trans @ across])
+
+    fit = levenberg_marquardt(fun, np.zeros(5), max_nfev=100)
+    t = translation + across @ fit.x[3:]
+    return so3.exp(fit.x[:3]) @ rotation, t / np.linalg.norm(t), fit.fun
