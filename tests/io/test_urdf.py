@@ -155,5 +155,8 @@ def test_bad_results_are_input_errors(tmp_path):
         write_urdf(path, dataclasses.replace(result, joint_axis=result.joint_axis[:2]))
     with pytest.raises(InputError, match="name"):
         write_urdf(path, result, name="  ")
+    odd = dataclasses.replace(result.tree, names=("base", "arm\x01", "fore"))
+    with pytest.raises(InputError, match="control character"):
+        write_urdf(path, dataclasses.replace(result, tree=odd))
     assert not path.exists()
     assert list(tmp_path.iterdir()) == []

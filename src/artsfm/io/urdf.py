@@ -27,6 +27,7 @@ header comment quotes the Result's scale gauge.
 from __future__ import annotations
 
 import math
+import re
 from xml.sax.saxutils import quoteattr
 
 import numpy as np
@@ -35,6 +36,9 @@ from ..errors import InputError
 from ..result import Result
 from .atomic import write_text_atomic
 from .exports import check_result, determined_joints, link_colour, link_origins
+
+# Characters that XML 1.0 cannot hold (in names, attributes or comments).
+_XML_INVALID = re.compile("[\x00-\x08\x0b\x0c\x0e-\x1f\ufffe\uffff\ud800-\udfff]")
 
 # Placeholders for the attributes that URDF requires of a revolute joint's <limit>.
 PLACEHOLDER_EFFORT = 1000.0
@@ -61,6 +65,12 @@ def urdf_text(result: Result, *, name: str = "artsfm_object", visuals: bool = Tr
     if not isinstance(name, str) or not name.strip():
         raise InputError(source, "name", f"the robot name must be a non-empty string; got {name!r}")
     tree = result.tree
+    for i, link_name in enumerate(tree.names):
+        if _XML_INVALID.search(link_name):
+            raise InputError(source, f"link {link_name!r}",
+                             "the name holds a control character, which XML cannot hold")
+    if _XML_INVALID.search(name):
+        raise InputError(source, "name", "the robot name holds a control character, which XML cannot hold")
     determined = determined_joints(result)
     origins = link_origins(result)
     points = np.asarray(result.points, dtype=np.float64)
@@ -190,7 +200,7 @@ def _vec(v) -> str:
 
 def _comment_text(text: str) -> str:
     """Text that an XML comment may hold: no '--', not ending in '-', one line."""
-    text = " ".join(str(text).split())
+    text = " ".join(_XML_INVALID.sub("?", str(text)).split())
     while "--" in text:
         text = text.replace("--", "- -")
     return text + " " if text.endswith("-") else text
