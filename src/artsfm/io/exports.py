@@ -73,9 +73,11 @@ def check_result(result, source: str) -> Result:
                          f"the estimation failed ({result.message or 'no reason given'}); nothing to export")
     n = len(result.tree)
     frames = np.asarray(result.frames)
-    n_frames = frames.shape[0] if frames.ndim == 1 else -1
+    if frames.ndim != 1:
+        raise InputError(source, "result.frames", f"has shape {frames.shape}; needs (F,)")
+    n_frames = frames.shape[0]
     shapes = {
-        "joint_axis": (n, 3), "joint_point": (n, 3), "frames": (n_frames,),
+        "joint_axis": (n, 3), "joint_point": (n, 3),
         "base_rotation": (n_frames, 3, 3), "base_translation": (n_frames, 3), "angles": (n_frames, n),
     }
     for key, shape in shapes.items():
