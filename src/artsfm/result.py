@@ -11,6 +11,8 @@ import numpy as np
 
 from .model import KinematicTree
 
+SCALE_GAUGE = "median depth of the reconstructed points at the reference frame is 1"
+
 
 @dataclass
 class Result:
@@ -81,8 +83,8 @@ class Result:
         """
         from .model import forward_kinematics
 
-        axes = np.nan_to_num(self.joint_axis.copy(), nan=0.0)
-        axes[~np.isfinite(self.joint_axis).all(axis=1)] = (0.0, 0.0, 1.0)
+        rigid = ~np.isfinite(self.joint_axis).all(axis=1)
+        axes = np.where(rigid[:, None], (0.0, 0.0, 1.0), self.joint_axis)
         pts = np.nan_to_num(self.joint_point, nan=0.0)
-        angles = np.nan_to_num(self.angles, nan=0.0)
+        angles = np.where(rigid[None, :], 0.0, np.nan_to_num(self.angles, nan=0.0))
         return forward_kinematics(self.tree, self.cam_from_ref_base(), axes, pts, angles)

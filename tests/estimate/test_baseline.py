@@ -6,13 +6,9 @@ import numpy as np
 import pytest
 
 from artsfm.camera import Camera
-from artsfm.estimate.baseline import (
-    GAUGE_JOINTS,
-    METHOD,
-    angle_about_axis,
-    mean_rotation_axis,
-    reconstruct_per_link_opencv,
-)
+from artsfm.estimate.baseline import GAUGE_JOINTS, METHOD, reconstruct_per_link_opencv
+from artsfm.estimate.init import mean_rotation_axis
+from artsfm.estimate.init import signed_angle as angle_about_axis
 from artsfm.geometry import se3, so3
 from artsfm.model import KinematicTree, forward_kinematics
 from artsfm.observations import Observations

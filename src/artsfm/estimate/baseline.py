@@ -21,6 +21,7 @@ from ..model import KinematicTree
 from ..observations import Observations
 from ..result import Result
 from .triangulate import triangulate_tracks
+from .init import mean_rotation_axis, signed_angle
 from .two_view import relative_motion
 
 METHOD = "opencv-per-link"
@@ -32,7 +33,7 @@ GAUGE_JOINTS = (
 NO_JOINT_POINTS = "the per-link baseline does not determine joint positions"
 
 # Exact data give per-link rotations to ~1e-12 rad; a smaller relative angle is no motion.
-_ROUNDING_RAD = 1e-9
+
 # Relative to the largest singular value: below this the joint system has a second null direction.
 _RANK_TOL = 1e-9
 
@@ -115,7 +116,7 @@ def reconstruct_per_link_opencv(
             joint_reason[child] = "the joint did not move in any solved frame"
             continue
         axes[child] = axis
-        angles[:, child] = angle_about_axis(relative, axis)
+        angles[:, child] = signed_angle(relative, axis)
 
     on_axis, scales = joint_points(tree, rotation[moving], translation[moving], axes)
     diagnostics = {"method": METHOD, "failed_frames": failed_frames}
@@ -189,37 +190,6 @@ def canonical_joint_points(tree: KinematicTree, axes, on_axis, points, point_lin
             offset = mine.mean(axis=0) - on_axis[child]
             out[child] = on_axis[child] + axes[child] * (axes[child] @ offset)
     return out
-
-
-def mean_rotation_axis(rotations) -> np.ndarray | None:
-    """Angle-weighted mean rotation axis of rotations about (nearly) one axis.
-
-    rotations: (F, 3, 3) -> (3,) unit, or None if none of them rotates beyond rounding. With
-    noisy motions a joint that did not move gets an axis fitted to the noise: the per-link
-    baseline cannot tell the two apart.
-
-    The axis is the principal direction of ``sum theta n n^T``, which ignores the sign ambiguity
-    of each (n, theta); the sign is then chosen so that the angles are mostly positive.
-    """
-    w = so3.log(rotations)  # (F, 3)
-    theta = np.linalg.norm(w, axis=-1)
-    if not np.any(theta > _ROUNDING_RAD):
-        return None
-    weighted = w[theta > 0.0] / np.sqrt(theta[theta > 0.0])[:, None]
-    axis = np.linalg.eigh(weighted.T @ weighted)[1][:, -1]
-    return -axis if np.sum(w @ axis) < 0.0 else axis
-
-
-def angle_about_axis(rotations, axis) -> np.ndarray:
-    """Signed angle of the rotation about ``axis`` closest (Frobenius) to each rotation.
-
-    rotations: (..., 3, 3), axis: (3,) unit -> (...)
-
-    Maximizing ``tr(R^T Rot(n, a))`` over a gives ``a = atan2(2 n.vee(R), tr R - n^T R n)``.
-    """
-    sin = 2.0 * so3.vee(rotations) @ axis
-    cos = np.trace(rotations, axis1=-2, axis2=-1) - np.einsum("i,...ij,j->...", axis, rotations, axis)
-    return np.arctan2(sin, cos)
 
 
 def joint_points(tree: KinematicTree, rotation, translation, axes):

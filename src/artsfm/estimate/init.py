@@ -9,6 +9,9 @@ import numpy as np
 from ..geometry import so3
 from .two_view import relative_motion
 
+# Rotation angles below this are rounding, not motion.
+ROUNDING_RAD = 1e-9
+
 
 @dataclass(frozen=True)
 class LinkMotions:
@@ -60,6 +63,25 @@ def per_link_motions(rays, track_link, n_links: int, ref: int, threshold: float)
     return LinkMotions(rotation, translation, ok, common, reason, noise)
 
 
+def mean_rotation_axis(rotations) -> np.ndarray | None:
+    """Angle-weighted mean rotation axis of rotations about (nearly) one axis.
+
+    rotations: (F, 3, 3) -> (3,) unit, or None if none of them rotates beyond rounding. With
+    noisy motions a joint that did not move gets an axis fitted to the noise: the per-link
+    baseline cannot tell the two apart.
+
+    The axis is the principal direction of ``sum theta n n^T``, which ignores the sign ambiguity
+    of each (n, theta); the sign is then chosen so that the angles are mostly positive.
+    """
+    w = so3.log(rotations)  # (F, 3)
+    theta = np.linalg.norm(w, axis=-1)
+    if not np.any(theta > ROUNDING_RAD):
+        return None
+    weighted = w[theta > 0.0] / np.sqrt(theta[theta > 0.0])[:, None]
+    axis = np.linalg.eigh(weighted.T @ weighted)[1][:, -1]
+    return -axis if np.sum(w @ axis) < 0.0 else axis
+
+
 def signed_angle(rotation, axis) -> np.ndarray:
     """Angle of the rotation about ``axis`` closest to ``rotation``.
 
@@ -91,3 +113,9 @@ def joint_from_two_motions(rot_parent, t_parent, rot_child, t_child):
     null = np.linalg.svd(m)[2][-1]
     null = null * np.sign(null[2] if abs(null[2]) > abs(null[3]) else null[3])
     return axis, basis @ null[:2], float(null[2]), float(null[3]), True
+
+
+def noise_px(motions: LinkMotions, camera) -> float:
+    """Image noise seen by the per-link fits, pixels per coordinate (independent of any joint)."""
+    noise = motions.noise[np.isfinite(motions.noise)]
+    return float(np.median(noise) * camera.pixel_scale) if noise.size else float("nan")

@@ -29,13 +29,12 @@ from ..camera import Camera
 from ..geometry import se3, so3
 from ..model import KinematicTree, forward_kinematics
 from ..observations import Observations
-from ..result import Result
+from ..result import SCALE_GAUGE, Result
 from . import paper_equations as eqs
 from .solve import levenberg_marquardt
-from .init import LinkMotions, joint_from_two_motions, per_link_motions, signed_angle
+from .init import LinkMotions, joint_from_two_motions, noise_px, per_link_motions, signed_angle
 from .triangulate import triangulate_tracks
 
-SCALE_GAUGE = "median depth of the reconstructed points at the reference frame is 1"
 MIN_TRACKS_PER_LINK = 5
 
 
@@ -377,13 +376,14 @@ def reconstruct_paper(
         return _failed(tree, ref_frame, f"structure step: {why}", dict(diagnostics, structure_candidates=tried))
     result = best[1]
     # A solution far off the tracks is no answer; the noise comes from the per-link fits.
-    noise_px = np.sqrt(2.0) * camera.pixel_scale * np.nanmedian(motions.noise) if np.isfinite(motions.noise).any() else 1.0
-    limit = max(options.max_rmse_px, options.max_rmse_noise * noise_px)
+    result.diagnostics["per_link_noise_px"] = noise_px(motions, camera)
+    noise = np.sqrt(2.0) * result.diagnostics["per_link_noise_px"] if np.isfinite(motions.noise).any() else 1.0
+    limit = max(options.max_rmse_px, options.max_rmse_noise * noise)
     if not result.diagnostics["reprojection_rmse_px"] <= limit:
         return _failed(tree, ref_frame, (
             f"no structure frame gives a consistent solution: the best reprojection RMSE is "
             f"{result.diagnostics['reprojection_rmse_px']:.1f} px, more than {limit:.1f} px "
-            f"({options.max_rmse_noise:g} x the noise of {noise_px:.2f} px seen by the per-link fits)"),
+            f"({options.max_rmse_noise:g} x the noise of {noise:.2f} px seen by the per-link fits)"),
             dict(diagnostics, structure_candidates=tried))
     result.diagnostics["structure_candidates"] = tried
     result.diagnostics["runtime_s"] = time.perf_counter() - start

@@ -1,0 +1,237 @@
+"""Articulated bundle adjustment: maximum likelihood over all frames at once (``--method ba``).
+
+1. Initial values in closed form over all frames (:mod:`.initialize`), or from the paper's
+   method (:mod:`.paper`) where that fails or its adjustment lands far from the tracks.
+2. Robust refinement: Levenberg-Marquardt on the reprojection error in pixels with a Cauchy loss
+   whose scale is the noise estimated from the residuals (median absolute deviation).
+3. Outliers: observations beyond the 99% quantile of the noise, and tracks with most of their
+   observations outliers (a track labelled with the wrong link), are reported and left out.
+4. Maximum likelihood: plain least squares on the inliers, which for Gaussian noise is efficient.
+5. Uncertainty: the covariance of the solution, sigma^2 (J^T J)^-1 with sigma estimated from the
+   residuals, in the gauge of the reference frame (identity) and the mean point depth.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from ..camera import Camera
+from ..model import KinematicTree
+from ..observations import Observations
+from ..result import Result
+from . import robust
+from .bundle_model import Layout, State, across_basis, residuals
+from .bundle_solver import Observed, Problem, levenberg_marquardt
+from ..result import SCALE_GAUGE
+from .initialize import initialize
+from .paper import reconstruct_paper
+
+MIN_JOINT_RANGE = np.deg2rad(0.5)
+
+
+@dataclass(frozen=True)
+class BundleOptions:
+    """max_iterations: per Levenberg-Marquardt run; robust: use the Cauchy loss and reject
+    outliers (off: plain least squares on every observation)."""
+
+    max_iterations: int = 100
+    robust: bool = True
+
+
+def whitening(camera: Camera, x) -> np.ndarray:
+    """(n, 2, 2) Jacobian of the pixel position with respect to normalized coordinates at x (n, 2)."""
+    if not camera.has_distortion:
+        return np.broadcast_to(np.diag([camera.fx, camera.fy]), (len(x), 2, 2)).copy()
+    h = 1e-6
+    cols = []
+    for k in range(2):
+        step = np.zeros(2)
+        step[k] = h
+        cols.append((camera.pixels_from_normalized(x + step) - camera.pixels_from_normalized(x - step)) / (2 * h))
+    return np.stack(cols, axis=-1)
+
+
+def _state_from(result: Result, frames: np.ndarray, track_ids, tree: KinematicTree) -> tuple[State, np.ndarray, np.ndarray]:
+    """Initial state over all observed frames (unsolved ones NaN) and tracks (NaN where missing)."""
+    rows = np.searchsorted(frames, result.frames)
+    rot = np.full((len(frames), 3, 3), np.nan)
+    trans = np.full((len(frames), 3), np.nan)
+    angles = np.zeros((len(frames), len(tree)))
+    rot[rows], trans[rows], angles[rows] = result.base_rotation, result.base_translation, result.angles
+    solved = np.zeros(len(frames), bool)
+    solved[rows] = True
+    xyz = np.full((len(track_ids), 3), np.nan)
+    index = {t: i for i, t in enumerate(track_ids)}
+    has_point = np.zeros(len(track_ids), bool)
+    for t, p in zip(result.point_tracks, result.points):
+        xyz[index[t]] = p
+        has_point[index[t]] = True
+    axes = np.where(np.isfinite(result.joint_axis), result.joint_axis, [0.0, 0.0, 1.0])
+    points = np.nan_to_num(result.joint_point)
+    return State(rot, trans, angles, axes, points, xyz), solved, has_point
+
+
+def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTree,
+                   reference_frame: int | None = None, options: BundleOptions = BundleOptions()) -> Result:
+    """Articulated structure and motion by bundle adjustment over all frames (module docstring).
+
+    Initial values come from :func:`.initialize.initialize` (closed form over all frames) and,
+    where that gives no usable start or its adjustment stays far from the tracks, from the
+    paper's method; the adjustment with the lower robust cost wins.
+    """
+    start = time.perf_counter()
+    attempts = []
+    for name, start_from in (("closed-form", initialize), ("paper", reconstruct_paper)):
+        init = start_from(observations, camera, tree, reference_frame)
+        if not init.ok or not np.isfinite(init.joint_point[1:]).all() or len(init.point_tracks) == 0:
+            attempts.append((name, None, init.message or "no joint points or 3D points to start from"))
+            continue
+        result, cost = _adjust(init, observations, camera, tree, options)
+        attempts.append((name, result, cost))
+        if _consistent(result):
+            break
+    done = [(cost, name, result) for name, result, cost in attempts if result is not None]
+    if not done:
+        why = "; ".join(f"{name}: {why}" for name, _, why in attempts)
+        return Result(tree=tree, reference_frame=int(observations.frames[0] if reference_frame is None else reference_frame),
+                      scale_gauge=SCALE_GAUGE, joint_axis=np.full((len(tree), 3), np.nan),
+                      joint_point=np.full((len(tree), 3), np.nan), frames=np.zeros(0, np.int64),
+                      base_rotation=np.zeros((0, 3, 3)), base_translation=np.zeros((0, 3)),
+                      angles=np.zeros((0, len(tree))), status="failed",
+                      message=f"no initialization: {why}", diagnostics={"method": "ba"})
+    cost, name, result = min(done, key=lambda d: d[0])
+    result.diagnostics["initialization"] = name
+    result.diagnostics["initializations_tried"] = [n for n, _, _ in attempts]
+    result.diagnostics["runtime_s"] = time.perf_counter() - start
+    return result
+
+
+def _consistent(result: Result) -> bool:
+    """The adjustment found the basin of the solution: its inliers fit to about the noise the
+    per-link fits see (which knows nothing of the joints), with few outliers."""
+    d = result.diagnostics
+    n_obs = d["inlier_observations"] + d["outlier_observations"]
+    return (d["converged"] and d["noise_px"] < 2.0 * d["per_link_noise_px"] + 1e-6
+            and d["outlier_observations"] < 0.25 * n_obs)
+
+
+def _adjust(init: Result, observations: Observations, camera: Camera, tree: KinematicTree, options: BundleOptions):
+    """Robust adjustment, outlier rejection and the final least squares from one initial Result.
+
+    returns: the Result and the robust cost of its residuals (to compare initializations)
+    """
+    frames = observations.frames
+    ref = int(np.searchsorted(frames, init.reference_frame))
+    state, solved, has_point = _state_from(init, frames, observations.track_ids, tree)
+    state = replace(state, rot=np.where(solved[:, None, None], state.rot, np.eye(3)),
+                    trans=np.where(solved[:, None], state.trans, 0.0))
+
+    track_link = np.array([tree.names.index(l) if l in tree.names else -1 for l in observations.track_links])
+    frame_row = np.searchsorted(frames, observations.frame)
+    keep = solved[frame_row] & has_point[observations.track] & (track_link[observations.track] >= 0)
+    x = camera.normalized_from_pixels(observations.uv)
+    keep &= np.isfinite(x).all(axis=1)
+    observed = Observed(frame_row[keep], observations.track[keep], track_link[observations.track[keep]],
+                        x[keep], whitening(camera, x[keep]))
+
+    angle_range = np.ptp(state.angles[solved], axis=0)
+    free_joints = np.arange(len(tree)) > 0
+    reasons = [None] * len(tree)
+    for i in tree.joints:
+        if angle_range[i] < MIN_JOINT_RANGE:
+            free_joints[i] = False
+            reasons[i] = f"the joint turns by {np.degrees(angle_range[i]):.2f} deg over the sequence; its axis is not determined"
+            state.angles[:, i] = 0.0
+    free_frames = solved.copy()
+    free_frames[ref] = False
+    layout = Layout(tree, free_frames, free_joints, has_point.copy())
+    depth = float(np.nanmean(state.xyz[has_point, 2]))
+    diagnostics = {"method": "ba", "structure_frame": init.diagnostics.get("structure_frame")}
+
+    outlier_obs = np.zeros(len(observed.frame), bool)
+    bad_tracks = np.zeros(len(observations.track_ids), bool)
+    iterations = 0
+    scale = robust.noise_scale(residuals(state, tree, observed.tuple, observed.whiten))
+    if options.robust:
+        for _ in range(2):
+            sol = levenberg_marquardt(Problem(layout, observed, scale, depth), state, options.max_iterations)
+            state, iterations = sol.state, iterations + sol.iterations
+            r = residuals(state, tree, observed.tuple, observed.whiten)
+            scale = robust.noise_scale(r)
+        outlier_obs = robust.outlier_observations(r, scale)
+        bad_tracks = robust.outlier_tracks(observed.track, outlier_obs, len(observations.track_ids))
+        layout = replace(layout, free_points=layout.free_points & ~bad_tracks)
+    inlier = ~outlier_obs & ~bad_tracks[observed.track]
+    final = Problem(layout, observed.subset(inlier), None, depth)
+    sol = levenberg_marquardt(final, state, options.max_iterations)
+    state, iterations = sol.state, iterations + sol.iterations
+
+    r = residuals(state, tree, final.observed.tuple, final.observed.whiten)
+    n_params = layout.n_frames * layout.frame_size + layout.n_joint_params + 3 * layout.n_points - 1
+    dof = max(r.size - n_params, 1)
+    sigma2 = float(np.sum(r**2) / dof)
+    cov_struct, cov_frame = final.covariance(state)
+    result = _assemble(state, layout, solved, frames, ref, observations, track_link, reasons, sigma2,
+                       cov_struct, cov_frame)
+    diagnostics.update(
+        reprojection_rmse_px=float(np.sqrt(np.mean(np.sum(r**2, axis=1)))),
+        noise_px=float(np.sqrt(sigma2)),
+        failed_frames=[{"frame": int(frames[f]), "reason": "not solved by the initialization"}
+                       for f in np.nonzero(~solved)[0]],
+        outlier_tracks=[observations.track_ids[t] for t in np.nonzero(bad_tracks)[0]],
+        outlier_observations=int(np.sum(outlier_obs & ~bad_tracks[observed.track])),
+        inlier_observations=int(inlier.sum()),
+        per_link_noise_px=init.diagnostics.get("per_link_noise_px", np.nan),
+        iterations=iterations, converged=bool(sol.converged),
+    )
+    result.diagnostics = diagnostics
+    all_r = residuals(state, tree, observed.tuple, observed.whiten)
+    robust_cost = float(np.sum(robust.cauchy(np.einsum("ni,ni->n", all_r, all_r), max(scale, 1e-9))[0]))
+    return result, robust_cost
+
+
+def _assemble(state, layout, solved, frames, ref, observations, track_link, reasons, sigma2, cov_struct, cov_frame):
+    """Result in the spec's gauge (median point depth 1) with canonical joint points and stds."""
+    tree = layout.tree
+    points_ok = layout.free_points
+    scale = 1.0 / float(np.median(state.xyz[points_ok, 2]))
+    xyz = state.xyz * scale
+    axes = np.full((len(tree), 3), np.nan)
+    joint_point = np.full((len(tree), 3), np.nan)
+    axis_std = np.full(len(tree), np.nan)
+    point_std = np.full(len(tree), np.nan)
+    nj = layout.n_joint_params
+    slot = layout.joint_slot()
+    for i in tree.joints:
+        if not layout.free_joints[i]:
+            continue
+        n, q = state.axes[i], state.points_on_axis[i] * scale
+        child = points_ok & (track_link == i)
+        if child.any():
+            centre = xyz[child].mean(axis=0)
+            q = q + n * ((centre - q) @ n)
+        axes[i], joint_point[i] = n, q
+        block = cov_struct[4 * slot[i]:4 * slot[i] + 4, 4 * slot[i]:4 * slot[i] + 4] * sigma2
+        with np.errstate(invalid="ignore"):
+            axis_std[i] = np.degrees(np.sqrt(np.trace(block[:2, :2])))
+            point_std[i] = np.sqrt(np.trace(block[2:, 2:])) * scale
+    n_joints = len(tree) - 1
+    angles_std = np.zeros((len(frames), len(tree)))
+    fslot = layout.frame_slot()
+    var = np.einsum("fii->fi", cov_frame)[:, 6:6 + n_joints] * sigma2
+    angles_std[layout.free_frames, 1:] = np.sqrt(np.maximum(var, 0.0))
+    angles_std[:, ~layout.free_joints] = np.nan
+    angles_std[:, 0] = 0.0
+    del fslot, nj
+    return Result(
+        tree=tree, reference_frame=int(frames[ref]), scale_gauge=SCALE_GAUGE,
+        joint_axis=axes, joint_point=joint_point, joint_reason=tuple(reasons),
+        axis_std_deg=axis_std, point_std=point_std,
+        frames=frames[solved], base_rotation=state.rot[solved], base_translation=state.trans[solved] * scale,
+        angles=state.angles[solved], angles_std=angles_std[solved],
+        point_tracks=tuple(t for t, k in zip(observations.track_ids, points_ok) if k),
+        point_links=track_link[points_ok], points=xyz[points_ok],
+    )

@@ -1,0 +1,40 @@
+"""Robust loss, noise scale and outlier decisions for reprojection residuals in pixels."""
+
+from __future__ import annotations
+
+import numpy as np
+
+# 99% quantile of the chi distribution with 2 degrees of freedom: sqrt(9.21)
+CHI2_2DOF_99 = 3.035
+# Cauchy scale for 95% efficiency at the Gaussian
+CAUCHY_C = 2.3849
+
+
+def noise_scale(residuals) -> float:
+    """Robust per-coordinate standard deviation of (n, 2) residuals (median absolute deviation)."""
+    r = np.asarray(residuals, dtype=np.float64).ravel()
+    r = r[np.isfinite(r)]
+    return float(1.4826 * np.median(np.abs(r))) if r.size else float("nan")
+
+
+def cauchy(squared_norm, scale):
+    """Cauchy loss rho(s) = c^2 log(1 + s / c^2) of squared residual norms and its weight rho'(s).
+
+    squared_norm: (n,) |e|^2; scale: per-coordinate noise sigma -> rho (n,), weight (n,)
+    """
+    c2 = (CAUCHY_C * scale) ** 2
+    return c2 * np.log1p(squared_norm / c2), 1.0 / (1.0 + squared_norm / c2)
+
+
+def outlier_observations(residuals, scale) -> np.ndarray:
+    """(n,) bool: residual length beyond the 99% quantile of Gaussian noise of ``scale``."""
+    return np.linalg.norm(residuals, axis=-1) > CHI2_2DOF_99 * scale
+
+
+def outlier_tracks(track, outliers, n_tracks: int, fraction: float = 0.5) -> np.ndarray:
+    """(n_tracks,) bool: tracks with more than ``fraction`` of their observations outliers
+    (a track on the wrong link fits in almost no frame)."""
+    seen = np.bincount(track, minlength=n_tracks)
+    bad = np.bincount(track, weights=outliers.astype(float), minlength=n_tracks)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return (seen > 0) & (bad > fraction * seen)
