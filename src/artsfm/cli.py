@@ -107,8 +107,9 @@ def simulate(outdir, scenario, seed, n_frames, n_links, points_per_link, noise_p
 @click.option("--model", type=click.Path(path_type=Path), default=None,
               help="model.json; without it the topology is found from the motion.")
 @click.option("--output", "-o", required=True, type=click.Path(path_type=Path), help="result.json to write.")
-@click.option("--method", type=click.Choice(["paper", "opencv"]), default="paper", show_default=True,
-              help="paper: Zhang & Liu; opencv: each link alone (baseline).")
+@click.option("--method", type=click.Choice(["paper", "ba", "opencv"]), default="paper", show_default=True,
+              help="paper: Zhang & Liu; ba: bundle adjustment over all frames (robust, with uncertainty); "
+                   "opencv: each link alone (baseline).")
 @click.option("--reference-frame", type=int, default=None, help="Default: the smallest frame index.")
 @click.option("--structure-frame", type=int, default=None, help="paper: second frame of the structure step (default: automatic).")
 @click.option("--report", "report_dir", type=click.Path(file_okay=False, path_type=Path), default=None,

@@ -7,6 +7,7 @@ import numpy as np
 from .camera import Camera
 from .errors import InputError
 from .estimate.baseline import reconstruct_per_link_opencv
+from .estimate.bundle import reconstruct_ba
 from .estimate.init import per_link_motions
 from .estimate.paper import MIN_TRACKS_PER_LINK, PaperOptions, reconstruct_paper
 from .estimate.topology import MIN_FRAMES, infer_tree
@@ -14,7 +15,7 @@ from .model import KinematicTree
 from .observations import Observations
 from .result import Result
 
-METHODS = ("paper", "opencv")
+METHODS = ("paper", "ba", "opencv")
 
 
 def check_inputs(observations: Observations, tree: KinematicTree | None, reference_frame: int | None,
@@ -58,7 +59,8 @@ def reconstruct(observations: Observations, camera: Camera, tree: KinematicTree 
     """Joints, motion and points of an articulated object seen by one calibrated camera.
 
     observations: tracks with link labels; tree: the kinematic tree (None: found from the data)
-    method: "paper" (Zhang & Liu) or "opencv" (each link alone, the baseline)
+    method: "paper" (Zhang & Liu), "ba" (bundle adjustment over all frames) or "opencv" (each
+        link alone, the baseline)
     reference_frame: default the smallest observed frame
     Raises InputError for inputs that cannot be used; an estimation that fails returns a Result
     with status "failed" and the reason in ``message``.
@@ -73,6 +75,8 @@ def reconstruct(observations: Observations, camera: Camera, tree: KinematicTree 
         tree = topology_from_data(observations, camera, reference_frame)
     if method == "paper":
         result = reconstruct_paper(observations, camera, tree, reference_frame, PaperOptions(structure_frame=structure_frame))
+    elif method == "ba":
+        result = reconstruct_ba(observations, camera, tree, reference_frame)
     else:
         result = reconstruct_per_link_opencv(observations, camera, tree, reference_frame)
     result.diagnostics["topology"] = "from the data" if inferred else "from the model"

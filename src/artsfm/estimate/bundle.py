@@ -23,7 +23,7 @@ from ..model import KinematicTree
 from ..observations import Observations
 from ..result import Result
 from . import robust
-from .bundle_model import Layout, State, across_basis, residuals
+from .bundle_model import Layout, State, depths, residuals
 from .bundle_solver import Observed, Problem, levenberg_marquardt
 from ..result import SCALE_GAUGE
 from .initialize import initialize
@@ -136,6 +136,12 @@ def _adjust(init: Result, observations: Observations, camera: Camera, tree: Kine
     keep &= np.isfinite(x).all(axis=1)
     observed = Observed(frame_row[keep], observations.track[keep], track_link[observations.track[keep]],
                         x[keep], whitening(camera, x[keep]))
+    # The initial values put some points (nearly) at or behind the camera in some frames: those
+    # observations have no image under the model, so they start out as outliers.
+    z = depths(state, tree, observed.tuple)
+    in_front = z > 1e-3 * np.median(z[z > 0]) if np.any(z > 0) else z > 0
+    behind = int(np.sum(~in_front))
+    observed = observed.subset(in_front)
 
     angle_range = np.ptp(state.angles[solved], axis=0)
     free_joints = np.arange(len(tree)) > 0
@@ -148,7 +154,7 @@ def _adjust(init: Result, observations: Observations, camera: Camera, tree: Kine
     free_frames = solved.copy()
     free_frames[ref] = False
     layout = Layout(tree, free_frames, free_joints, has_point.copy())
-    depth = float(np.nanmean(state.xyz[has_point, 2]))
+    depth = float(np.exp(np.mean(np.log(state.xyz[has_point & (state.xyz[:, 2] > 0), 2]))))
     diagnostics = {"method": "ba", "structure_frame": init.diagnostics.get("structure_frame")}
 
     outlier_obs = np.zeros(len(observed.frame), bool)
@@ -163,8 +169,9 @@ def _adjust(init: Result, observations: Observations, camera: Camera, tree: Kine
             scale = robust.noise_scale(r)
         outlier_obs = robust.outlier_observations(r, scale)
         bad_tracks = robust.outlier_tracks(observed.track, outlier_obs, len(observations.track_ids))
-        layout = replace(layout, free_points=layout.free_points & ~bad_tracks)
-    inlier = ~outlier_obs & ~bad_tracks[observed.track]
+    far = _receding(state, layout.free_points & ~bad_tracks)
+    layout = replace(layout, free_points=layout.free_points & ~bad_tracks & ~far)
+    inlier = ~outlier_obs & layout.free_points[observed.track]
     final = Problem(layout, observed.subset(inlier), None, depth)
     sol = levenberg_marquardt(final, state, options.max_iterations)
     state, iterations = sol.state, iterations + sol.iterations
@@ -182,7 +189,8 @@ def _adjust(init: Result, observations: Observations, camera: Camera, tree: Kine
         failed_frames=[{"frame": int(frames[f]), "reason": "not solved by the initialization"}
                        for f in np.nonzero(~solved)[0]],
         outlier_tracks=[observations.track_ids[t] for t in np.nonzero(bad_tracks)[0]],
-        outlier_observations=int(np.sum(outlier_obs & ~bad_tracks[observed.track])),
+        depth_not_observable=[observations.track_ids[t] for t in np.nonzero(far)[0]],
+        outlier_observations=int(np.sum(outlier_obs & ~bad_tracks[observed.track])) + behind,
         inlier_observations=int(inlier.sum()),
         per_link_noise_px=init.diagnostics.get("per_link_noise_px", np.nan),
         iterations=iterations, converged=bool(sol.converged),
@@ -191,6 +199,14 @@ def _adjust(init: Result, observations: Observations, camera: Camera, tree: Kine
     all_r = residuals(state, tree, observed.tuple, observed.whiten)
     robust_cost = float(np.sum(robust.cauchy(np.einsum("ni,ni->n", all_r, all_r), max(scale, 1e-9))[0]))
     return result, robust_cost
+
+
+def _receding(state: State, candidates, factor: float = 20.0) -> np.ndarray:
+    """(P,) bool: points the adjustment pushed far beyond the others, whose depth the data does not
+    hold (no parallax, or observations the model cannot explain)."""
+    z = state.xyz[:, 2]
+    median = np.median(z[candidates])
+    return candidates & ~((z > median / factor) & (z < median * factor))
 
 
 def _assemble(state, layout, solved, frames, ref, observations, track_link, reasons, sigma2, cov_struct, cov_frame):

@@ -107,8 +107,14 @@ def residuals(state: State, tree, obs, whiten) -> np.ndarray:
     frame, track, link, x_obs = obs
     y, _ = project(state, tree, frame, track, link)
     with np.errstate(divide="ignore", invalid="ignore"):
-        x = y[:, :2] / y[:, 2:3]
+        x = np.where(y[:, 2:3] > 0.0, y[:, :2] / y[:, 2:3], np.nan)  # behind the camera: no image
     return np.einsum("nij,nj->ni", whiten, x - x_obs)
+
+
+def depths(state: State, tree, obs) -> np.ndarray:
+    """(n,) depth of every observed point in its frame's camera."""
+    frame, track, link, _ = obs
+    return project(state, tree, frame, track, link)[0][:, 2]
 
 
 def jacobian_blocks(state: State, layout: Layout, obs, whiten):

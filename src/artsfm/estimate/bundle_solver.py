@@ -65,7 +65,7 @@ class Problem:
     """One bundle adjustment problem: layout, observations, robust scale and the depth prior."""
 
     def __init__(self, layout: Layout, observed: Observed, scale_px: float | None, depth_target: float,
-                 prior_weight: float = 1e4):
+                 prior_weight: float = 1e3):
         self.layout = layout
         self.observed = observed
         self.scale_px = scale_px  # None: plain least squares
@@ -83,8 +83,14 @@ class Problem:
         return cauchy(s, self.scale_px)
 
     def _prior(self, state: State):
+        """Gauge residual: the mean log depth of the points, and its derivative by each depth.
+
+        A mean of depths would let most points collapse onto the camera while one recedes.
+        """
         z = state.xyz[self.layout.free_points, 2]
-        return self.prior_weight * (z.mean() - self.depth_target), self.prior_weight / len(z)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            value = self.prior_weight * (np.mean(np.log(z)) - np.log(self.depth_target))
+        return (value if np.isfinite(value) else np.inf), self.prior_weight / (len(z) * z)
 
     def cost(self, state: State) -> float:
         r = residuals(state, self.layout.tree, self.observed.tuple, self.observed.whiten)
@@ -127,7 +133,7 @@ class Problem:
         g_struct[nj:] = _segment_sum(self.point_slot, np.einsum("nki,nk->ni", jp, r), npt).ravel()
         prior, dprior = self._prior(state)
         z_cols = nj + 3 * np.arange(npt) + 2
-        c[np.ix_(z_cols, z_cols)] += dprior**2
+        c[np.ix_(z_cols, z_cols)] += np.outer(dprior, dprior)
         g_struct[z_cols] += dprior * prior
         return NormalEquations(a, b, c, g_frame, g_struct, 0.5 * float(rho.sum() + prior**2))
 

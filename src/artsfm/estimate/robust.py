@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-# 99% quantile of the chi distribution with 2 degrees of freedom: sqrt(9.21)
-CHI2_2DOF_99 = 3.035
+# 99.9% quantile of the chi distribution with 2 degrees of freedom, sqrt(13.82): with clean
+# Gaussian noise one observation in a thousand is wrongly rejected
+CHI_2DOF_999 = 3.717
+# Below this (pixels) a noise estimate is rounding, not noise
+MIN_SCALE_PX = 1e-3
 # Cauchy scale for 95% efficiency at the Gaussian
 CAUCHY_C = 2.3849
 
@@ -22,13 +25,13 @@ def cauchy(squared_norm, scale):
 
     squared_norm: (n,) |e|^2; scale: per-coordinate noise sigma -> rho (n,), weight (n,)
     """
-    c2 = (CAUCHY_C * scale) ** 2
+    c2 = (CAUCHY_C * max(scale, MIN_SCALE_PX)) ** 2
     return c2 * np.log1p(squared_norm / c2), 1.0 / (1.0 + squared_norm / c2)
 
 
 def outlier_observations(residuals, scale) -> np.ndarray:
-    """(n,) bool: residual length beyond the 99% quantile of Gaussian noise of ``scale``."""
-    return np.linalg.norm(residuals, axis=-1) > CHI2_2DOF_99 * scale
+    """(n,) bool: residual length beyond the 99.9% quantile of Gaussian noise of ``scale``."""
+    return np.linalg.norm(residuals, axis=-1) > CHI_2DOF_999 * max(scale, MIN_SCALE_PX)
 
 
 def outlier_tracks(track, outliers, n_tracks: int, fraction: float = 0.5) -> np.ndarray:
