@@ -28,6 +28,7 @@ from .bundle_solver import Observed, Problem, levenberg_marquardt
 from ..result import SCALE_GAUGE
 from .initialize import initialize
 from .paper import reconstruct_paper
+from .triangulate import triangulate_tracks
 
 MIN_JOINT_RANGE = np.deg2rad(0.5)
 
@@ -35,10 +36,12 @@ MIN_JOINT_RANGE = np.deg2rad(0.5)
 @dataclass(frozen=True)
 class BundleOptions:
     """max_iterations: per Levenberg-Marquardt run; robust: use the Cauchy loss and reject
-    outliers (off: plain least squares on every observation)."""
+    outliers (off: plain least squares on every observation); robust_rounds: at most this many
+    robust runs, each with the noise scale re-estimated from the last."""
 
     max_iterations: int = 100
     robust: bool = True
+    robust_rounds: int = 6
 
 
 def whitening(camera: Camera, x) -> np.ndarray:
@@ -162,13 +165,18 @@ def _adjust(init: Result, observations: Observations, camera: Camera, tree: Kine
     iterations = 0
     scale = robust.noise_scale(residuals(state, tree, observed.tuple, observed.whiten))
     if options.robust:
-        for _ in range(2):
+        # The noise scale of the loss starts at what the initial values leave and shrinks as
+        # the solution improves; outliers lose their pull as it does.
+        for _ in range(options.robust_rounds):
             sol = levenberg_marquardt(Problem(layout, observed, scale, depth), state, options.max_iterations)
             state, iterations = sol.state, iterations + sol.iterations
             r = residuals(state, tree, observed.tuple, observed.whiten)
-            scale = robust.noise_scale(r)
+            previous, scale = scale, robust.noise_scale(r)
+            if scale > 0.9 * previous:
+                break
         outlier_obs = robust.outlier_observations(r, scale)
         bad_tracks = robust.outlier_tracks(observed.track, outlier_obs, len(observations.track_ids))
+        bad_tracks |= _fits_another_link(state, tree, observed.subset(~outlier_obs), len(observations.track_ids), scale)
     far = _receding(state, layout.free_points & ~bad_tracks)
     layout = replace(layout, free_points=layout.free_points & ~bad_tracks & ~far)
     inlier = ~outlier_obs & layout.free_points[observed.track]
@@ -199,6 +207,47 @@ def _adjust(init: Result, observations: Observations, camera: Camera, tree: Kine
     all_r = residuals(state, tree, observed.tuple, observed.whiten)
     robust_cost = float(np.sum(robust.cauchy(np.einsum("ni,ni->n", all_r, all_r), max(scale, 1e-9))[0]))
     return result, robust_cost
+
+
+def _fits_another_link(state: State, tree, observed: Observed, n_tracks: int, scale: float,
+                       ratio: float = 0.6) -> np.ndarray:
+    """(P,) bool: tracks that another link explains much better than their own (wrong labels).
+
+    Every track is triangulated on every link's motion and scored by the median length of its
+    residuals; a track is flagged when some other link's median is below ``ratio`` times its
+    own and its own exceeds twice the noise.
+    """
+    frames = int(observed.frame.max()) + 1
+    rays = np.full((frames, n_tracks, 3), np.nan)
+    rays[observed.frame, observed.track] = np.column_stack([observed.x, np.ones(len(observed.x))])
+    poses = state.cam_from_ref_link(tree)[:frames]
+    own = np.full(n_tracks, -1)
+    own[observed.track] = observed.link
+    def medians(trial, link):
+        r = residuals(trial, tree, (observed.frame, observed.track, link, observed.x), observed.whiten)
+        norm = np.linalg.norm(r, axis=1)
+        return _track_medians(observed.track, np.where(np.isfinite(norm), norm, np.inf), n_tracks)
+
+    mine = medians(state, observed.link)  # the adjusted points on their own links
+    best_other = np.full(n_tracks, np.inf)
+    for link in range(len(tree)):
+        xyz, _ = triangulate_tracks(rays, np.where((own >= 0) & (own != link), link, -1), poses)
+        other = medians(replace(state, xyz=np.nan_to_num(xyz)), np.full(len(observed.frame), link))
+        best_other = np.fmin(best_other, np.where(own != link, other, np.inf))
+    return (own >= 0) & (mine > 2.0 * scale) & (best_other < ratio * mine)
+
+
+def _track_medians(track, values, n_tracks) -> np.ndarray:
+    """(n_tracks,) median of ``values`` (n,) per track (NaN where a track has none)."""
+    order = np.lexsort((values, track))
+    counts = np.bincount(track, minlength=n_tracks)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    out = np.full(n_tracks, np.nan)
+    has = counts > 0
+    lo = starts[has] + (counts[has] - 1) // 2
+    hi = starts[has] + counts[has] // 2
+    out[has] = 0.5 * (values[order][lo] + values[order][hi])
+    return out
 
 
 def _receding(state: State, candidates, factor: float = 20.0) -> np.ndarray:

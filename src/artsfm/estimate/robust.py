@@ -35,9 +35,7 @@ def outlier_observations(residuals, scale) -> np.ndarray:
 
 
 def outlier_tracks(track, outliers, n_tracks: int, fraction: float = 0.5) -> np.ndarray:
-    """(n_tracks,) bool: tracks with more than ``fraction`` of their observations outliers
-    (a track on the wrong link fits in almost no frame)."""
+    """(n_tracks,) bool: tracks with more than ``fraction`` of their observations outliers."""
     seen = np.bincount(track, minlength=n_tracks)
     bad = np.bincount(track, weights=outliers.astype(float), minlength=n_tracks)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return (seen > 0) & (bad > fraction * seen)
+    return (seen > 0) & (bad > fraction * seen)
