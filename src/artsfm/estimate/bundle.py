@@ -128,12 +128,21 @@ def _adjust(init: Result, observations: Observations, camera: Camera, tree: Kine
     """
     frames = observations.frames
     ref = int(np.searchsorted(frames, init.reference_frame))
-    state, solved, has_point = _state_from(init, frames, observations.track_ids, tree)
-    state = replace(state, rot=np.where(solved[:, None, None], state.rot, np.eye(3)),
-                    trans=np.where(solved[:, None], state.trans, 0.0))
+    state, initialized, has_point = _state_from(init, frames, observations.track_ids, tree)
+    # Frames the initialization could not solve start from their nearest solved neighbour; the
+    # adjustment either pulls them in or they are reported as failed below.
+    known = np.nonzero(initialized)[0]
+    nearest = known[np.argmin(np.abs(np.arange(len(frames))[:, None] - known[None, :]), axis=1)]
+    state = replace(state, rot=state.rot[nearest], trans=state.trans[nearest], angles=state.angles[nearest])
+    frame_row = np.searchsorted(frames, observations.frame)
+    on_link = has_point[observations.track] & (np.array([l in tree.names for l in observations.track_links])[observations.track])
+    counts = np.bincount(frame_row[on_link], minlength=len(frames))
+    solved = counts >= 6 + len(tree) - 1
+    solved[ref] = True
+    failed = {int(f): f"{counts[f]} observations of reconstructed tracks; the frame needs {6 + len(tree) - 1}"
+              for f in np.nonzero(~solved)[0]}
 
     track_link = np.array([tree.names.index(l) if l in tree.names else -1 for l in observations.track_links])
-    frame_row = np.searchsorted(frames, observations.frame)
     keep = solved[frame_row] & has_point[observations.track] & (track_link[observations.track] >= 0)
     x = camera.normalized_from_pixels(observations.uv)
     keep &= np.isfinite(x).all(axis=1)
@@ -146,7 +155,7 @@ def _adjust(init: Result, observations: Observations, camera: Camera, tree: Kine
     behind = int(np.sum(~in_front))
     observed = observed.subset(in_front)
 
-    angle_range = np.ptp(state.angles[solved], axis=0)
+    angle_range = np.ptp(state.angles[initialized], axis=0)
     free_joints = np.arange(len(tree)) > 0
     reasons = [None] * len(tree)
     for i in tree.joints:
@@ -175,6 +184,16 @@ def _adjust(init: Result, observations: Observations, camera: Camera, tree: Kine
             if scale > 0.9 * previous:
                 break
         outlier_obs = robust.outlier_observations(r, scale)
+        # A frame the adjustment could not fit (most of its observations outliers) is dropped.
+        frame_bad = np.bincount(observed.frame, weights=outlier_obs, minlength=len(frames))
+        frame_all = np.bincount(observed.frame, minlength=len(frames))
+        unfit = solved & (frame_bad > 0.5 * np.maximum(frame_all, 1))
+        unfit[ref] = False
+        for f in np.nonzero(unfit)[0]:
+            failed[int(f)] = f"the adjustment does not fit this frame ({int(frame_bad[f])} of {frame_all[f]} observations are outliers)"
+        solved &= ~unfit
+        layout = replace(layout, free_frames=layout.free_frames & solved)
+        outlier_obs |= unfit[observed.frame]
         bad_tracks = robust.outlier_tracks(observed.track, outlier_obs, len(observations.track_ids))
         bad_tracks |= _fits_another_link(state, tree, observed.subset(~outlier_obs), len(observations.track_ids), scale)
     far = _receding(state, layout.free_points & ~bad_tracks)
@@ -194,8 +213,7 @@ def _adjust(init: Result, observations: Observations, camera: Camera, tree: Kine
     diagnostics.update(
         reprojection_rmse_px=float(np.sqrt(np.mean(np.sum(r**2, axis=1)))),
         noise_px=float(np.sqrt(sigma2)),
-        failed_frames=[{"frame": int(frames[f]), "reason": "not solved by the initialization"}
-                       for f in np.nonzero(~solved)[0]],
+        failed_frames=[{"frame": int(frames[f]), "reason": failed[f]} for f in sorted(failed)],
         outlier_tracks=[observations.track_ids[t] for t in np.nonzero(bad_tracks)[0]],
         depth_not_observable=[observations.track_ids[t] for t in np.nonzero(far)[0]],
         outlier_observations=int(np.sum(outlier_obs & ~bad_tracks[observed.track])) + behind,

@@ -1,0 +1,156 @@
+"""Articulated bundle adjustment: Jacobian, exactness, robustness, uncertainty."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from artsfm.estimate import bundle, bundle_model as bm, robust
+from artsfm.estimate.bundle import BundleOptions, reconstruct_ba
+from artsfm.estimate.paper import reconstruct_paper
+from artsfm.evaluate import evaluate
+from artsfm.geometry import so3
+from artsfm.model import KinematicTree
+from artsfm.simulate import SceneConfig, simulate_paper, simulate_scene
+
+
+def _random_problem(seed):
+    rng = np.random.default_rng(seed)
+    tree = KinematicTree.from_parent_names([("b", None), ("a", "b"), ("c", "a"), ("d", "b")])
+    n_frames, n_points = 4, 10
+    axes = rng.normal(size=(4, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    state = bm.State(rot=so3.exp(0.2 * rng.normal(size=(n_frames, 3))), trans=0.2 * rng.normal(size=(n_frames, 3)),
+                     angles=0.5 * rng.normal(size=(n_frames, 4)), axes=axes,
+                     points_on_axis=0.5 * rng.normal(size=(4, 3)) + [0, 0, 5], xyz=rng.normal(size=(n_points, 3)) + [0, 0, 5])
+    layout = bm.Layout(tree, np.array([False, True, True, True]), np.array([False, True, True, True]), np.ones(n_points, bool))
+    n = 30
+    obs = (rng.integers(0, n_frames, n), rng.integers(0, n_points, n), rng.integers(0, 4, n), 0.1 * rng.normal(size=(n, 2)))
+    whiten = np.tile(np.array([[500.0, 3.0], [0.0, 510.0]]), (n, 1, 1))
+    return tree, state, layout, obs, whiten
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_jacobian_matches_central_differences(seed):
+    tree, state, layout, obs, whiten = _random_problem(seed)
+    _, jf, jj, jp = bm.jacobian_blocks(state, layout, obs, whiten)
+    fs, nf, nj = layout.frame_size, layout.n_frames, layout.n_joint_params
+    slot = layout.frame_slot()
+    n = len(obs[0])
+    jac = np.zeros((2 * n, nf * fs + nj + 3 * layout.n_points))
+    for o in range(n):
+        rows = slice(2 * o, 2 * o + 2)
+        if slot[obs[0][o]] >= 0:
+            jac[rows, slot[obs[0][o]] * fs:(slot[obs[0][o]] + 1) * fs] = jf[o]
+        jac[rows, nf * fs:nf * fs + nj] = jj[o]
+        p = nf * fs + nj + 3 * obs[1][o]
+        jac[rows, p:p + 3] = jp[o]
+    h = 1e-6
+
+    def f(d):
+        return bm.residuals(bm.retract(state, layout, d), tree, obs, whiten).ravel()
+
+    num = np.stack([(f(e) - f(-e)) / (2 * h) for e in np.eye(jac.shape[1]) * h], axis=1)
+    np.testing.assert_allclose(jac, num, atol=1e-6 * np.abs(num).max())
+
+
+def test_robust_helpers():
+    rng = np.random.default_rng(0)
+    r = rng.normal(scale=2.0, size=(20000, 2))
+    assert robust.noise_scale(r) == pytest.approx(2.0, rel=0.03)
+    track = np.repeat(np.arange(4), 5)
+    out = np.zeros(20, bool)
+    out[15:18] = True  # track 3: 3 of 5 outliers
+    np.testing.assert_array_equal(robust.outlier_tracks(track, out, 5), [False, False, False, True, False])
+    values = np.array([3.0, 1.0, 2.0, 10.0, 4.0, 0.5])
+    np.testing.assert_allclose(bundle._track_medians(np.array([0, 0, 0, 1, 1, 2]), values, 4), [2.0, 7.0, 0.5, np.nan])
+
+
+@pytest.mark.parametrize("scene", ["paper", "chain", "tree"])
+def test_noise_free_scenes_are_recovered_exactly(scene):
+    sc = {"paper": lambda: simulate_paper(0, structure_noise_px=0.0, motion_noise_px=0.0),
+          "chain": lambda: simulate_scene(SceneConfig(n_links=3, noise_px=0.0), 0),
+          "tree": lambda: simulate_scene(SceneConfig(n_links=5, topology="tree", noise_px=0.0, n_frames=10), 1)}[scene]()
+    result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
+    assert result.ok, result.message
+    ev = evaluate(result, sc.truth)
+    assert not ev.missing_frames
+    assert np.deg2rad(ev.angle_rmse_deg) < 1e-7
+    assert max(j.axis_error_deg for j in ev.joints) < 1e-5
+    assert result.diagnostics["outlier_observations"] == 0
+    assert result.diagnostics["reprojection_rmse_px"] < 1e-6
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_bundle_adjustment_beats_the_paper_method_on_its_protocol(seed):
+    sc = simulate_paper(seed)
+    ba = evaluate(reconstruct_ba(sc.observations, sc.camera, sc.tree), sc.truth)
+    paper = evaluate(reconstruct_paper(sc.observations, sc.camera, sc.tree), sc.truth)
+    assert ba.angle_rmse_deg < paper.angle_rmse_deg
+
+
+def _perturbed_truth(sc, seed):
+    """The truth moved off by a few degrees and percent: a start inside the right basin."""
+    rng = np.random.default_rng(seed)
+    truth = sc.truth
+    axes = truth.joint_axis.copy()
+    axes[1:] = np.einsum("lij,lj->li", so3.exp(0.03 * rng.normal(size=(len(axes) - 1, 3))), axes[1:])
+    return replace(truth, joint_axis=axes,
+                   angles=truth.angles + np.where(np.arange(len(truth.frames))[:, None] > 0, 0.03, 0.0),
+                   points=truth.points * (1 + 0.02 * rng.normal(size=truth.points.shape)))
+
+
+def test_gross_outliers_are_found_and_do_not_pull_the_solution():
+    clean = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, points_per_link=20), 3)
+    dirty = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, points_per_link=20, outlier_fraction=0.1), 3)
+    options = BundleOptions()
+    r_clean, _ = bundle._adjust(_perturbed_truth(clean, 0), clean.observations, clean.camera, clean.tree, options)
+    r_dirty, _ = bundle._adjust(_perturbed_truth(dirty, 0), dirty.observations, dirty.camera, dirty.tree, options)
+    injected = int(dirty.outlier.sum())
+    found = r_dirty.diagnostics["outlier_observations"]
+    assert 0.8 * injected <= found <= 1.3 * injected
+    e_clean, e_dirty = evaluate(r_clean, clean.truth), evaluate(r_dirty, dirty.truth)
+    assert e_dirty.angle_rmse_deg < 2.0 * e_clean.angle_rmse_deg + 0.2
+
+
+def test_angle_uncertainty_is_calibrated():
+    """About 68% of the angle errors inside one standard deviation (Gaussian noise, from a start
+    in the right basin so the test is about the covariance, not the initialization)."""
+    z = []
+    for seed in range(4):
+        sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, points_per_link=15), 10 + seed)
+        result, _ = bundle._adjust(_perturbed_truth(sc, seed), sc.observations, sc.camera, sc.tree,
+                                   BundleOptions(robust=False))
+        ev = evaluate(result, sc.truth)
+        sign = np.array([-1.0 if j.flipped else 1.0 for j in ev.joints])
+        moving = np.arange(1, len(result.frames))
+        err = result.angles[moving, 1:] * sign - sc.truth.angles[moving, 1:]
+        z.append((err / result.angles_std[moving, 1:]).ravel())
+    inside = np.mean(np.abs(np.concatenate(z)) < 1.0)
+    assert 0.5 < inside < 0.85
+
+
+def test_a_joint_that_never_moves_is_reported_undetermined():
+    sc = simulate_scene(SceneConfig(n_links=3, noise_px=0.5), 2)
+    truth = sc.truth
+    frozen = truth.angles.copy()
+    frozen[:, 2] = 0.0
+    # re-render the observations with the last joint frozen
+    from artsfm.observations import Observations
+
+    still = replace(truth, angles=frozen)
+    poses = still.link_poses()
+    frames, uv = sc.observations.dense()
+    link = truth.point_links
+    g = poses[:, link]
+    y = np.einsum("fpij,pj->fpi", g[..., :3, :3], truth.points) + g[..., :3, 3]
+    rng = np.random.default_rng(0)
+    uv_new = sc.camera.project(y) + rng.normal(scale=0.5, size=y.shape[:2] + (2,))
+    order = [sc.observations.track_ids.index(t) for t in truth.point_tracks]
+    dense = np.full_like(uv, np.nan)
+    dense[:, order] = np.where(np.isfinite(uv[:, order]), uv_new, np.nan)
+    obs = Observations.from_dense(frames, dense, sc.observations.track_ids, sc.observations.track_links)
+    result, _ = bundle._adjust(still, obs, sc.camera, sc.tree, BundleOptions())
+    assert np.isnan(result.joint_axis[2]).all()
+    assert "not determined" in result.joint_reason[2]
+    assert np.isfinite(result.joint_axis[1]).all()
