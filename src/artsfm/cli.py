@@ -7,11 +7,13 @@ line or key); 1 the estimation failed as a whole. No result file is written unle
 from __future__ import annotations
 
 import functools
+import math
 import sys
 from pathlib import Path
 
 import click
 from rich.console import Console
+from rich.markup import escape
 
 from .errors import InputError
 
@@ -36,7 +38,88 @@ def _exits(command):
     return wrapper
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+class _UsageLine(click.ClickException):
+    """A usage error (unknown option, bad or missing value) as the one stderr line of the spec."""
+
+    exit_code = EXIT_BAD_INPUT
+
+    def show(self, file=None):
+        click.echo(f"artsfm: error: {self.format_message()}", err=True)
+
+
+def _usage_line(error: click.UsageError) -> _UsageLine:
+    text = " ".join(error.format_message().split())
+    if error.ctx is not None:
+        text += f" (see '{error.ctx.command_path} --help')"
+    return _UsageLine(text)
+
+
+class _Group(click.Group):
+    """click.Group whose usage errors are one line on stderr, exit status 2 (not click's usage block)."""
+
+    def make_context(self, *args, **kwargs):
+        try:
+            return super().make_context(*args, **kwargs)
+        except click.exceptions.NoArgsIsHelpError:
+            raise
+        except click.UsageError as error:
+            raise _usage_line(error) from None
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except click.exceptions.NoArgsIsHelpError:
+            raise
+        except click.UsageError as error:
+            raise _usage_line(error) from None
+
+
+def _options(*options):
+    """One decorator applying several click options (in the order listed in --help)."""
+
+    def apply(command):
+        for option in reversed(options):
+            command = option(command)
+        return command
+
+    return apply
+
+
+# Input readers beyond observations.csv / camera.json (docs/formats.md).
+_input_options = _options(
+    click.option("--link-names", default=None, metavar="A,B,C",
+                 help="tracks.npz with integer labels: the link name of label 0, 1, 2, ... (comma-separated)."),
+    click.option("--colmap-camera-id", type=int, default=None, metavar="INT",
+                 help="COLMAP cameras.txt with several cameras: the CAMERA_ID to use."),
+)
+
+# One metric fact fixes the global scale (artsfm.scale.apply_metric_scale).
+_scale_options = _options(
+    click.option("--scale-track-distance", nargs=3, type=(str, str, float), default=None,
+                 metavar="A B METRES", help="Metric scale: tracks A and B are METRES apart (at the reference frame)."),
+    click.option("--scale-link-length", nargs=2, type=(str, float), default=None, metavar="LINK METRES",
+                 help="Metric scale: LINK is METRES long (joint point to its child's joint point; "
+                      "for a leaf link the extent of its points)."),
+    click.option("--scale-depth", type=float, default=None, metavar="METRES",
+                 help="Metric scale: the median depth of the points at the reference frame is METRES."),
+)
+
+# Exports of the result (artsfm.io: write_urdf, write_angles_csv, write_ply, write_bvh).
+_export_options = _options(
+    click.option("--urdf", type=click.Path(path_type=Path), default=None, metavar="FILE",
+                 help="Write the kinematic tree as URDF."),
+    click.option("--angles-csv", type=click.Path(path_type=Path), default=None, metavar="FILE",
+                 help="Write the joint angles as CSV (frame,joint,angle_deg,std_deg)."),
+    click.option("--ply", type=click.Path(path_type=Path), default=None, metavar="FILE",
+                 help="Write the 3D points as a PLY point cloud, coloured by link."),
+    click.option("--bvh", type=click.Path(path_type=Path), default=None, metavar="FILE",
+                 help="Write the motion as BVH (y up)."),
+    click.option("--bvh-fps", type=float, default=30.0, show_default=True,
+                 help="Frame rate of the BVH file (frames per second)."),
+)
+
+
+@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(package_name="artsfm")
 def main():
     """Articulated structure-from-motion from one calibrated camera.
@@ -48,6 +131,8 @@ def main():
       artsfm reconstruct scene/observations.csv --camera scene/camera.json \\
           --model scene/model.json --output result.json --report report/
       artsfm evaluate result.json scene/truth.json
+      artsfm validate tracks.npz --camera cameras.txt --link-names base,upper,fore
+      artsfm export result.json --urdf arm.urdf --scale-depth 0.8
     """
 
 
@@ -103,7 +188,7 @@ def simulate(outdir, scenario, seed, n_frames, n_links, points_per_link, noise_p
 @main.command()
 @click.argument("observations", type=click.Path(path_type=Path))
 @click.option("--camera", required=True, type=click.Path(path_type=Path),
-              help="camera.json or an OpenCV calibration file (YAML/JSON).")
+              help="camera.json, an OpenCV calibration file (YAML/JSON) or a COLMAP cameras.txt.")
 @click.option("--model", type=click.Path(path_type=Path), default=None,
               help="model.json; without it the topology is found from the motion.")
 @click.option("--output", "-o", required=True, type=click.Path(path_type=Path), help="result.json to write.")
@@ -117,26 +202,44 @@ def simulate(outdir, scenario, seed, n_frames, n_links, points_per_link, noise_p
 @click.option("--truth", type=click.Path(path_type=Path), default=None,
               help="A truth.json to show beside the estimate in the report.")
 @click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors.")
+@_input_options
+@_scale_options
+@_export_options
 @_exits
-def reconstruct(observations, camera, model, output, method, reference_frame, structure_frame, report_dir, truth, quiet):
+def reconstruct(observations, camera, model, output, method, reference_frame, structure_frame, report_dir, truth, quiet,
+                link_names, colmap_camera_id, scale_track_distance, scale_link_length, scale_depth,
+                urdf, angles_csv, ply, bvh, bvh_fps):
     """Recover joints, motion and 3D points from point tracks.
+
+    OBSERVATIONS is an observations.csv or a tracks.npz of a dense point tracker; --camera a
+    camera.json, an OpenCV/ROS calibration file or a COLMAP cameras.txt. A --scale-... fact makes
+    the result metric; the export flags also write URDF, angles CSV, PLY and BVH files. Nothing is
+    written unless the reconstruction succeeded and every fact and export checked out.
 
     \b
     Examples:
       artsfm reconstruct obs.csv --camera camera.json --model model.json -o result.json
       artsfm reconstruct obs.csv --camera calib.yaml -o result.json --report figures/
+      artsfm reconstruct tracks.npz --link-names base,upper,fore --camera sparse/cameras.txt \\
+          --model model.json -o result.json --scale-link-length upper 0.30 --urdf arm.urdf --bvh arm.bvh
     """
     from . import io
     from .pipeline import reconstruct as run
 
     if output.is_dir():
         raise InputError(str(output), "--output", "is a directory; needs the name of the result file")
-    obs = io.read_observations(observations)
-    cam = io.read_camera(camera)
+    targets = _export_targets(output, urdf=urdf, angles_csv=angles_csv, ply=ply, bvh=bvh,
+                              inputs=[(observations, "the observations"), (camera, "the camera file"),
+                                      (model, "the model file"), (truth, "the truth file")])
+    frame_time = _frame_time(bvh_fps)
+    fact = _scale_fact(scale_track_distance, scale_link_length, scale_depth)
+    obs = _read_observations(observations, link_names)
+    cam = _read_camera(camera, colmap_camera_id)
     tree = None
     if model is not None:
         tree = io.read_model(model)
         io.check_observations_against_model(obs, tree, observations, model)
+    _check_fact_names(fact, obs.track_ids, tree.names if tree is not None else obs.link_names, observations)
     truth_result = io.read_result(truth) if truth is not None else None
     with _err.status("reconstructing", spinner="dots") if not quiet else _nothing():
         result = run(obs, cam, tree, method=method, reference_frame=reference_frame,
@@ -144,10 +247,14 @@ def reconstruct(observations, camera, model, output, method, reference_frame, st
     if not result.ok:
         click.echo(f"artsfm: estimation failed: {result.message}", err=True)
         sys.exit(EXIT_FAILED)
+    result = _apply_scale(result, fact)
+    _check_exports(result, targets)
     output.parent.mkdir(parents=True, exist_ok=True)
     io.write_result(output, result)
+    _write_exports(result, targets, frame_time)
     if not quiet:
         _summary(result, output)
+        _export_summary(result, fact, targets)
     if report_dir is not None:
         from .report import write_figures
 
@@ -171,6 +278,85 @@ def evaluate(result, truth):
     from .evaluate import evaluate as run, evaluation_table
 
     _print_evaluation(evaluation_table(run(io.read_result(result), io.read_result(truth))))
+
+
+@main.command("export")
+@click.argument("result_path", metavar="RESULT", type=click.Path(path_type=Path))
+@_export_options
+@_scale_options
+@click.option("--output", "-o", type=click.Path(path_type=Path), default=None, metavar="FILE",
+              help="Also write the (scaled) result as result.json.")
+@click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors.")
+@_exits
+def export(result_path, urdf, angles_csv, ply, bvh, bvh_fps, scale_track_distance, scale_link_length, scale_depth,
+           output, quiet):
+    """Export a result.json as URDF, angles CSV, PLY or BVH, optionally in metres.
+
+    Every export and the --scale-... fact are checked before any file is written.
+
+    \b
+    Examples:
+      artsfm export result.json --urdf arm.urdf --angles-csv angles.csv --ply points.ply --bvh arm.bvh
+      artsfm export result.json --scale-track-distance 3 17 0.25 --urdf arm.urdf -o result_m.json
+    """
+    from . import io
+
+    if output is not None and output.is_dir():
+        raise InputError(str(output), "--output", "is a directory; needs the name of the result file")
+    targets = _export_targets(output, urdf=urdf, angles_csv=angles_csv, ply=ply, bvh=bvh,
+                              inputs=[(result_path, "the result read")])
+    if not targets and output is None:
+        raise InputError(str(result_path), None, "nothing to do; give --urdf, --angles-csv, --ply or --bvh "
+                                                 "(or --output with a --scale-... fact)")
+    frame_time = _frame_time(bvh_fps)
+    fact = _scale_fact(scale_track_distance, scale_link_length, scale_depth)
+    result = _apply_scale(io.read_result(result_path), fact)
+    _check_exports(result, targets)
+    if output is not None:
+        output.parent.mkdir(parents=True, exist_ok=True)
+        io.write_result(output, result)
+    _write_exports(result, targets, frame_time)
+    if not quiet:
+        _export_summary(result, fact, targets + ([("--output", output)] if output is not None else []))
+
+
+@main.command()
+@click.argument("observations", type=click.Path(path_type=Path))
+@click.option("--camera", required=True, type=click.Path(path_type=Path),
+              help="camera.json, an OpenCV calibration file (YAML/JSON) or a COLMAP cameras.txt.")
+@click.option("--model", type=click.Path(path_type=Path), default=None, help="model.json (optional).")
+@click.option("--reference-frame", type=int, default=None, help="Default: the smallest frame index.")
+@_input_options
+@_exits
+def validate(observations, camera, model, reference_frame, link_names, colmap_camera_id):
+    """Check the inputs of a reconstruction and summarize the tracks, without reconstructing.
+
+    Reads OBSERVATIONS (observations.csv or tracks.npz), the camera and the model as 'artsfm
+    reconstruct' would, prints the frames, tracks per link, observations and visibility per frame
+    and what would be too few for which method. Exit status 0 if a reconstruction can run, 2 with
+    one line on stderr if not.
+
+    \b
+    Examples:
+      artsfm validate scene/observations.csv --camera scene/camera.json --model scene/model.json
+      artsfm validate tracks.npz --link-names base,upper,fore --camera sparse/cameras.txt
+    """
+    from . import io
+    from .inspect import summarize
+    from .pipeline import check_inputs
+
+    obs = _read_observations(observations, link_names)
+    cam = _read_camera(camera, colmap_camera_id)
+    tree = None
+    if model is not None:
+        tree = io.read_model(model)
+        io.check_observations_against_model(obs, tree, observations, model)
+    summary = summarize(obs, tree, camera=cam, reference_frame=reference_frame)
+    _print_inputs(summary, observations)
+    check_inputs(obs, tree, reference_frame, source=str(observations))
+    for item in summary["too_few"]:
+        if item["fatal"]:
+            raise InputError(str(observations), None, f"{item['check']}: needs {item['need']}; {item['effect']}")
 
 
 @main.command()
@@ -207,6 +393,209 @@ def demo(outdir, seed):
     _summary(result, output)
     figures = write_figures(result, scene.observations, scene.camera, outdir / "figures", truth=scene.truth)
     _err.print(f"figures: {', '.join(str(p) for p in figures)}")
+
+
+# ---------------------------------------------------------------------------------------------
+# Readers, metric scale and exports shared by reconstruct, export and validate
+
+
+def _read_observations(path: Path, link_names: str | None):
+    """observations.csv, or tracks.npz for a path ending in .npz (with --link-names)."""
+    from . import io
+
+    if path.suffix.lower() == ".npz":
+        names = None
+        if link_names is not None:
+            names = [name.strip() for name in link_names.split(",")]
+            if not all(names):
+                raise InputError("--link-names", None, f"{link_names!r} has an empty name; needs names "
+                                                       "separated by commas, e.g. base,upper,fore")
+        return io.read_tracks_npz(path, link_names=names)
+    if link_names is not None:
+        raise InputError("--link-names", None, f"names the integer labels of a tracks.npz; {path} is read as "
+                                               "observations.csv, whose links are named in its 'link' column")
+    return io.read_observations(path)
+
+
+def _read_camera(path: Path, camera_id: int | None):
+    """camera.json / OpenCV / ROS calibration, or a COLMAP cameras.txt (.txt; .bin is refused)."""
+    from . import io
+
+    if path.suffix.lower() in (".txt", ".bin"):
+        return io.read_colmap_camera(path, camera_id)
+    if camera_id is not None:
+        raise InputError("--colmap-camera-id", None, f"chooses a camera of a COLMAP cameras.txt; {path} is "
+                                                     "not one (a .txt file)")
+    return io.read_camera(path)
+
+
+def _scale_fact(track_distance, link_length, depth) -> tuple[str, dict] | None:
+    """The one metric fact of the --scale-... flags: (flag, keyword arguments of apply_metric_scale)."""
+    given = [(flag, value) for flag, value in (("--scale-track-distance", track_distance),
+                                               ("--scale-link-length", link_length),
+                                               ("--scale-depth", depth)) if value is not None]
+    if not given:
+        return None
+    if len(given) > 1:
+        raise InputError(given[0][0], None, f"give one metric fact; got {' and '.join(f for f, _ in given)}")
+    (flag, value), = given
+    metres = value if flag == "--scale-depth" else value[-1]
+    if not (math.isfinite(metres) and metres > 0):
+        raise InputError(flag, None, f"the length must be a positive number of metres; got {metres!r}")
+    if flag == "--scale-track-distance":
+        return flag, {"track_distance": (value[0], value[1], metres)}
+    if flag == "--scale-link-length":
+        return flag, {"link_length": (value[0], metres)}
+    return flag, {"reference_depth": metres}
+
+
+def _check_fact_names(fact, track_ids, link_names, observations) -> None:
+    """Before a reconstruction: the tracks or link that a metric fact names exist in the input."""
+    if fact is None:
+        return
+    flag, kwargs = fact
+    if "track_distance" in kwargs:
+        for track in kwargs["track_distance"][:2]:
+            if track not in track_ids:
+                raise InputError(flag, None, f"track '{track}' is not a track of {observations}")
+    if "link_length" in kwargs and kwargs["link_length"][0] not in link_names:
+        raise InputError(flag, None, f"link '{kwargs['link_length'][0]}' is not a link; the links are "
+                                     f"{', '.join(link_names)}")
+
+
+def _apply_scale(result, fact):
+    if fact is None:
+        return result
+    from .scale import apply_metric_scale
+
+    flag, kwargs = fact
+    return apply_metric_scale(result, source=flag, **kwargs)
+
+
+_WRITERS = {"--urdf": "write_urdf", "--angles-csv": "write_angles_csv", "--ply": "write_ply", "--bvh": "write_bvh"}
+
+
+def _export_targets(output, *, urdf, angles_csv, ply, bvh, inputs=()) -> list[tuple[str, Path]]:
+    """(flag, path) of every export asked for; none a folder, none the same file as another.
+
+    inputs: (path, what) of the files read, which an export must not overwrite
+    """
+    targets = [(flag, path) for flag, path in (("--urdf", urdf), ("--angles-csv", angles_csv), ("--ply", ply),
+                                               ("--bvh", bvh)) if path is not None]
+    taken = {Path(path).resolve(): what for path, what in inputs if path is not None}
+    if output is not None:
+        taken[Path(output).resolve()] = "the --output file"
+    for flag, path in targets:
+        if path.is_dir():
+            raise InputError(str(path), flag, "is a directory; needs the name of the file to write")
+        key = path.resolve()
+        if key in taken:
+            raise InputError(str(path), flag, f"is also {taken[key]}; needs a file of its own")
+        taken[key] = flag
+    return targets
+
+
+def _frame_time(fps: float) -> float:
+    if not (math.isfinite(fps) and fps > 0):
+        raise InputError("--bvh-fps", None, f"must be a positive number of frames per second; got {fps!r}")
+    return 1.0 / fps
+
+
+def _check_exports(result, targets) -> None:
+    """Raise InputError if any export would fail, before anything is written."""
+    from . import io
+    from .io.exports import check_result
+
+    for flag, path in targets:
+        if flag == "--urdf":
+            io.urdf_text(result, source=str(path))
+        else:
+            check_result(result, str(path))
+
+
+def _write_exports(result, targets, frame_time: float) -> None:
+    from . import io
+
+    for flag, path in targets:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        writer = getattr(io, _WRITERS[flag])
+        if flag == "--bvh":
+            writer(path, result, frame_time=frame_time)
+        else:
+            writer(path, result)
+
+
+def _export_summary(result, fact, targets) -> None:
+    if fact is not None:
+        factor = result.diagnostics.get("metric_scale_factor", float("nan"))
+        _err.print(f"scale: {escape(result.scale_gauge)} (lengths x {factor:.6g})")
+    if targets:
+        _err.print("wrote " + ", ".join(f"{flag[2:]} {escape(str(path))}" for flag, path in targets))
+
+
+def _print_inputs(summary: dict, observations: Path) -> None:
+    """The summary of artsfm.inspect.summarize as rich tables on stdout."""
+    from rich.table import Table
+
+    frames, tracks = summary["frames"], summary["tracks"]
+    per_frame, visible = summary["observations_per_frame"], summary["visibility"]
+    overview = Table(title=f"Inputs: {escape(str(observations))}", show_header=False)
+    overview.add_column("item")
+    overview.add_column("value")
+    overview.add_row("frames", f"{frames['count']} (first {frames['first']}, last {frames['last']}, "
+                               f"reference {frames['reference']}"
+                               + (f", {frames['gaps']} missing in between" if frames["gaps"] else "") + ")")
+    overview.add_row("tracks", f"{tracks['count']} ({tracks['unlabelled']} without a link), "
+                               f"{tracks['observations']} observations")
+    overview.add_row("observations per frame", _min_median_max(per_frame))
+    overview.add_row("visibility (tracks seen per frame)", _min_median_max(visible, percent=True))
+    if "outside_image" in summary:
+        overview.add_row("observations outside the image", str(summary["outside_image"]))
+    _out.print(overview)
+
+    links = Table(title="Tracks per link")
+    for col in ("link", "tracks", "per frame (min / median / max)", "frames without a track"):
+        links.add_column(col, justify="right" if col == "tracks" else "left")
+    for link in summary["links"]:
+        links.add_row(escape(link["name"]), str(link["tracks"]), _min_median_max(link["per_frame"]),
+                      _frame_list(link["frames_without"]) or "none")
+    _out.print(links)
+
+    if not summary["too_few"]:
+        _out.print("Too few: nothing; enough for every method (paper, ba, opencv).")
+        return
+    short = Table(title="Too few")
+    for col in ("check and where", "methods", "needs", "then"):
+        short.add_column(col)
+    for item in summary["too_few"]:
+        links, frames = item.get("links"), item.get("frames")
+        where = (("link " if len(links or ()) == 1 else "links ") + ", ".join(links) if links else "") \
+            + (" in " if links and frames else "") + ("frames " + _frame_list(frames) if frames else "")
+        style = "bold red" if item["fatal"] else "yellow"
+        short.add_row(f"[{style}]{escape(item['check'])}[/]\n" + escape(where), escape(item["methods"]),
+                      escape(item["need"]), f"[{style}]{escape(item['effect'])}[/]")
+    _out.print(short)
+
+
+def _min_median_max(stats: dict, percent: bool = False) -> str:
+    def text(x):
+        if x is None:
+            return "-"
+        return f"{100 * x:.0f}%" if percent else (f"{x:g}")
+
+    return " / ".join(text(stats[k]) for k in ("min", "median", "max"))
+
+
+def _frame_list(frames: list[int]) -> str:
+    """Frames as ranges: [2, 3, 4, 7] -> '2-4, 7'."""
+    parts, start = [], None
+    for k, f in enumerate(frames):
+        if start is None:
+            start = f
+        if k + 1 == len(frames) or frames[k + 1] != f + 1:
+            parts.append(str(start) if start == f else f"{start}-{f}")
+            start = None
+    return ", ".join(parts)
 
 
 def _summary(result, output):
