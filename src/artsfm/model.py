@@ -82,6 +82,18 @@ class KinematicTree:
     def children(self, i: int) -> list[int]:
         return [c for c, p in enumerate(self.parents) if p == i]
 
+    def moved_by(self) -> np.ndarray:
+        """(L, L) bool: [i, k] is True where joint k moves link i (k on the path from the base to i)."""
+        moves = np.zeros((len(self.names), len(self.names)), bool)
+        for i in range(len(self.names)):
+            moves[i, self.path(i)] = True
+        return moves
+
+    def link_indices(self, labels) -> np.ndarray:
+        """(n,) index of each link name in ``labels``, -1 for None or a name the tree lacks."""
+        index = {n: i for i, n in enumerate(self.names)}
+        return np.array([index.get(l, -1) for l in labels], dtype=np.int64)
+
     @property
     def joints(self) -> range:
         """Indices of the links that have a joint to their parent (all but the base)."""

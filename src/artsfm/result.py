@@ -57,6 +57,16 @@ class Result:
         if self.joint_reason is None:
             self.joint_reason = (None,) * len(self.tree)
 
+    @classmethod
+    def failure(cls, tree: KinematicTree, reference_frame: int, message: str, diagnostics: dict | None = None,
+                scale_gauge: str = SCALE_GAUGE) -> "Result":
+        """A failed estimation: no structure, no frames, the reason in ``message``."""
+        nan = np.full((len(tree), 3), np.nan)
+        return cls(tree=tree, reference_frame=int(reference_frame), scale_gauge=scale_gauge, joint_axis=nan,
+                   joint_point=nan.copy(), frames=np.zeros(0, np.int64), base_rotation=np.zeros((0, 3, 3)),
+                   base_translation=np.zeros((0, 3)), angles=np.zeros((0, len(tree))), status="failed",
+                   message=message, diagnostics=dict(diagnostics or {}))
+
     @property
     def ok(self) -> bool:
         return self.status == "ok"

@@ -59,7 +59,7 @@ def test_eq26_jacobian_matches_finite_differences_on_a_branching_tree(seed):
     points = rng.normal(size=(4, 3))
     link = rng.integers(0, 4, size=20)
     ref, cur = random_rays(rng, 20), random_rays(rng, 20)
-    moves = eqs.ancestors_matrix(tree)
+    moves = tree.moved_by()
     rot = so3.exp(rng.normal(size=3))
     x = 0.4 * rng.normal(size=9)
     _, jac = eqs.eq26(x, tree, axes, points, rot, ref, cur, link, moves)

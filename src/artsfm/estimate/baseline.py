@@ -241,22 +241,6 @@ def joint_points(tree: KinematicTree, rotation, translation, axes):
 
 
 def _failed(tree: KinematicTree, ref, message: str, start: float, failed_frames=()) -> Result:
-    n = len(tree)
-    return Result(
-        tree=tree,
-        reference_frame=-1 if ref is None else int(ref),
-        scale_gauge=GAUGE_UNIT,
-        joint_axis=np.full((n, 3), np.nan),
-        joint_point=np.full((n, 3), np.nan),
-        frames=np.zeros(0, dtype=np.int64),
-        base_rotation=np.zeros((0, 3, 3)),
-        base_translation=np.zeros((0, 3)),
-        angles=np.zeros((0, n)),
-        status="failed",
-        message=message,
-        diagnostics={
-            "method": METHOD,
-            "runtime_s": time.perf_counter() - start,
-            "failed_frames": list(failed_frames),
-        },
-    )
+    return Result.failure(tree, -1 if ref is None else ref, message, {
+        "method": METHOD, "runtime_s": time.perf_counter() - start, "failed_frames": list(failed_frames)},
+        scale_gauge=GAUGE_UNIT)

@@ -21,11 +21,10 @@ import numpy as np
 from ..camera import Camera
 from ..model import KinematicTree
 from ..observations import Observations
-from ..result import Result
+from ..result import SCALE_GAUGE, Result
 from . import robust
 from .bundle_model import Layout, State, depths, residuals
 from .bundle_solver import Observed, Problem, levenberg_marquardt
-from ..result import SCALE_GAUGE
 from .initialize import initialize
 from .paper import reconstruct_paper
 from .triangulate import triangulate_tracks
@@ -99,12 +98,8 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
     done = [(cost, name, result) for name, result, cost in attempts if result is not None]
     if not done:
         why = "; ".join(f"{name}: {why}" for name, _, why in attempts)
-        return Result(tree=tree, reference_frame=int(observations.frames[0] if reference_frame is None else reference_frame),
-                      scale_gauge=SCALE_GAUGE, joint_axis=np.full((len(tree), 3), np.nan),
-                      joint_point=np.full((len(tree), 3), np.nan), frames=np.zeros(0, np.int64),
-                      base_rotation=np.zeros((0, 3, 3)), base_translation=np.zeros((0, 3)),
-                      angles=np.zeros((0, len(tree))), status="failed",
-                      message=f"no initialization: {why}", diagnostics={"method": "ba"})
+        ref_frame = observations.frames[0] if reference_frame is None else reference_frame
+        return Result.failure(tree, ref_frame, f"no initialization: {why}", {"method": "ba"})
     cost, name, result = min(done, key=lambda d: d[0])
     result.diagnostics["initialization"] = name
     result.diagnostics["initializations_tried"] = [n for n, _, _ in attempts]
@@ -135,14 +130,14 @@ def _adjust(init: Result, observations: Observations, camera: Camera, tree: Kine
     nearest = known[np.argmin(np.abs(np.arange(len(frames))[:, None] - known[None, :]), axis=1)]
     state = replace(state, rot=state.rot[nearest], trans=state.trans[nearest], angles=state.angles[nearest])
     frame_row = np.searchsorted(frames, observations.frame)
-    on_link = has_point[observations.track] & (np.array([l in tree.names for l in observations.track_links])[observations.track])
+    track_link = tree.link_indices(observations.track_links)
+    on_link = has_point[observations.track] & (track_link[observations.track] >= 0)
     counts = np.bincount(frame_row[on_link], minlength=len(frames))
     solved = counts >= 6 + len(tree) - 1
     solved[ref] = True
     failed = {int(f): f"{counts[f]} observations of reconstructed tracks; the frame needs {6 + len(tree) - 1}"
               for f in np.nonzero(~solved)[0]}
 
-    track_link = np.array([tree.names.index(l) if l in tree.names else -1 for l in observations.track_links])
     keep = solved[frame_row] & has_point[observations.track] & (track_link[observations.track] >= 0)
     x = camera.normalized_from_pixels(observations.uv)
     keep &= np.isfinite(x).all(axis=1)
@@ -208,8 +203,13 @@ def _adjust(init: Result, observations: Observations, camera: Camera, tree: Kine
     dof = max(r.size - n_params, 1)
     sigma2 = float(np.sum(r**2) / dof)
     cov_struct, cov_frame = final.covariance(state)
+    seen = np.zeros((len(frames), len(tree)), bool)
+    seen[final.observed.frame, final.observed.link] = True
+    observable = (seen.astype(int) @ tree.moved_by().astype(int)) > 0
+    observable[:, 0] = True
+    observable[ref] = True
     result = _assemble(state, layout, solved, frames, ref, observations, track_link, reasons, sigma2,
-                       cov_struct, cov_frame)
+                       cov_struct, cov_frame, observable)
     diagnostics.update(
         reprojection_rmse_px=float(np.sqrt(np.mean(np.sum(r**2, axis=1)))),
         noise_px=float(np.sqrt(sigma2)),
@@ -276,8 +276,12 @@ def _receding(state: State, candidates, factor: float = 20.0) -> np.ndarray:
     return candidates & ~((z > median / factor) & (z < median * factor))
 
 
-def _assemble(state, layout, solved, frames, ref, observations, track_link, reasons, sigma2, cov_struct, cov_frame):
-    """Result in the spec's gauge (median point depth 1) with canonical joint points and stds."""
+def _assemble(state, layout, solved, frames, ref, observations, track_link, reasons, sigma2, cov_struct, cov_frame,
+              observable):
+    """Result in the spec's gauge (median point depth 1) with canonical joint points and stds.
+
+    observable: (F, L) bool, whether joint k's angle in frame f is seen through some link below it
+    """
     tree = layout.tree
     points_ok = layout.free_points
     scale = 1.0 / float(np.median(state.xyz[points_ok, 2]))
@@ -286,7 +290,6 @@ def _assemble(state, layout, solved, frames, ref, observations, track_link, reas
     joint_point = np.full((len(tree), 3), np.nan)
     axis_std = np.full(len(tree), np.nan)
     point_std = np.full(len(tree), np.nan)
-    nj = layout.n_joint_params
     slot = layout.joint_slot()
     for i in tree.joints:
         if not layout.free_joints[i]:
@@ -303,18 +306,19 @@ def _assemble(state, layout, solved, frames, ref, observations, track_link, reas
             point_std[i] = np.sqrt(np.trace(block[2:, 2:])) * scale
     n_joints = len(tree) - 1
     angles_std = np.zeros((len(frames), len(tree)))
-    fslot = layout.frame_slot()
     var = np.einsum("fii->fi", cov_frame)[:, 6:6 + n_joints] * sigma2
     angles_std[layout.free_frames, 1:] = np.sqrt(np.maximum(var, 0.0))
     angles_std[:, ~layout.free_joints] = np.nan
     angles_std[:, 0] = 0.0
-    del fslot, nj
+    # A joint none of whose links below it is seen in a frame has no angle there.
+    angles = np.where(observable, state.angles, np.nan)
+    angles_std = np.where(observable, angles_std, np.nan)
     return Result(
         tree=tree, reference_frame=int(frames[ref]), scale_gauge=SCALE_GAUGE,
         joint_axis=axes, joint_point=joint_point, joint_reason=tuple(reasons),
         axis_std_deg=axis_std, point_std=point_std,
         frames=frames[solved], base_rotation=state.rot[solved], base_translation=state.trans[solved] * scale,
-        angles=state.angles[solved], angles_std=angles_std[solved],
+        angles=angles[solved], angles_std=angles_std[solved],
         point_tracks=tuple(t for t, k in zip(observations.track_ids, points_ok) if k),
         point_links=track_link[points_ok], points=xyz[points_ok],
     )

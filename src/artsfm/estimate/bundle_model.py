@@ -143,9 +143,7 @@ def jacobian_blocks(state: State, layout: Layout, obs, whiten):
     g_parent = g[:, parent]  # (F, L, 4, 4): pose of each joint's parent link
     axis_now = np.einsum("flij,lj->fli", g_parent[..., :3, :3], state.axes)
     point_now = np.einsum("flij,lj->fli", g_parent[..., :3, :3], state.points_on_axis) + g_parent[..., :3, 3]
-    moves = np.zeros((len(tree), len(tree)), bool)
-    for i in range(len(tree)):
-        moves[i, tree.path(i)] = True
+    moves = tree.moved_by()
     lever = y[:, None, :] - point_now[frame]  # (n, L, 3)
     d_theta = np.einsum("nij,nlj->nil", j_y, np.cross(axis_now[frame], lever)) * moves[link][:, None, :]
     j_frame[:, :, 6:] = d_theta[:, :, 1:]

@@ -27,14 +27,6 @@ from .init import mean_rotation_axis, noise_px, per_link_motions, signed_angle
 from .triangulate import triangulate_tracks
 
 
-def _failed(tree, ref_frame, message) -> Result:
-    nan = np.full((len(tree), 3), np.nan)
-    return Result(tree=tree, reference_frame=int(ref_frame), scale_gauge=SCALE_GAUGE, joint_axis=nan,
-                  joint_point=nan.copy(), frames=np.zeros(0, np.int64), base_rotation=np.zeros((0, 3, 3)),
-                  base_translation=np.zeros((0, 3)), angles=np.zeros((0, len(tree))), status="failed",
-                  message=message, diagnostics={"method": "closed-form"})
-
-
 def _joint_rotations(tree, motions):
     """Axes (L, 3) (NaN where undetermined) and angles (F, L) (NaN where unknown)."""
     n_frames = motions.ok.shape[0]
@@ -83,6 +75,7 @@ def _translations_and_joint_points(tree, rot, axes, angles, solved, ref, rays, t
     col_joint = {i: 3 * len(frames) + 2 * k for k, i in enumerate(joints)}
     n_cols = 3 * len(frames) + 2 * len(joints)
     safe_axes = np.nan_to_num(axes)
+    moves = tree.moved_by()
     rows, cols, vals = [], [], []
     n_rows = 0
     for f in frames:
@@ -100,7 +93,7 @@ def _translations_and_joint_points(tree, rot, axes, angles, solved, ref, rays, t
         vals.append(a.ravel())
         for i in joints:
             # joint i moves a point of link l by R_parent(i) (I - R_i) q_i in this frame
-            on = np.isin(link, [l for l in range(len(tree)) if i in tree.path(l)])
+            on = moves[link, i]
             if not on.any():
                 continue
             rot_i = so3.exp(axes[i] * angles[f, i])
@@ -133,7 +126,7 @@ def initialize(observations: Observations, camera: Camera, tree: KinematicTree,
     ref_frame = int(frames[0] if reference_frame is None else reference_frame)
     ref = int(np.searchsorted(frames, ref_frame))
     rays = camera.rays_from_pixels(uv)
-    track_link = np.array([tree.names.index(l) if l in tree.names else -1 for l in observations.track_links], np.int64)
+    track_link = tree.link_indices(observations.track_links)
     motions = per_link_motions(rays, track_link, len(tree), ref, inlier_px / camera.pixel_scale)
     axes, angles = _joint_rotations(tree, motions)
     rot = _base_rotations(tree, motions, axes, angles)
@@ -143,7 +136,7 @@ def initialize(observations: Observations, camera: Camera, tree: KinematicTree,
     solved[ref] = True
     linear = _translations_and_joint_points(tree, rot, axes, angles, solved, ref, rays, track_link)
     if linear is None:
-        return _failed(tree, ref_frame, "too few frames with every link's motion to solve for the translations")
+        return Result.failure(tree, ref_frame, "too few frames with every link's motion to solve for the translations")
     trans, points, _ = linear
     angles = np.nan_to_num(angles)
     axes_fk = np.where(np.isfinite(axes), axes, [0.0, 0.0, 1.0])
@@ -152,7 +145,7 @@ def initialize(observations: Observations, camera: Camera, tree: KinematicTree,
     xyz, _ = triangulate_tracks(rays, track_link, poses)
     ok = np.isfinite(xyz).all(axis=1)
     if not ok.any():
-        return _failed(tree, ref_frame, "no track could be triangulated")
+        return Result.failure(tree, ref_frame, "no track could be triangulated")
     if np.median(xyz[ok, 2]) < 0:  # the null vector's sign is arbitrary
         trans, points = -trans, -points
         poses[solved] = forward_kinematics(tree, se3.make(rot[solved], trans[solved]), axes_fk, points, angles[solved])

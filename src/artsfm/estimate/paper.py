@@ -74,16 +74,6 @@ class JointPair:
     reason: str = ""
 
 
-def _failed(tree, reference_frame, message, diagnostics) -> Result:
-    nan = np.full((len(tree), 3), np.nan)
-    return Result(
-        tree=tree, reference_frame=int(reference_frame), scale_gauge=SCALE_GAUGE,
-        joint_axis=nan, joint_point=nan.copy(), frames=np.zeros(0, np.int64),
-        base_rotation=np.zeros((0, 3, 3)), base_translation=np.zeros((0, 3)),
-        angles=np.zeros((0, len(tree))), status="failed", message=message, diagnostics=diagnostics,
-    )
-
-
 def _pooled_noise(motions, f) -> float:
     """Image noise of frame row f pooled over the links' fits (5 degrees of freedom each)."""
     dof = np.maximum(motions.common[f] - 5, 0)
@@ -236,7 +226,7 @@ def _motion(data: _Data, axes, points, options: PaperOptions):
     tree, rays, track_link, ref, motions = data.tree, data.rays, data.track_link, data.ref, data.motions
     n_frames = len(data.frames)
     axes_fk, points_fk = np.nan_to_num(axes), np.nan_to_num(points)
-    moves = eqs.ancestors_matrix(tree)
+    moves = tree.moved_by()
     seen = np.all(np.isfinite(rays), axis=-1) & (track_link >= 0)[None]
     base_pose = np.full((n_frames, 4, 4), np.nan)
     base_pose[ref] = np.eye(4)
@@ -303,7 +293,7 @@ def _assemble(data: _Data, observations, camera, axes, points, motion, diagnosti
     xyz, _ = triangulate_tracks(data.rays, track_link, cam_from_ref_link)
     depth = np.nanmedian(xyz[:, 2]) if np.isfinite(xyz).all(axis=1).any() else np.nan
     if not depth > 0:
-        return _failed(tree, data.frames[ref], "the triangulated points are not in front of the camera", diagnostics)
+        return Result.failure(tree, data.frames[ref], "the triangulated points are not in front of the camera", diagnostics)
     xyz, points = xyz / depth, points / depth
     cam_from_ref_link = cam_from_ref_link.copy()
     cam_from_ref_link[..., :3, 3] /= depth
@@ -341,7 +331,7 @@ def reconstruct_paper(
     ref_frame = int(frames[0] if reference_frame is None else reference_frame)
     ref = int(np.searchsorted(frames, ref_frame))
     rays = camera.rays_from_pixels(uv)
-    track_link = np.array([tree.names.index(l) if l in tree.names else -1 for l in observations.track_links], np.int64)
+    track_link = tree.link_indices(observations.track_links)
     motions = per_link_motions(rays, track_link, len(tree), ref, options.inlier_px / camera.pixel_scale)
     data = _Data(tree, frames, uv, rays, track_link, ref, motions)
     diagnostics: dict = {"method": "paper", "outlier_tracks": [], "outlier_observations": 0}
@@ -349,7 +339,7 @@ def reconstruct_paper(
     if options.structure_frame is None:
         candidates = _rank_structure_frames(tree, motions, ref)[: options.structure_candidates]
         if not candidates:
-            return _failed(tree, ref_frame, (
+            return Result.failure(tree, ref_frame, (
                 "structure step: no frame where every link's motion from the reference frame can be "
                 f"estimated (each link needs {MIN_TRACKS_PER_LINK} tracks seen in both frames) and every joint turns"),
                 diagnostics)
@@ -373,14 +363,14 @@ def reconstruct_paper(
             best = (key, result)
     if best is None or not best[1].ok:
         why = "; ".join(f"frame {t['frame']}: {t['reason']}" for t in tried)
-        return _failed(tree, ref_frame, f"structure step: {why}", dict(diagnostics, structure_candidates=tried))
+        return Result.failure(tree, ref_frame, f"structure step: {why}", dict(diagnostics, structure_candidates=tried))
     result = best[1]
     # A solution far off the tracks is no answer; the noise comes from the per-link fits.
     result.diagnostics["per_link_noise_px"] = noise_px(motions, camera)
     noise = np.sqrt(2.0) * result.diagnostics["per_link_noise_px"] if np.isfinite(motions.noise).any() else 1.0
     limit = max(options.max_rmse_px, options.max_rmse_noise * noise)
     if not result.diagnostics["reprojection_rmse_px"] <= limit:
-        return _failed(tree, ref_frame, (
+        return Result.failure(tree, ref_frame, (
             f"no structure frame gives a consistent solution: the best reprojection RMSE is "
             f"{result.diagnostics['reprojection_rmse_px']:.1f} px, more than {limit:.1f} px "
             f"({options.max_rmse_noise:g} x the noise of {noise:.2f} px seen by the per-link fits)"),

@@ -94,14 +94,6 @@ def motion_unpack(x, tree: KinematicTree, rot_base_init):
     return base, angles
 
 
-def ancestors_matrix(tree: KinematicTree) -> np.ndarray:
-    """(L, L) bool: [i, k] is True where joint k moves link i (k on the path from the base to i)."""
-    moves = np.zeros((len(tree), len(tree)), bool)
-    for i in range(len(tree)):
-        moves[i, tree.path(i)] = True
-    return moves
-
-
 def eq26(x, tree, axes, points, rot_base_init, rays_ref, rays_cur, link, moves):
     """Epipolar residuals of every link in one frame (Eq. 25-26) and their Jacobian.
 
@@ -111,7 +103,7 @@ def eq26(x, tree, axes, points, rot_base_init, rays_ref, rays_cur, link, moves):
     x: (6 + N,) parameters (see :func:`motion_unpack`)
     axes, points: (L, 3) joint axes and points in reference coordinates
     rays_ref, rays_cur: (m, 3) rays of the observations in the reference and this frame
-    link: (m,) link index of each observation; moves: (L, L) from :func:`ancestors_matrix`
+    link: (m,) link index of each observation; moves: (L, L) from :meth:`KinematicTree.moved_by`
     returns: residuals (m,), Jacobian (m, 6 + N)
     """
     base, angles = motion_unpack(x, tree, rot_base_init)
