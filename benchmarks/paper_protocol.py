@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-SECTION = "## Paper protocol (Sec. 6.1): paper method vs per-link OpenCV baseline"
+SECTION = "## Paper protocol (Sec. 6.1): paper method, bundle adjustment and the per-link OpenCV baseline"
 FAILURE_RMSE_DEG = 10.0
 SCENARIOS = {
     "A": ("paper split: frames 0-1 15 pts/link +-1.5 px, frames >= 2 8 pts/link +-2.5 px",
@@ -49,14 +49,14 @@ SCENARIOS = {
     "C": ("all frames 8 pts/link +-2.5 px",
           dict(structure_points=8, motion_points=8, structure_noise_px=2.5, motion_noise_px=2.5)),
 }
-METHODS = ("paper", "opencv-per-link")
+METHODS = ("paper", "ba", "opencv-per-link")
 
 
 def _reconstruct(method: str, scene):
-    if method == "paper":
+    if method in ("paper", "ba"):
         from artsfm.pipeline import reconstruct
 
-        return reconstruct(scene.observations, scene.camera, scene.tree, method="paper")
+        return reconstruct(scene.observations, scene.camera, scene.tree, method=method)
     from artsfm.estimate.baseline import reconstruct_per_link_opencv
 
     return reconstruct_per_link_opencv(scene.observations, scene.camera, scene.tree)
@@ -160,12 +160,15 @@ def markdown_table(summary: dict) -> str:
             f"| {_fmt(s['rmse_median'])} / {_fmt(s['rmse_mean'])} | {_fmt(s['axis_median'])} | {line} "
             f"| {_fmt(s['base_rot_median'])} | {_fmt(s['time_median'], 3)} / {_fmt(s['cpu_median'], 3)} | {causes} |"
         )
-    lines += ["", "| scen. | paper / baseline angle RMSE, median | paper / baseline angle RMSE, mean |",
-              "|---|---|---|"]
+    lines += ["", "| scen. | paper / baseline angle RMSE, median (mean) | ba / baseline, median (mean) "
+              "| ba / paper, median (mean) |", "|---|---|---|---|"]
     for scenario in SCENARIOS:
-        p, b = summary[scenario, "paper"], summary[scenario, "opencv-per-link"]
-        lines.append(f"| {scenario} | {_fmt(p['rmse_median'] / b['rmse_median'], 3)} "
-                     f"| {_fmt(p['rmse_mean'] / b['rmse_mean'], 3)} |")
+        p, a, b = (summary[scenario, m] for m in ("paper", "ba", "opencv-per-link"))
+
+        def ratio(x, y):
+            return f"{_fmt(x['rmse_median'] / y['rmse_median'], 3)} ({_fmt(x['rmse_mean'] / y['rmse_mean'], 3)})"
+
+        lines.append(f"| {scenario} | {ratio(p, b)} | {ratio(a, b)} | {ratio(a, p)} |")
     return "\n".join(lines)
 
 
@@ -193,7 +196,7 @@ load average {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} (1 / 5 / 15 min) at t
 other jobs share the cores; CPU times (of the worker process) do not.
 
 {args.trials} seeded trials per scenario (seeds {args.seed}..{args.seed + args.trials - 1}) of
-`simulate_paper` (three-link chain, 10 frames, reference frame 0), each reconstructed by both
+`simulate_paper` (three-link chain, 10 frames, reference frame 0), each reconstructed by the three
 methods and compared with the truth by `artsfm.evaluate.evaluate`:
 
 {scenarios}

@@ -38,9 +38,9 @@ class BundleOptions:
     outliers (off: plain least squares on every observation); robust_rounds: at most this many
     robust runs, each with the noise scale re-estimated from the last."""
 
-    max_iterations: int = 100
+    max_iterations: int = 50
     robust: bool = True
-    robust_rounds: int = 6
+    robust_rounds: int = 4
 
 
 def whitening(camera: Camera, x) -> np.ndarray:
