@@ -233,12 +233,7 @@ def reconstruct(observations, camera, model, output, method, reference_frame, st
                                       (model, "the model file"), (truth, "the truth file")])
     frame_time = _frame_time(bvh_fps)
     fact = _scale_fact(scale_track_distance, scale_link_length, scale_depth)
-    obs = _read_observations(observations, link_names)
-    cam = _read_camera(camera, colmap_camera_id)
-    tree = None
-    if model is not None:
-        tree = io.read_model(model)
-        io.check_observations_against_model(obs, tree, observations, model)
+    obs, cam, tree = _read_inputs(observations, link_names, camera, colmap_camera_id, model)
     _check_fact_names(fact, obs.track_ids, tree.names if tree is not None else obs.link_names, observations)
     truth_result = io.read_result(truth) if truth is not None else None
     with _err.status("reconstructing", spinner="dots") if not quiet else _nothing():
@@ -341,16 +336,10 @@ def validate(observations, camera, model, reference_frame, link_names, colmap_ca
       artsfm validate scene/observations.csv --camera scene/camera.json --model scene/model.json
       artsfm validate tracks.npz --link-names base,upper,fore --camera sparse/cameras.txt
     """
-    from . import io
     from .inspect import summarize
     from .pipeline import check_inputs
 
-    obs = _read_observations(observations, link_names)
-    cam = _read_camera(camera, colmap_camera_id)
-    tree = None
-    if model is not None:
-        tree = io.read_model(model)
-        io.check_observations_against_model(obs, tree, observations, model)
+    obs, cam, tree = _read_inputs(observations, link_names, camera, colmap_camera_id, model)
     summary = summarize(obs, tree, camera=cam, reference_frame=reference_frame)
     _print_inputs(summary, observations)
     check_inputs(obs, tree, reference_frame, source=str(observations))
@@ -397,6 +386,19 @@ def demo(outdir, seed):
 
 # ---------------------------------------------------------------------------------------------
 # Readers, metric scale and exports shared by reconstruct, export and validate
+
+
+def _read_inputs(observations: Path, link_names, camera: Path, colmap_camera_id, model: Path | None):
+    """Observations, camera and (optional) model, checked against each other."""
+    from . import io
+
+    obs = _read_observations(observations, link_names)
+    cam = _read_camera(camera, colmap_camera_id)
+    tree = None
+    if model is not None:
+        tree = io.read_model(model)
+        io.check_observations_against_model(obs, tree, observations, model)
+    return obs, cam, tree
 
 
 def _read_observations(path: Path, link_names: str | None):

@@ -16,7 +16,7 @@ import time
 import numpy as np
 
 from ..camera import Camera
-from ..geometry import se3, so3
+from ..geometry import se3
 from ..model import KinematicTree
 from ..observations import Observations
 from ..result import Result
