@@ -40,14 +40,13 @@ MIN_TRACKS_PER_LINK = 5
 
 @dataclass(frozen=True)
 class PaperOptions:
-    """structure_frame: frame index of the structure step's second frame (None: automatic).
+    """structure_frame: frame index of the structure step's second frame (None: automatic: the best
+        ``structure_candidates`` frames by joint rotation, tracks and noise are each solved, and
+        the one whose whole solution has the fewest failed frames and lowest reprojection error wins).
     inlier_px: inlier threshold of the per-link essential matrices, pixels.
     sigma: width of the degeneracy terms (Eq. 13), in units of z0^2.
     max_rmse_px, max_rmse_noise: a solution whose reprojection RMSE exceeds both this many pixels
         and this many times the image noise is reported as a failure.
-    motion_sweeps: passes that restart every frame's Eq. 26 from its solved neighbours. They lower
-        the epipolar cost, but on the paper's protocol (60 seeds) they made the choice of the
-        structure frame worse (median angle RMSE 7.1 deg against 5.8 deg without), so they are off.
     """
 
     structure_frame: int | None = None
@@ -55,7 +54,6 @@ class PaperOptions:
     sigma: float = 1e-4
     max_nfev: int = 100
     structure_candidates: int = 10
-    motion_sweeps: int = 0
     max_rmse_px: float = 5.0
     max_rmse_noise: float = 10.0
 
@@ -219,9 +217,9 @@ def _motion(data: _Data, axes, points, options: PaperOptions):
     """Eq. 26 for every frame; returns cam_from_ref_link (F, L, 4, 4) (NaN where unsolved),
     angles (F, L), solved (F,), failed frames and the function evaluations per frame.
 
-    Each frame starts from the per-link motions and from the nearest solved frame; then sweeps
-    restart every frame from its solved neighbours and keep what lowers its cost, since a frame
-    solved early from a poor start can sit in a local minimum its neighbours are not in.
+    Each frame starts from the per-link motions and from the nearest solved frame. (Restarting
+    frames from their solved neighbours lowers the epipolar cost but, on 60 seeds of the paper's
+    protocol, made the choice of the structure frame worse: median angle RMSE 7.1 against 5.8 deg.)
     """
     tree, rays, track_link, ref, motions = data.tree, data.rays, data.track_link, data.ref, data.motions
     n_frames = len(data.frames)
@@ -272,13 +270,6 @@ def _motion(data: _Data, axes, points, options: PaperOptions):
         if not solve(f, candidates):
             failed_frames.append({"frame": int(data.frames[f]), "reason": "Eq. 26 did not converge"})
             del problem[f]
-    for _ in range(options.motion_sweeps):
-        improved = False
-        for f in sorted(problem):
-            neighbours = [g for g in (f - 1, f + 1) if g in problem]
-            improved |= bool(neighbours) and solve(f, [start_from(g) for g in neighbours])
-        if not improved:
-            break
     solved = np.isfinite(cost)
     solved[ref] = True
     cam_from_ref_link = np.full((n_frames, len(tree), 4, 4), np.nan)
