@@ -107,15 +107,14 @@ def _translations_and_joint_points(tree, rot, axes, angles, solved, ref, rays, t
         return None
     mat = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n_rows, n_cols))
     normal = (mat.T @ mat).toarray()
-    evals, evecs = np.linalg.eigh(normal)
-    null = evecs[:, 0]
+    null = np.linalg.eigh(normal)[1][:, 0]
     trans = np.zeros((n_frames, 3))
     for f in frames:
         trans[f] = null[col_frame[f]:col_frame[f] + 3]
     points = np.zeros((len(tree), 3))
     for i in joints:
         points[i] = basis[i] @ null[col_joint[i]:col_joint[i] + 2]
-    return trans, points, evals
+    return trans, points
 
 
 def initialize(observations: Observations, camera: Camera, tree: KinematicTree,
@@ -137,7 +136,7 @@ def initialize(observations: Observations, camera: Camera, tree: KinematicTree,
     linear = _translations_and_joint_points(tree, rot, axes, angles, solved, ref, rays, track_link)
     if linear is None:
         return Result.failure(tree, ref_frame, "too few frames with every link's motion to solve for the translations")
-    trans, points, _ = linear
+    trans, points = linear
     angles = np.nan_to_num(angles)
     axes_fk = np.where(np.isfinite(axes), axes, [0.0, 0.0, 1.0])
     poses = np.full((len(frames), len(tree), 4, 4), np.nan)
