@@ -198,7 +198,7 @@ def simulate(outdir, scenario, seed, n_frames, n_links, points_per_link, noise_p
 @click.option("--reference-frame", type=int, default=None, help="Default: the smallest frame index.")
 @click.option("--structure-frame", type=int, default=None, help="paper: second frame of the structure step (default: automatic).")
 @click.option("--report", "report_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
-              help="Write figures (PNG) to this folder.")
+              help="Write figures (PNG) and a self-contained index.html to this folder.")
 @click.option("--truth", type=click.Path(path_type=Path), default=None,
               help="A truth.json to show beside the estimate in the report.")
 @click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors.")
@@ -251,11 +251,11 @@ def reconstruct(observations, camera, model, output, method, reference_frame, st
         _summary(result, output)
         _export_summary(result, fact, targets)
     if report_dir is not None:
-        from .report import write_figures
+        from .report_html import write_html_report
 
-        paths = write_figures(result, obs, cam, report_dir, truth=truth_result)
+        page = write_html_report(result, obs, cam, report_dir, truth=truth_result)
         if not quiet:
-            _err.print(f"figures: {', '.join(str(p) for p in paths)}")
+            _err.print(f"report: {page}")
 
 
 @main.command()
@@ -363,7 +363,8 @@ def demo(outdir, seed):
     from . import io
     from .evaluate import evaluate as run_evaluation, evaluation_table
     from .pipeline import reconstruct as run
-    from .report import joint_table, render_joint_table, write_figures
+    from .report import joint_table, render_joint_table
+    from .report_html import write_html_report
     from .simulate import simulate_paper, write_scene
 
     scene = simulate_paper(seed)
@@ -380,8 +381,8 @@ def demo(outdir, seed):
     _out.print(render_joint_table(joint_table(result, scene.truth, frame=frame)))
     _print_evaluation(evaluation_table(run_evaluation(result, scene.truth)))
     _summary(result, output)
-    figures = write_figures(result, scene.observations, scene.camera, outdir / "figures", truth=scene.truth)
-    _err.print(f"figures: {', '.join(str(p) for p in figures)}")
+    page = write_html_report(result, scene.observations, scene.camera, outdir / "figures", truth=scene.truth)
+    _err.print(f"report: {page}")
 
 
 # ---------------------------------------------------------------------------------------------
