@@ -540,6 +540,8 @@ def _print_inputs(summary: dict, observations: Path) -> None:
     """The summary of artsfm.inspect.summarize as rich tables on stdout."""
     from rich.table import Table
 
+    from .inspect import frame_ranges
+
     frames, tracks = summary["frames"], summary["tracks"]
     per_frame, visible = summary["observations_per_frame"], summary["visibility"]
     overview = Table(title=f"Inputs: {escape(str(observations))}", show_header=False)
@@ -561,7 +563,7 @@ def _print_inputs(summary: dict, observations: Path) -> None:
         links.add_column(col, justify="right" if col == "tracks" else "left")
     for link in summary["links"]:
         links.add_row(escape(link["name"]), str(link["tracks"]), _min_median_max(link["per_frame"]),
-                      _frame_list(link["frames_without"]) or "none")
+                      frame_ranges(link["frames_without"]) or "none")
     _out.print(links)
 
     if not summary["too_few"]:
@@ -573,7 +575,7 @@ def _print_inputs(summary: dict, observations: Path) -> None:
     for item in summary["too_few"]:
         links, frames = item.get("links"), item.get("frames")
         where = (("link " if len(links or ()) == 1 else "links ") + ", ".join(links) if links else "") \
-            + (" in " if links and frames else "") + ("frames " + _frame_list(frames) if frames else "")
+            + (" in " if links and frames else "") + ("frames " + frame_ranges(frames) if frames else "")
         style = "bold red" if item["fatal"] else "yellow"
         short.add_row(f"[{style}]{escape(item['check'])}[/]\n" + escape(where), escape(item["methods"]),
                       escape(item["need"]), f"[{style}]{escape(item['effect'])}[/]")
@@ -587,18 +589,6 @@ def _min_median_max(stats: dict, percent: bool = False) -> str:
         return f"{100 * x:.0f}%" if percent else (f"{x:g}")
 
     return " / ".join(text(stats[k]) for k in ("min", "median", "max"))
-
-
-def _frame_list(frames: list[int]) -> str:
-    """Frames as ranges: [2, 3, 4, 7] -> '2-4, 7'."""
-    parts, start = [], None
-    for k, f in enumerate(frames):
-        if start is None:
-            start = f
-        if k + 1 == len(frames) or frames[k + 1] != f + 1:
-            parts.append(str(start) if start == f else f"{start}-{f}")
-            start = None
-    return ", ".join(parts)
 
 
 def _summary(result, output):

@@ -172,3 +172,16 @@ def _plain(x: float):
 
 def _frames(frames: np.ndarray, mask: np.ndarray) -> list[int]:
     return [int(f) for f in frames[np.asarray(mask, dtype=bool)]]
+
+
+def frame_ranges(frames) -> str:
+    """Frame indices as compact ranges: [0, 1, 2, 3, 5, 7, 8, 9] -> '0-3, 5, 7-9'."""
+    frames = [int(f) for f in frames]
+    parts, start = [], None
+    for k, f in enumerate(frames):
+        if start is None:
+            start = f
+        if k + 1 == len(frames) or frames[k + 1] != f + 1:
+            parts.append(str(start) if start == f else f"{start}-{f}")
+            start = None
+    return ", ".join(parts)

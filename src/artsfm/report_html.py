@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .inspect import frame_ranges
 from .camera import Camera
 from .io.atomic import write_text_atomic
 from .observations import Observations
@@ -121,7 +122,7 @@ def _summary_table(result: Result, residuals: Residuals | None) -> str:
         ("status", escape(result.status) if result.ok
          else f'<span class="failed">{escape(result.status)}</span>'),
         ("reference frame", escape(result.reference_frame)),
-        ("frames solved", f"{len(result.frames)}" + (f" ({escape(_ranges(result.frames))})"
+        ("frames solved", f"{len(result.frames)}" + (f" ({escape(frame_ranges(result.frames))})"
                                                      if len(result.frames) else "")),
         ("failed frames", _failed_frames(failed)),
         ("reprojection RMSE (px)", escape(_number(d.get("reprojection_rmse_px")))),
@@ -275,16 +276,3 @@ def _vector(v, reason: str | None = None) -> str:
     if v is None:
         return f"undetermined: {reason}" if reason else "–"
     return "(" + ", ".join(f"{x:.4f}" for x in v) + ")"
-
-
-def _ranges(frames) -> str:
-    """Solved frames as compact ranges: 0-3, 5, 7-9."""
-    frames = [int(f) for f in frames]
-    parts, start = [], None
-    for k, f in enumerate(frames):
-        if start is None:
-            start = f
-        if k + 1 == len(frames) or frames[k + 1] != f + 1:
-            parts.append(str(start) if start == f else f"{start}-{f}")
-            start = None
-    return ", ".join(parts)
