@@ -1,0 +1,566 @@
+"""Bundle adjustment benchmark: Monte Carlo against the Cramer-Rao bound, the paper method and
+the per-link OpenCV baseline, and the cost of the adjustment as the sequence grows.
+
+Scenarios (``artsfm.simulate.simulate_scene``, 20 frames, reference frame 0, 12 tracks per link,
+Gaussian noise 1 px unless said otherwise; see SCENARIOS):
+
+  chain3-0.5px, chain3-1px, chain3-2px, chain3-4px   3-link chain at 0.5, 1, 2, 4 px
+  chain8        8-link chain
+  tree6         random branching tree of 6 links
+  sparse3       3-link chain with 3 tracks on every non-base link (12 on the base)
+  outliers      3-link chain, 10% of the observations uniform random pixels, 5% of the tracks
+                labelled with a wrong link
+  missing40     3-link chain, 40% of the observations outside the reference frame dropped
+  static-base   3-link chain whose base does not move (no parallax on the base)
+
+Each trial simulates one seeded scene and runs every method through ``artsfm.pipeline.reconstruct``
+(where the pipeline refuses the input, the estimator itself, and the table says so). Errors:
+joint-angle RMSE over all joints and all non-reference frames of the result whose angle is
+observable (some point of a link the joint moves is seen in that frame), after the sign flip of
+``artsfm.evaluate``; axis error from ``artsfm.evaluate``, averaged over the joints of a trial.
+The bound is ``artsfm.estimate.crb.cramer_rao`` of the clean scene (true links, no outliers) at
+the scenario's noise, over the same angles.
+
+    python benchmarks/bundle_benchmark.py --trials 200 --seed 0 --workers 2 --out benchmarks/RESULTS.md
+"""
+
+from __future__ import annotations
+
+import os
+
+# Worker processes on the 2 cores: nested BLAS/OpenMP threads would oversubscribe them.
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse
+import datetime
+import multiprocessing
+import platform
+import re
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+SECTION = "## Bundle adjustment: Monte Carlo against the Cramer-Rao bound, the paper method and the per-link OpenCV baseline"
+SECTION_PREFIX = "## Bundle adjustment"
+METHODS = ("ba", "paper", "opencv")
+# A trial whose angle RMSE exceeds this many times its own bound did not find the solution.
+GROSS_FACTOR = 5.0
+
+# name: (description, SceneConfig keyword arguments, target ratio of the ba RMSE to the bound)
+SCENARIOS = {
+    "chain3-0.5px": ("3-link chain, 0.5 px", dict(n_links=3, noise_px=0.5), 1.15),
+    "chain3-1px": ("3-link chain, 1 px", dict(n_links=3, noise_px=1.0), 1.15),
+    "chain3-2px": ("3-link chain, 2 px", dict(n_links=3, noise_px=2.0), 1.15),
+    "chain3-4px": ("3-link chain, 4 px", dict(n_links=3, noise_px=4.0), 1.15),
+    "chain8": ("8-link chain, 1 px", dict(n_links=8, noise_px=1.0), 1.15),
+    "tree6": ("random branching tree of 6 links, 1 px", dict(n_links=6, topology="tree", noise_px=1.0), 1.15),
+    "sparse3": ("3-link chain, 3 tracks on each non-base link (12 on the base), 1 px",
+                dict(n_links=3, points_per_link=(12, 3, 3), noise_px=1.0), 1.15),
+    "outliers": ("3-link chain, 1 px, 10% outlier observations, 5% wrongly labelled tracks",
+                 dict(n_links=3, noise_px=1.0, outlier_fraction=0.10, mislabel_fraction=0.05), 1.3),
+    "missing40": ("3-link chain, 1 px, 40% of the observations missing",
+                  dict(n_links=3, noise_px=1.0, missing_fraction=0.4), 1.15),
+    "static-base": ("3-link chain, 1 px, static base", dict(n_links=3, noise_px=1.0, static_base=True), 1.15),
+}
+SPEED_FRAMES = (50, 100, 200, 400)
+SPEED_SMALL = ("3 links x 15 tracks/link x 20 frames", dict(n_links=3, points_per_link=15, n_frames=20, noise_px=1.0))
+
+
+def _speed_config(n_frames: int) -> dict:
+    return dict(n_links=6, points_per_link=30, n_frames=n_frames, noise_px=1.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# One trial
+
+
+def _reconstruct(method: str, scene):
+    """The method's Result and a note when the pipeline refused the input and the estimator ran."""
+    from artsfm.errors import InputError
+    from artsfm.pipeline import reconstruct
+
+    try:
+        return reconstruct(scene.observations, scene.camera, scene.tree, method=method), None
+    except InputError as exc:
+        note = f"pipeline refused: {exc}"
+    if method == "ba":
+        from artsfm.estimate.bundle import reconstruct_ba as run
+    elif method == "paper":
+        from artsfm.estimate.paper import reconstruct_paper as run
+    else:
+        from artsfm.estimate.baseline import reconstruct_per_link_opencv as run
+    return run(scene.observations, scene.camera, scene.tree), note
+
+
+def _angle_errors(result, truth, ev, observable, bound_frames):
+    """Signed angle errors (rad) of the result's observable non-reference angles, and the
+    matching ``angles_std`` (NaN where absent): two (k,) arrays."""
+    errs, stds = [], []
+    common, rows_est, rows_true = np.intersect1d(result.frames, truth.frames, return_indices=True)
+    rows_bound = np.searchsorted(bound_frames, common)
+    keep = (common != truth.reference_frame) & (rows_bound < len(bound_frames))
+    for j in truth.tree.joints:
+        joint = ev.joint(truth.tree.names[j])
+        if joint.status != "ok":
+            continue
+        i = result.tree.index(truth.tree.names[j])
+        sign = -1.0 if joint.flipped else 1.0
+        sel = keep & observable[np.minimum(rows_bound, len(bound_frames) - 1), j]
+        e = sign * result.angles[rows_est[sel], i] - truth.angles[rows_true[sel], j]
+        errs.append((e + np.pi) % (2 * np.pi) - np.pi)
+        std = result.angles_std[rows_est[sel], i] if result.angles_std is not None else np.full(sel.sum(), np.nan)
+        stds.append(std)
+    if not errs:
+        return np.zeros(0), np.zeros(0)
+    return np.concatenate(errs), np.concatenate(stds)
+
+
+def run_trial(job: tuple) -> dict:
+    """One reconstruction of one scene, evaluated, with the scene's bound: a flat dict."""
+    kind, name, method, seed = job
+    import cv2
+
+    from artsfm.estimate.crb import cramer_rao
+    from artsfm.evaluate import evaluate
+    from artsfm.simulate import SceneConfig, simulate_scene
+
+    cv2.setNumThreads(1)
+    config = SceneConfig(**(SCENARIOS[name][1] if kind == "mc" else
+                            SPEED_SMALL[1] if name == "small" else _speed_config(int(name))))
+    row = {"kind": kind, "scenario": name, "method": method, "seed": seed, "cause": None, "message": "",
+           "note": None, "angle_rmse_deg": np.nan, "axis_error_deg": np.nan, "crb_deg": np.nan,
+           "crb_axis_deg": np.nan, "time_s": np.nan, "cpu_s": np.nan, "iterations": np.nan,
+           "init_time_s": np.nan, "inside_1sigma": 0, "n_sigma": 0, "n_obs": 0}
+    try:
+        scene = simulate_scene(config, seed)
+    except Exception as exc:  # the simulator could not draw the scene: not the method's failure
+        row["cause"], row["message"] = "scene not simulated", f"{type(exc).__name__}: {exc}"
+        return row
+    row["n_obs"] = len(scene.observations.frame)
+    if kind == "mc":
+        bound = cramer_rao(scene.truth, scene.observations, scene.camera, scene.tree, config.noise_px)
+        row["crb_deg"] = bound.angle_rmse_deg
+        row["crb_axis_deg"] = float(np.nanmean(bound.axis_error_deg[1:]))
+
+    start, start_cpu = time.perf_counter(), time.process_time()
+    try:
+        result, row["note"] = _reconstruct(method, scene)
+    except Exception as exc:  # a crash is one failed trial, not a failed benchmark
+        row["time_s"], row["cpu_s"] = time.perf_counter() - start, time.process_time() - start_cpu
+        row["cause"], row["message"] = f"raised {type(exc).__name__}", str(exc)[:200]
+        return row
+    row["time_s"], row["cpu_s"] = time.perf_counter() - start, time.process_time() - start_cpu
+    row["iterations"] = result.diagnostics.get("iterations", np.nan)
+    if kind == "speed" and result.ok:
+        # the initialization alone, to split the time of the adjustment from it
+        from artsfm.estimate.initialize import initialize
+
+        t = time.perf_counter()
+        initialize(scene.observations, scene.camera, scene.tree, None)
+        row["init_time_s"] = time.perf_counter() - t
+        row["initialization"] = result.diagnostics.get("initialization")
+    if not result.ok:
+        row["cause"], row["message"] = "status failed", result.message[:200]
+        return row
+    if kind == "speed":
+        return row
+    ev = evaluate(result, scene.truth)
+    err, std = _angle_errors(result, scene.truth, ev, bound.observable, bound.frames)
+    ok_joints = [j for j in ev.joints if j.status == "ok"]
+    finite_err = err[np.isfinite(err)]
+    row["angle_rmse_deg"] = float(np.degrees(np.sqrt(np.mean(finite_err**2)))) if finite_err.size else np.nan
+    row["axis_error_deg"] = float(np.mean([j.axis_error_deg for j in ok_joints])) if ok_joints else np.nan
+    finite = np.isfinite(std) & (std > 0) & np.isfinite(err)
+    row["inside_1sigma"] = int(np.sum(np.abs(err[finite]) < std[finite]))
+    row["n_sigma"] = int(finite.sum())
+    if ev.missing_frames:
+        row["cause"] = "frames missing"
+        row["message"] = f"{len(ev.missing_frames)} frame(s) missing"
+        failed = result.diagnostics.get("failed_frames") or []
+        if failed:
+            row["message"] += f": {failed[0]['reason']}"
+    elif len(ok_joints) < len(ev.joints):
+        row["cause"] = "joint undetermined"
+        row["message"] = next(j.reason for j in ev.joints if j.status != "ok")[:200]
+    elif finite_err.size < err.size:
+        # status "ok" with NaN angles: the RMSE above is over the finite ones only
+        row["cause"] = "NaN angles in an ok result"
+        row["message"] = f"{err.size - finite_err.size} of {err.size} observable angles are NaN"
+    return row
+
+
+# ---------------------------------------------------------------------------------------------
+# Summaries
+
+
+def _stat(values, how) -> float:
+    values = np.asarray(values, dtype=np.float64)
+    values = values[np.isfinite(values)]
+    return float(how(values)) if len(values) else np.nan
+
+
+def _rms(values) -> float:
+    return _stat(values, lambda v: np.sqrt(np.mean(v**2)))
+
+
+def _fmt(x, digits=2) -> str:
+    return "n/a" if x is None or not np.isfinite(x) else f"{x:.{digits}f}"
+
+
+def summarize(rows: list[dict], scenarios) -> dict:
+    out = {}
+    for name in scenarios:
+        for method in METHODS:
+            mine = [r for r in rows if r["kind"] == "mc" and r["scenario"] == name and r["method"] == method]
+            if not mine:
+                continue
+            col = {k: np.array([r[k] for r in mine], dtype=np.float64) for k in
+                   ("angle_rmse_deg", "axis_error_deg", "crb_deg", "crb_axis_deg", "time_s", "cpu_s", "iterations")}
+            causes: dict[str, int] = {}
+            messages: list[str] = []
+            for r in mine:
+                if r["cause"]:
+                    causes[r["cause"]] = causes.get(r["cause"], 0) + 1
+                    text = f"{r['cause']}: {r['message']}" if r["message"] else r["cause"]
+                    if text not in messages:
+                        messages.append(text)
+            notes = sorted({r["note"].split(";")[0] for r in mine if r["note"]})
+            rmse, crb = col["angle_rmse_deg"], col["crb_deg"]
+            has = np.isfinite(rmse) & np.isfinite(crb)
+            gross = int(np.sum(has & (rmse > GROSS_FACTOR * crb)))
+            success = sum(1 for r in mine if r["cause"] is None)
+            inside = sum(r["inside_1sigma"] for r in mine)
+            n_sigma = sum(r["n_sigma"] for r in mine)
+            good = [r for r in mine if np.isfinite(r["angle_rmse_deg"]) and np.isfinite(r["crb_deg"])
+                    and r["angle_rmse_deg"] <= GROSS_FACTOR * r["crb_deg"]]
+            inside_good = sum(r["inside_1sigma"] for r in good)
+            n_sigma_good = sum(r["n_sigma"] for r in good)
+            out[name, method] = {
+                "trials": len(mine), "success": success,
+                "simulated": sum(1 for r in mine if r["cause"] != "scene not simulated"),
+                "with_angles": int(np.sum(np.isfinite(rmse))), "gross": gross,
+                "causes": causes, "messages": messages, "notes": notes,
+                "rmse_median": _stat(rmse, np.median), "rmse_mean": _stat(rmse, np.mean),
+                "axis_median": _stat(col["axis_error_deg"], np.median),
+                "crb_median": _stat(crb, np.median), "crb_axis_median": _stat(col["crb_axis_deg"], np.median),
+                "ratio_rms": _rms(rmse[has]) / _rms(crb[has]) if has.any() else np.nan,
+                "ratio_rms_good": (_rms(rmse[has & (rmse <= GROSS_FACTOR * crb)])
+                                   / _rms(crb[has & (rmse <= GROSS_FACTOR * crb)])) if (has & (rmse <= GROSS_FACTOR * crb)).any() else np.nan,
+                "ratio_median": _stat(rmse[has] / crb[has], np.median),
+                "time_median": _stat(col["time_s"], np.median), "cpu_median": _stat(col["cpu_s"], np.median),
+                "iter_median": _stat(col["iterations"], np.median),
+                "inside": inside / n_sigma if n_sigma else np.nan, "n_sigma": n_sigma,
+                "inside_good": inside_good / n_sigma_good if n_sigma_good else np.nan,
+                "n_sigma_good": n_sigma_good,
+                "rmse": rmse, "seeds": np.array([r["seed"] for r in mine]),
+            }
+    return out
+
+
+def main_table(summary: dict) -> str:
+    head = ("| scenario | method | success | gross (RMSE > 5 x CRB) | angle RMSE median / mean (deg) "
+            "| axis error median (deg) | CRB angle RMSE median (deg) | CRB axis median (deg) "
+            "| RMSE / CRB, RMS over trials (all / without gross) | RMSE / CRB per trial, median "
+            "| time median wall / CPU (s) | BA iterations median |")
+    lines = [head, "|" + "---|" * 12]
+    for (name, method), s in summary.items():
+        lines.append(
+            f"| {name} | {method} | {s['success']}/{s['trials']} ({100.0 * s['success'] / max(s['trials'], 1):.1f}%) "
+            f"| {s['gross']}/{s['with_angles']} | {_fmt(s['rmse_median'], 3)} / {_fmt(s['rmse_mean'], 3)} "
+            f"| {_fmt(s['axis_median'], 3)} | {_fmt(s['crb_median'], 3)} | {_fmt(s['crb_axis_median'], 3)} "
+            f"| {_fmt(s['ratio_rms'], 3)} / {_fmt(s['ratio_rms_good'], 3)} | {_fmt(s['ratio_median'], 3)} "
+            f"| {_fmt(s['time_median'], 3)} / {_fmt(s['cpu_median'], 3)} | {_fmt(s['iter_median'], 0)} |")
+    return "\n".join(lines)
+
+
+def _paired(a: dict, b: dict):
+    """Per-seed angle RMSE of two methods over the seeds where both have one."""
+    common, ia, ib = np.intersect1d(a["seeds"], b["seeds"], return_indices=True)
+    x, y = a["rmse"][ia], b["rmse"][ib]
+    ok = np.isfinite(x) & np.isfinite(y)
+    return x[ok], y[ok]
+
+
+def target_table(summary: dict, scenarios) -> str:
+    head = ("| scenario | ba / CRB (RMS) | target | met | ba success | ba <= paper (paired trials) "
+            "| paper / ba RMSE, median of paired ratios | opencv / ba RMSE, median of paired ratios "
+            "| ba errors inside 1 sigma (all trials / without gross) |")
+    lines = [head, "|" + "---|" * 9]
+    for name in scenarios:
+        if (name, "ba") not in summary:
+            continue
+        ba = summary[name, "ba"]
+        target = SCENARIOS[name][2]
+        cells = [name, _fmt(ba["ratio_rms"], 3), f"<= {target:g}",
+                 "yes" if ba["ratio_rms"] <= target else "no",
+                 f"{100.0 * ba['success'] / max(ba['trials'], 1):.1f}%"]
+        for other in ("paper", "opencv"):
+            if (name, other) not in summary:
+                cells += ["n/a"] if other == "paper" else []
+                cells += ["n/a"]
+                continue
+            x, y = _paired(ba, summary[name, other])
+            if other == "paper":
+                cells.append(f"{int(np.sum(x <= y))}/{len(x)}" if len(x) else "n/a (paper has no angles)")
+            cells.append(f"{_fmt(float(np.median(y / x)), 2)} ({len(x)} trials)" if len(x) else "n/a")
+        cells.append(f"{_fmt(100.0 * ba['inside'], 1)}% of {ba['n_sigma']} / "
+                     f"{_fmt(100.0 * ba['inside_good'], 1)}% of {ba['n_sigma_good']}")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def failure_lines(summary: dict) -> str:
+    lines = []
+    for (name, method), s in summary.items():
+        bits = []
+        if s["causes"]:
+            counts = ", ".join(f"{k}: {v}" for k, v in sorted(s["causes"].items()))
+            first = "; ".join(f"\"{m}\"" for m in s["messages"][:3])
+            bits.append(f"{counts}. First messages: {first}")
+        if s["notes"]:
+            bits.append("note: " + "; ".join(s["notes"]) + " (the estimator was run directly)")
+        if bits:
+            lines.append(f"- **{name} / {method}**: " + " ".join(bits))
+    return "\n".join(lines) or "- none"
+
+
+def speed_table(rows: list[dict]):
+    """Markdown table, and per size: frames, observations, median wall, median CPU."""
+    sizes = [("small", SPEED_SMALL[0], 20)] + [(str(f), f"6 links x 30 tracks/link x {f} frames", f) for f in SPEED_FRAMES]
+    head = ("| problem | observations | trials | ok | wall time median (s) | CPU time median (s) "
+            "| of which initialization, median wall (s) | BA iterations median "
+            "| (CPU - initialization) / iteration, median (s) | initialization used |")
+    lines = [head, "|" + "---|" * 10]
+    points = []
+    for key, label, frames in sizes:
+        mine = [r for r in rows if r["kind"] == "speed" and r["scenario"] == key]
+        if not mine:
+            continue
+        ok = [r for r in mine if r["cause"] is None]
+        wall = _stat([r["time_s"] for r in mine], np.median)
+        cpu = _stat([r["cpu_s"] for r in mine], np.median)
+        init = _stat([r["init_time_s"] for r in mine], np.median)
+        inits = sorted({str(r.get("initialization")) for r in mine if r.get("initialization")})
+        per_iter = _stat([(r["cpu_s"] - r["init_time_s"]) / r["iterations"] for r in mine
+                          if r["iterations"] and np.isfinite(r["iterations"])], np.median)
+        lines.append(f"| {label} | {int(np.median([r['n_obs'] for r in mine]))} | {len(mine)} | {len(ok)} "
+                     f"| {_fmt(wall, 3)} | {_fmt(cpu, 3)} | {_fmt(init, 3)} "
+                     f"| {_fmt(_stat([r['iterations'] for r in mine], np.median), 0)} | {_fmt(per_iter, 4)} "
+                     f"| {', '.join(inits) or 'n/a'} |")
+        if key != "small":
+            points.append((frames, wall, cpu, init))
+    return "\n".join(lines), points
+
+
+def plot_scaling(points, path: Path) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if len(points) < 2:
+        return "too few sizes for a plot"
+    f, wall, cpu, init = (np.array(v, dtype=np.float64) for v in zip(*points))
+    slope = np.polyfit(np.log(f), np.log(cpu), 1)[0]
+    fig, ax = plt.subplots(figsize=(6, 4.2))
+    ax.loglog(f, wall, "o-", label="wall time (median)")
+    ax.loglog(f, cpu, "s-", label="CPU time (median)")
+    if np.isfinite(init).all():
+        ax.loglog(f, init, "^--", label="of which initialization (wall)")
+    ax.loglog(f, cpu[0] * f / f[0], ":", color="grey", label="linear in frames")
+    ax.axhline(5.0, color="red", lw=0.8, ls="--", label="target at 200 frames: 5 s")
+    ax.set_xlabel("frames (6-link chain, 30 tracks per link)")
+    ax.set_ylabel("seconds per reconstruction")
+    ax.set_title(f"artsfm --method ba: cost vs frames (CPU slope {slope:.2f} in log-log)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return f"log-log slope of the CPU time against the number of frames: {slope:.2f} (1 = linear)"
+
+
+# ---------------------------------------------------------------------------------------------
+# RESULTS.md
+
+
+def _commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                             cwd=Path(__file__).resolve().parent, check=True)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "src"], capture_output=True,
+                               text=True, cwd=Path(__file__).resolve().parent, check=True).stdout.strip()
+        return out.stdout.strip() + (" (with uncommitted changes under src/)" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def _code_note(start: str, end: str) -> str:
+    """The commit the run measured; the workers import the package once, at their first trial, so
+    the code is that of the start even when commits land during the run."""
+    if start == end:
+        return start
+    try:
+        changed = subprocess.run(["git", "diff", "--name-only", start.split()[0], end.split()[0], "--", "src"],
+                                 capture_output=True, text=True, cwd=Path(__file__).resolve().parent,
+                                 check=True).stdout.split()
+    except (OSError, subprocess.CalledProcessError):
+        changed = ["(unknown)"]
+    if not changed:
+        return f"{start} (commits during the run changed nothing under src/)"
+    return (f"{start} (the workers' code; commits during the run, up to {end}, changed "
+            f"{', '.join(changed)}, which the workers had already imported)")
+
+
+def write_section(path: Path, text: str) -> None:
+    """Replace this benchmark's section (the one whose heading starts with SECTION_PREFIX)."""
+    old = path.read_text() if path.exists() else "# artsfm benchmark results\n"
+    pattern = re.compile(rf"^{re.escape(SECTION_PREFIX)}[^\n]*\n.*?(?=^## |\Z)", re.S | re.M)
+    new = (pattern.sub(lambda _: text, old, count=1) if pattern.search(old)
+           else old.rstrip("\n") + "\n\n" + text)
+    path.write_text(new)
+
+
+def section(args, scenarios, tables: dict, elapsed_s: float, load, code: str) -> str:
+    import cv2
+
+    command = "python benchmarks/bundle_benchmark.py " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    described = "\n".join(f"- **{k}**: {SCENARIOS[k][0]}" for k in scenarios)
+    paper_trials = args.paper_trials if args.paper_trials is not None else args.trials
+    trials_note = ""
+    if args.trials < 200 or paper_trials < args.trials:
+        trials_note = (f"\n**Fewer trials than the issue's 200 per scenario**: {args.trials} seeded trials of ba and "
+                       f"opencv per scenario and {paper_trials} of the paper method (its reconstructions take "
+                       "several seconds each), to keep the run within about 15 minutes on the 2 cores; the "
+                       "statistics below carry the matching Monte Carlo uncertainty.\n")
+    return f"""{SECTION}
+
+Command: `{command}`
+Date: {datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")}; commit {code}
+Machine: {platform.machine()}, {os.cpu_count()} cores, {args.workers} worker processes (one BLAS thread each),
+Python {platform.python_version()}, NumPy {np.__version__}, OpenCV {cv2.__version__}; wall time {elapsed_s:.0f} s;
+load average {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} (1 / 5 / 15 min) at the end.
+{trials_note}
+Scenes: `artsfm.simulate.simulate_scene` with the defaults (20 frames, 12 tracks per link, fx 800 px
+on 1280 x 960, object at depth 5, joint angles up to 40 deg, base rotation up to 15 deg) except:
+
+{described}
+
+Seeds {args.seed}.. (trial i uses seed {args.seed} + i for every method, so the methods see the same
+scenes). Every method runs through `artsfm.pipeline.reconstruct(..., method=...)` from its own
+initialization (no ground truth).
+
+- **success**: status "ok", every frame of the truth in the result, every joint determined and
+  every observable angle a number (a trial that fails any of these is counted with its cause below;
+  its RMSE, over the finite angles, stays in the error columns).
+- **angle RMSE** of a trial: over all joints and the non-reference frames of the result, only the
+  angles that are observable at all (some point of a link the joint moves is seen in that frame;
+  links that leave the image make a few angles of the 8-link chain unobservable), after the sign
+  flip of `artsfm.evaluate`. Median / mean over the trials that produced angles (unsuccessful ones
+  by missing frames included).
+- **CRB**: `artsfm.estimate.crb.cramer_rao`, the Cramer-Rao bound of the angle RMSE over the same
+  angles: inverse Fisher information of the reprojection model at the true parameters, all
+  parameters unknown (base poses, joint lines, angles, points), reference frame and scale gauge
+  removed, at the scenario's noise. It is the bound of the clean scene: for "outliers" the same
+  observation rows at their true positions and links (the issue's "clean bound").
+- **RMSE / CRB (RMS over trials)**: sqrt(mean over trials of RMSE^2) / sqrt(mean over trials of
+  CRB^2), over the trials with angles; "without gross" leaves out trials whose RMSE exceeds
+  {GROSS_FACTOR:g} x their CRB (the adjustment ended in a wrong basin). The per-trial median of
+  RMSE / CRB is the column after it.
+- **ba errors inside 1 sigma**: fraction of |angle error| < `angles_std` over all trials, frames
+  and joints of ba (Gaussian calibration: 68.3%), and the same without the gross trials.
+- **time**: one reconstruction, wall (`time.perf_counter`) and CPU of the worker process
+  (`time.process_time`); BA iterations: `diagnostics["iterations"]` (all Levenberg-Marquardt runs).
+
+{tables["main"]}
+
+Targets of the issue (ba / CRB: <= 1.15 on the clean Gaussian scenarios, <= 1.3 with outliers and
+wrong labels against the clean bound; never worse than the paper method; >= 10 x lower angle RMSE
+than the OpenCV baseline; >= 99% of the trials converged):
+
+{tables["targets"]}
+
+Failures and notes (counts, then the first distinct messages):
+
+{tables["failures"]}
+
+### Speed: cost as the sequence grows
+
+`reconstruct(..., method="ba")` on 6-link chains with 30 tracks per link (1 px), {args.speed_trials}
+trials per size run in the same {args.workers}-worker pool (each solve single-threaded), and the issue's
+small problem. Times include the initialization (closed form, and the paper's method where that fails);
+"of which initialization" times `artsfm.estimate.initialize.initialize` alone on the same scene.
+Plot: `benchmarks/ba_scaling.png`.
+
+{tables["speed"]}
+
+{tables["slope"]}
+
+Targets: 20 frames x 3 links x 15 tracks per link under 0.2 s; 200 frames x 6 links x 30 tracks per
+link under 5 s; cost linear in the number of frames.
+"""
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--trials", type=int, default=200, help="seeded trials per scenario (ba and opencv)")
+    parser.add_argument("--paper-trials", type=int, default=None,
+                        help="trials of the paper method per scenario (default: --trials)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the first trial")
+    parser.add_argument("--workers", type=int, default=2, help="worker processes")
+    parser.add_argument("--scenarios", default=",".join(SCENARIOS),
+                        help="comma-separated scenario names (default all): " + ", ".join(SCENARIOS))
+    parser.add_argument("--speed-trials", type=int, default=3, help="trials per size of the speed section (0: skip)")
+    parser.add_argument("--json", type=Path, default=None, help="also write every trial's row to this JSON file")
+    parser.add_argument("--out", type=Path, default=Path(__file__).with_name("RESULTS.md"),
+                        help="Markdown file whose bundle adjustment section is replaced ('-': write nothing)")
+    args = parser.parse_args(argv)
+    scenarios = [s.strip() for s in args.scenarios.split(",") if s.strip()]
+    unknown = [s for s in scenarios if s not in SCENARIOS]
+    if unknown:
+        parser.error(f"unknown scenario(s) {', '.join(unknown)}; choose from {', '.join(SCENARIOS)}")
+    paper_trials = args.trials if args.paper_trials is None else args.paper_trials
+
+    jobs = []
+    for f in reversed(SPEED_FRAMES):  # the longest first, for the balance of the pool
+        jobs += [("speed", str(f), "ba", args.seed + i) for i in range(args.speed_trials)]
+    jobs += [("speed", "small", "ba", args.seed + i) for i in range(args.speed_trials and max(args.speed_trials, 5))]
+    for i in range(args.trials):
+        for name in scenarios:
+            for method in METHODS:
+                if method == "paper" and i >= paper_trials:
+                    continue
+                jobs.append(("mc", name, method, args.seed + i))
+    start = time.perf_counter()
+    rows = []
+    commit_start = _commit()
+    with multiprocessing.Pool(args.workers) as pool:
+        for k, row in enumerate(pool.imap_unordered(run_trial, jobs, chunksize=1), 1):
+            rows.append(row)
+            if k % 50 == 0 or k == len(jobs):
+                print(f"  {k}/{len(jobs)} reconstructions, {time.perf_counter() - start:.0f} s", file=sys.stderr, flush=True)
+    elapsed = time.perf_counter() - start
+    code = _code_note(commit_start, _commit())
+    if args.json:
+        import json
+
+        args.json.write_text(json.dumps(rows, default=lambda o: o.item() if hasattr(o, "item") else str(o), indent=0))
+
+    summary = summarize(rows, scenarios)
+    speed, points = speed_table(rows)
+    slope = plot_scaling(points, Path(__file__).with_name("ba_scaling.png")) if points else "speed section skipped"
+    tables = {"main": main_table(summary), "targets": target_table(summary, scenarios),
+              "failures": failure_lines(summary), "speed": speed, "slope": slope}
+    print(tables["main"], tables["targets"], tables["failures"], tables["speed"], tables["slope"], sep="\n\n")
+    if str(args.out) != "-":
+        write_section(args.out, section(args, scenarios, tables, elapsed, os.getloadavg(), code))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
