@@ -222,8 +222,14 @@ def _adjust(init: Result, observations: Observations, camera: Camera, tree: Kine
         iterations=iterations, converged=bool(sol.converged),
     )
     result.diagnostics = diagnostics
+    # Initializations are compared at one noise scale, the per-link fits', which all share.
     all_r = residuals(state, tree, observed.tuple, observed.whiten)
-    robust_cost = float(np.sum(robust.cauchy(np.einsum("ni,ni->n", all_r, all_r), max(scale, 1e-9))[0]))
+    common = init.diagnostics.get("per_link_noise_px", np.nan)
+    common = common if np.isfinite(common) else scale
+    # An observation with no image (behind the camera) costs as much as a 1000 px residual.
+    rho = robust.cauchy(np.einsum("ni,ni->n", all_r, all_r), common)[0]
+    unexplained = float(robust.cauchy(np.array([1e6]), common)[0][0])
+    robust_cost = float(np.sum(np.where(np.isfinite(rho), rho, unexplained))) + behind * unexplained
     return result, robust_cost
 
 
