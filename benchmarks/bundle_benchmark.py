@@ -135,7 +135,7 @@ def run_trial(job: tuple) -> dict:
     row = {"kind": kind, "scenario": name, "method": method, "seed": seed, "cause": None, "message": "",
            "note": None, "angle_rmse_deg": np.nan, "axis_error_deg": np.nan, "crb_deg": np.nan,
            "crb_axis_deg": np.nan, "time_s": np.nan, "cpu_s": np.nan, "iterations": np.nan,
-           "init_time_s": np.nan, "inside_1sigma": 0, "n_sigma": 0, "n_obs": 0}
+           "init_time_s": np.nan, "init_cpu_s": np.nan, "inside_1sigma": 0, "n_sigma": 0, "n_obs": 0}
     try:
         scene = simulate_scene(config, seed)
     except Exception as exc:  # the simulator could not draw the scene: not the method's failure
@@ -160,9 +160,10 @@ def run_trial(job: tuple) -> dict:
         # the initialization alone, to split the time of the adjustment from it
         from artsfm.estimate.initialize import initialize
 
-        t = time.perf_counter()
+        t, t_cpu = time.perf_counter(), time.process_time()
         initialize(scene.observations, scene.camera, scene.tree, None)
         row["init_time_s"] = time.perf_counter() - t
+        row["init_cpu_s"] = time.process_time() - t_cpu
         row["initialization"] = result.diagnostics.get("initialization")
     if not result.ok:
         row["cause"], row["message"] = "status failed", result.message[:200]
@@ -333,7 +334,7 @@ def speed_table(rows: list[dict]):
     """Markdown table, and per size: frames, observations, median wall, median CPU."""
     sizes = [("small", SPEED_SMALL[0], 20)] + [(str(f), f"6 links x 30 tracks/link x {f} frames", f) for f in SPEED_FRAMES]
     head = ("| problem | observations | trials | ok | wall time median (s) | CPU time median (s) "
-            "| of which initialization, median wall (s) | BA iterations median "
+            "| of which initialization, median CPU (s) | BA iterations median "
             "| (CPU - initialization) / iteration, median (s) | initialization used |")
     lines = [head, "|" + "---|" * 10]
     points = []
@@ -344,9 +345,9 @@ def speed_table(rows: list[dict]):
         ok = [r for r in mine if r["cause"] is None]
         wall = _stat([r["time_s"] for r in mine], np.median)
         cpu = _stat([r["cpu_s"] for r in mine], np.median)
-        init = _stat([r["init_time_s"] for r in mine], np.median)
+        init = _stat([r["init_cpu_s"] for r in mine], np.median)
         inits = sorted({str(r.get("initialization")) for r in mine if r.get("initialization")})
-        per_iter = _stat([(r["cpu_s"] - r["init_time_s"]) / r["iterations"] for r in mine
+        per_iter = _stat([(r["cpu_s"] - r["init_cpu_s"]) / r["iterations"] for r in mine
                           if r["iterations"] and np.isfinite(r["iterations"])], np.median)
         lines.append(f"| {label} | {int(np.median([r['n_obs'] for r in mine]))} | {len(mine)} | {len(ok)} "
                      f"| {_fmt(wall, 3)} | {_fmt(cpu, 3)} | {_fmt(init, 3)} "
@@ -371,7 +372,7 @@ def plot_scaling(points, path: Path) -> str:
     ax.loglog(f, wall, "o-", label="wall time (median)")
     ax.loglog(f, cpu, "s-", label="CPU time (median)")
     if np.isfinite(init).all():
-        ax.loglog(f, init, "^--", label="of which initialization (wall)")
+        ax.loglog(f, init, "^--", label="of which initialization (CPU)")
     ax.loglog(f, cpu[0] * f / f[0], ":", color="grey", label="linear in frames")
     ax.axhline(5.0, color="red", lw=0.8, ls="--", label="target at 200 frames: 5 s")
     ax.set_xlabel("frames (6-link chain, 30 tracks per link)")
@@ -494,7 +495,10 @@ Failures and notes (counts, then the first distinct messages):
 `reconstruct(..., method="ba")` on 6-link chains with 30 tracks per link (1 px), {args.speed_trials}
 trials per size run in the same {args.workers}-worker pool (each solve single-threaded), and the issue's
 small problem. Times include the initialization (closed form, and the paper's method where that fails);
-"of which initialization" times `artsfm.estimate.initialize.initialize` alone on the same scene.
+"of which initialization" is the CPU time of `artsfm.estimate.initialize.initialize` alone on the
+same scene (the closed-form start; where the adjustment also tried the paper's start, that is in
+the total but not here). Judge the speed by the CPU times: wall times include waiting for the cores
+whenever other jobs share the machine (see the load average above).
 Plot: `benchmarks/ba_scaling.png`.
 
 {tables["speed"]}
