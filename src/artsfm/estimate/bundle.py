@@ -91,7 +91,13 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
         if not init.ok or not np.isfinite(init.joint_point[1:]).all() or len(init.point_tracks) == 0:
             attempts.append((name, None, init.message or "no joint points or 3D points to start from"))
             continue
-        result, cost = _adjust(init, observations, camera, tree, options)
+        try:
+            result, cost = _adjust(init, observations, camera, tree, options)
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            # e.g. outlier rejection left a free frame without observations: a failed start,
+            # reported as such rather than raised
+            attempts.append((name, None, f"the adjustment broke down ({exc})"))
+            continue
         attempts.append((name, result, cost))
         if _consistent(result):
             break

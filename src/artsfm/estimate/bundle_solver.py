@@ -57,6 +57,8 @@ class NormalEquations:
 
 def _segment_sum(index, values, n_segments) -> np.ndarray:
     """Sum of ``values`` (n, ...) by ``index`` (n,) into (n_segments, ...), via a sparse product."""
+    if len(index) == 0:
+        return np.zeros((n_segments,) + values.shape[1:])
     ind = sp.csr_matrix((np.ones(len(index)), (index, np.arange(len(index)))), shape=(n_segments, len(index)))
     return (ind @ values.reshape(len(index), -1)).reshape((n_segments,) + values.shape[1:])
 
