@@ -55,6 +55,12 @@ class NormalEquations:
     cost: float
 
 
+# Below this, relative to the largest, an eigenvalue of the (reduced) information matrix is a
+# direction the data do not hold (rounding of an exact null direction sits near 1e-15); the
+# informative directions of the benchmark scenes sit above 1e-6.
+COVARIANCE_RCOND = 1e-10
+
+
 def _segment_sum(index, values, n_segments) -> np.ndarray:
     """Sum of ``values`` (n, ...) by ``index`` (n,) into (n_segments, ...), via a sparse product."""
     if len(index) == 0:
@@ -157,20 +163,21 @@ class Problem:
         d_frame = -a_inv_g - np.einsum("fks,s->fk", a_inv_b, d_struct)
         return np.concatenate([d_frame.ravel(), d_struct])
 
-    def covariance(self, state: State):
+    def covariance(self, state: State, rcond: float = COVARIANCE_RCOND):
         """Structure covariance (S, S) and per-frame covariance (nF, fs, fs) of (J^T J)^-1.
 
         The mean-depth prior fixes the scale, so this is the covariance in that gauge; axes and
-        angles do not depend on the scale gauge.
+        angles do not depend on the scale gauge. Pseudo-inverses cut at ``rcond`` relative to
+        the largest eigenvalue: a direction the data do not hold (a point without parallax, the
+        base points of a static base) gets no variance instead of inverted rounding noise, and
+        the caller reports such quantities as undetermined.
         """
         ne = self.normal_equations(state)
-        # Pseudo-inverses: a direction the data does not constrain (a joint whose links are not
-        # seen in a frame, a point without parallax) gets no variance rather than a crash; the
-        # caller reports such quantities as undetermined.
-        a_inv = np.linalg.pinv(ne.a, hermitian=True)
+        a_inv = np.linalg.pinv(ne.a, rcond=rcond, hermitian=True)
         a_inv_b = a_inv @ ne.b
-        reduced = ne.c - ne.b.reshape(-1, ne.b.shape[2]).T @ a_inv_b.reshape(-1, ne.b.shape[2])
-        cov_struct = np.linalg.pinv(reduced, hermitian=True)
+        size = ne.b.shape[2]
+        reduced = ne.c - ne.b.reshape(-1, size).T @ a_inv_b.reshape(-1, size)
+        cov_struct = np.linalg.pinv(reduced, rcond=rcond, hermitian=True)
         cov_frame = a_inv + np.einsum("fis,st,fjt->fij", a_inv_b, cov_struct, a_inv_b)
         return cov_struct, cov_frame
 

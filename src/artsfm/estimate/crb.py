@@ -109,31 +109,6 @@ def true_observed(state: State, truth: Result, observations: Observations, camer
     return Observed(frame_row, track, link, x, whitening(camera, x))
 
 
-# Relative to the largest eigenvalue: below this an eigenvalue of the (reduced) Fisher matrix is a
-# direction the data do not hold (the depth of a point without parallax), rounding and not
-# information. The informative directions of the benchmark scenes sit above 1e-6.
-RCOND = 1e-10
-
-
-def covariance(problem: Problem, state: State, rcond: float = RCOND):
-    """(J^T J)^-1 of the problem, as :meth:`.bundle_solver.Problem.covariance` (frames eliminated
-    by the Schur complement), with pseudo-inverses that cut at ``rcond``.
-
-    Problem.covariance cuts at numpy's default (1e-15 relative), which keeps the rounding noise
-    of exact null directions (the depths of the base points of a static base, eigenvalues about
-    1e-15 of the largest) and inverts it; that perturbs the angle variances.
-    returns: cov_struct (S, S), cov_frame (nF, fs, fs)
-    """
-    ne = problem.normal_equations(state)
-    a_inv = np.linalg.pinv(ne.a, rcond=rcond, hermitian=True)
-    a_inv_b = a_inv @ ne.b
-    size = ne.b.shape[2]
-    reduced = ne.c - ne.b.reshape(-1, size).T @ a_inv_b.reshape(-1, size)
-    cov_struct = np.linalg.pinv(reduced, rcond=rcond, hermitian=True)
-    cov_frame = a_inv + np.einsum("fis,st,fjt->fij", a_inv_b, cov_struct, a_inv_b)
-    return cov_struct, cov_frame
-
-
 def cramer_rao(scene_truth: Result, observations: Observations, camera: Camera, tree: KinematicTree,
                noise_px: float, exclude=None) -> CramerRao:
     """Cramer-Rao bound on the joint angles and axes of the scene (module docstring).
@@ -159,7 +134,7 @@ def cramer_rao(scene_truth: Result, observations: Observations, camera: Camera, 
     if not np.all(z > 0.0):
         raise ValueError("a true point is at or behind the reference camera; the scale gauge needs positive depths")
     depth = float(np.exp(np.mean(np.log(z))))  # the gauge holds the true scale
-    cov_struct, cov_frame = covariance(Problem(layout, observed, None, depth), state)
+    cov_struct, cov_frame = Problem(layout, observed, None, depth).covariance(state)
     var = noise_px**2
 
     n_joints = len(tree) - 1
