@@ -128,7 +128,7 @@ class Problem:
         b[:, :, nj:] = b_points.reshape(nf, fs, 3 * npt)
 
         c = np.zeros((size, size))
-        jj_all = jj.reshape(-1, nj)
+        jj_all = jj.reshape(jj.shape[0] * jj.shape[1], nj)  # nj may be 0: a rigid problem
         c[:nj, :nj] = jj_all.T @ jj_all
         cp = _segment_sum(self.point_slot, np.einsum("nki,nkj->nij", jp, jp), npt)  # (P, 3, 3)
         idx = nj + 3 * np.arange(npt)[:, None] + np.arange(3)
