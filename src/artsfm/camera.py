@@ -86,9 +86,12 @@ class Camera:
         out = np.full_like(flat, np.nan)
         if np.any(ok):
             criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
-            und = cv2.undistortPointsIter(
+            # OpenCV 4 has the iterated form as undistortPointsIter; OpenCV 5 dropped it and takes
+            # the criteria in undistortPoints itself
+            undistort = getattr(cv2, "undistortPointsIter", cv2.undistortPoints)
+            und = undistort(
                 flat[ok].reshape(-1, 1, 2), self.matrix, np.asarray(self.distortion, dtype=np.float64),
-                None, None, criteria,
+                R=None, P=None, criteria=criteria,
             )
             out[ok] = und.reshape(-1, 2)
         return out.reshape(uv.shape)
