@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from .camera import Camera
@@ -55,24 +57,35 @@ def topology_from_data(observations: Observations, camera: Camera, reference_fra
 
 def reconstruct(observations: Observations, camera: Camera, tree: KinematicTree | None = None,
                 method: str = "paper", reference_frame: int | None = None, *,
-                structure_frame: int | None = None, source: str = "observations") -> Result:
+                structure_frame: int | None = None, source: str = "observations",
+                progress: Callable[[str, float | None], None] | None = None) -> Result:
     """Joints, motion and points of an articulated object seen by one calibrated camera.
 
     observations: tracks with link labels; tree: the kinematic tree (None: found from the data)
     method: "paper" (Zhang & Liu), "ba" (bundle adjustment over all frames) or "opencv" (each
         link alone, the baseline)
     reference_frame: default the smallest observed frame
+    progress: called as ``progress(stage, fraction)`` at the stage boundaries ("checking inputs",
+        "topology from the motion", "estimating (METHOD)"); fraction is the part of the stage done
+        (0 to 1), or None for a stage just begun whose length is unknown
     Raises InputError for inputs that cannot be used; an estimation that fails returns a Result
     with status "failed" and the reason in ``message``.
     """
+    report = progress or (lambda stage, fraction: None)
     if method not in METHODS:
         raise InputError("--method", None, f"unknown method '{method}'; choose one of {', '.join(METHODS)}")
+    report("checking inputs", 0.0)
     check_inputs(observations, tree, reference_frame, source)
     if structure_frame is not None and structure_frame not in observations.frames:
         raise InputError(source, "--structure-frame", f"frame {structure_frame} is not observed")
+    report("checking inputs", 1.0)
     inferred = tree is None
     if inferred:
+        report("topology from the motion", None)
         tree = topology_from_data(observations, camera, reference_frame)
+        report("topology from the motion", 1.0)
+    # The estimators report nothing of their own yet: one stage of unknown length.
+    report(f"estimating ({method})", None)
     if method == "paper":
         result = reconstruct_paper(observations, camera, tree, reference_frame, PaperOptions(structure_frame=structure_frame))
     elif method == "ba":
@@ -80,4 +93,5 @@ def reconstruct(observations: Observations, camera: Camera, tree: KinematicTree 
     else:
         result = reconstruct_per_link_opencv(observations, camera, tree, reference_frame)
     result.diagnostics["topology"] = "from the data" if inferred else "from the model"
+    report(f"estimating ({method})", 1.0)
     return result

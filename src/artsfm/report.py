@@ -11,6 +11,7 @@ and the sign of each joint axis ((n, theta) ~ (-n, -theta)). Nothing else is ali
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -338,25 +339,32 @@ def _format_number(x, unit: str = "") -> str:
 
 
 def write_figures(result: Result, observations: Observations, camera: Camera, out_dir,
-                  truth: Result | None = None) -> list[Path]:
+                  truth: Result | None = None, *,
+                  progress: Callable[[str, float | None], None] | None = None) -> list[Path]:
     """Write structure.png, angles.png and residuals.png into ``out_dir`` (created if needed).
 
     truth: a truth result (same schema) to draw beside / over the estimate.
+    progress: called as ``progress("figures", fraction done)`` after each figure.
     Returns the paths written, in that order.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     residuals = reprojection_residuals(result, observations, camera)
+    # Drawn one at a time (not all built first), so that progress follows the work.
     figures = {
-        "structure.png": structure_figure(result, truth),
-        "angles.png": angles_figure(result, truth),
-        "residuals.png": residuals_figure(residuals),
+        "structure.png": lambda: structure_figure(result, truth),
+        "angles.png": lambda: angles_figure(result, truth),
+        "residuals.png": lambda: residuals_figure(residuals),
     }
     paths = []
-    for name, fig in figures.items():
+    if progress is not None:
+        progress("figures", 0.0)
+    for k, (name, draw) in enumerate(figures.items()):
         path = out_dir / name
-        fig.savefig(path, dpi=_DPI)
+        draw().savefig(path, dpi=_DPI)
         paths.append(path)
+        if progress is not None:
+            progress("figures", (k + 1) / len(figures))
     return paths
 
 

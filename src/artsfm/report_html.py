@@ -2,8 +2,10 @@
 
 ``write_html_report`` writes the figures of :func:`artsfm.report.write_figures` into the report
 folder and an ``index.html`` beside them that embeds them as base64 data URIs, so the page alone
-can be mailed or archived. No external CSS or JavaScript; every piece of text from the result
-(link names, track ids, reasons, messages) is HTML-escaped.
+can be mailed or archived. With the overlays of :func:`artsfm.report_overlay.write_overlays` it
+also embeds a few overlay frames and the GIF preview, and links the MP4 and the PNGs (relative
+links: they work while the folder stays together). No external CSS or JavaScript; every piece of
+text from the result (link names, track ids, reasons, messages) is HTML-escaped.
 
 Library code: nothing here prints or exits.
 """
@@ -13,8 +15,11 @@ from __future__ import annotations
 import base64
 import html
 import math
-from collections.abc import Iterable, Sequence
+import os
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
+from urllib.parse import quote
 
 import numpy as np
 
@@ -24,6 +29,9 @@ from .io.atomic import write_text_atomic
 from .observations import Observations
 from .report import Residuals, joint_table, reprojection_residuals, write_figures
 from .result import Result
+
+if TYPE_CHECKING:
+    from .report_overlay import Overlays
 
 _CSS = """
 body { font-family: system-ui, -apple-system, "Segoe UI", sans-serif; margin: 2em auto;
@@ -39,7 +47,14 @@ td.num { text-align: right; font-variant-numeric: tabular-nums; }
 figure { margin: 1em 0; }
 figure img { max-width: 100%; height: auto; border: 1px solid #ddd; }
 figcaption { color: #555; font-size: 0.9em; }
+.overlay-frames { display: grid; grid-template-columns: repeat(2, 1fr); gap: 0.5em; }
 """
+
+# Overlay frames shown on the page, evenly spread over the sequence, downscaled to this side.
+_OVERLAY_FRAMES = 4
+_OVERLAY_SIDE = 800
+# A larger GIF preview is linked rather than embedded, so that the page stays mailable.
+_GIF_EMBED_MAX_BYTES = 8_000_000
 
 _FIGURE_CAPTIONS = {
     "structure.png": "Kinematic structure at the reference frame (truth beside it when given).",
@@ -55,12 +70,16 @@ def escape(value) -> str:
 
 
 def write_html_report(result: Result, observations: Observations, camera: Camera, out_dir,
-                      truth: Result | None = None) -> Path:
+                      truth: Result | None = None, *, overlays: Overlays | None = None,
+                      progress: Callable[[str, float | None], None] | None = None) -> Path:
     """Write the figures and a self-contained ``out_dir/index.html``; returns the page's path.
 
     out_dir: created if needed; structure.png, angles.png and residuals.png are written there too
         (:func:`artsfm.report.write_figures`) and embedded in the page as data URIs.
     truth: a truth result (same schema); adds truth and error columns to the joint table.
+    overlays: what :func:`artsfm.report_overlay.write_overlays` wrote (best into
+        ``out_dir/overlays``), for a section with overlay frames and the animation.
+    progress: called as ``progress(stage, fraction)`` for the stages "figures" and "page".
     The page is written atomically (:func:`artsfm.io.atomic.write_text_atomic`).
     """
     out_dir = Path(out_dir)
@@ -68,16 +87,25 @@ def write_html_report(result: Result, observations: Observations, camera: Camera
     residuals = figures = None
     if result.ok:
         residuals = reprojection_residuals(result, observations, camera)
-        figures = write_figures(result, observations, camera, out_dir, truth=truth)
-    page = render_html(result, residuals, figures or [], truth=truth)
+        figures = write_figures(result, observations, camera, out_dir, truth=truth, progress=progress)
+    if progress is not None:
+        progress("page", None)
+    page = render_html(result, residuals, figures or [], truth=truth, overlays=overlays, page_dir=out_dir)
     path = out_dir / "index.html"
     write_text_atomic(path, page)
+    if progress is not None:
+        progress("page", 1.0)
     return path
 
 
 def render_html(result: Result, residuals: Residuals | None, figures: Sequence[Path] = (),
-                truth: Result | None = None) -> str:
-    """The page as a string; ``figures`` are PNG files to embed (read here)."""
+                truth: Result | None = None, overlays: Overlays | None = None, page_dir=None) -> str:
+    """The page as a string; ``figures`` are PNG files to embed (read here).
+
+    overlays: adds the overlay section (its frames and GIF are read here); page_dir: the folder of
+        the page, from which the links to the overlay files are relative (default: the overlays'
+        parent folder).
+    """
     method = result.diagnostics.get("method", "unknown")
     parts = [
         "<!DOCTYPE html>",
@@ -107,6 +135,8 @@ def render_html(result: Result, residuals: Residuals | None, figures: Sequence[P
     if figures:
         parts.append("<h2>Figures</h2>")
         parts += [_figure(Path(p)) for p in figures]
+    if overlays is not None:
+        parts += ["<h2>Overlays on the video frames</h2>", _overlay_section(overlays, residuals, page_dir)]
     parts += ["</body>", "</html>", ""]
     return "\n".join(parts)
 
@@ -236,6 +266,78 @@ def _figure(path: Path) -> str:
     caption = _FIGURE_CAPTIONS.get(path.name, path.name)
     return (f'<figure><img src="data:image/png;base64,{data}" alt="{escape(path.name)}">'
             f"<figcaption>{escape(caption)}</figcaption></figure>")
+
+
+def _overlay_section(overlays: Overlays, residuals: Residuals | None, page_dir) -> str:
+    from .report_overlay import preview_jpeg
+
+    folder = Path(overlays.directory)
+    base = Path(page_dir) if page_dir is not None else folder.parent
+    href = lambda p: escape(quote(Path(os.path.relpath(p, base)).as_posix()))  # noqa: E731
+    parts = [f'<p class="note">{_overlay_summary(overlays)} Dots: the observed points in their link\'s '
+             "colour; crosses: the result's reprojection of their 3D points, joined to them by the "
+             f"residual; ringed: outliers (tracks the method left out, or a residual over "
+             f"{escape(_number(overlays.threshold_px, 2))} px, the 99.9% quantile of Gaussian noise of "
+             "the estimated scale); white: the skeleton through the joint points (diamonds); coloured "
+             "segments: the joint axes.</p>"]
+    if overlays.gif is not None:
+        parts.append(_gif(Path(overlays.gif), overlays, href))
+    files = []
+    if overlays.video is not None:
+        files.append(f'<a href="{href(overlays.video)}">{escape(Path(overlays.video).name)}</a> (every drawn '
+                     f"frame at {overlays.fps:g} frames per second, MPEG-4 Part 2: "
+                     "plays in VLC or mpv, not in web browsers)")
+    elif overlays.video_error:
+        files.append(f"no MP4 video: {escape(overlays.video_error)}")
+    if overlays.pngs:
+        files.append(f'<a href="{href(folder)}/">{escape(folder.name)}/</a>: one PNG per frame '
+                     f"({escape(next(iter(overlays.pngs.values())).name)}, ...)")
+    if files:
+        # The items are HTML already (links); their text parts were escaped above.
+        parts.append('<ul class="overlay-files">' + "".join(f"<li>{item}</li>" for item in files) + "</ul>")
+    shown = _spread(list(overlays.pngs), _OVERLAY_FRAMES)
+    if shown:
+        rmse = {} if residuals is None else dict(zip(residuals.frames.tolist(), residuals.rmse_per_frame()))
+        parts.append('<div class="overlay-frames">' + "".join(
+            _overlay_frame(f, Path(overlays.pngs[f]), rmse.get(f), preview_jpeg) for f in shown) + "</div>")
+    return "\n".join(parts)
+
+
+def _overlay_summary(overlays: Overlays) -> str:
+    text = f"{len(overlays.pngs)} solved frames drawn on their images."
+    if overlays.without_image:
+        text += (f" {len(overlays.without_image)} solved frames without an image skipped "
+                 f"({escape(frame_ranges(overlays.without_image))}).")
+    if overlays.unreadable:
+        shown = "; ".join(f"frame {f}: {reason}" for f, reason in overlays.unreadable[:3])
+        more = "; ..." if len(overlays.unreadable) > 3 else ""
+        text += f" {len(overlays.unreadable)} images skipped: {escape(shown + more)}."
+    return text
+
+
+def _gif(path: Path, overlays: Overlays, href) -> str:
+    n, total = len(overlays.gif_frames), len(overlays.pngs)
+    caption = f"Animation: {'every drawn frame' if n == total else f'{n} of the {total} drawn frames'} ({path.name})."
+    size = path.stat().st_size
+    if size > _GIF_EMBED_MAX_BYTES:
+        return f'<p><a href="{href(path)}">{escape(path.name)}</a>: {escape(caption)} ({size / 1e6:.0f} MB)</p>'
+    data = base64.b64encode(path.read_bytes()).decode("ascii")
+    return (f'<figure><img src="data:image/gif;base64,{data}" alt="{escape(path.name)}">'
+            f"<figcaption>{escape(caption)}</figcaption></figure>")
+
+
+def _overlay_frame(frame: int, path: Path, rmse, preview_jpeg) -> str:
+    data = base64.b64encode(preview_jpeg(path, _OVERLAY_SIDE)).decode("ascii")
+    caption = f"frame {frame}" + ("" if rmse is None or not math.isfinite(rmse) else f", RMSE {rmse:.2f} px")
+    return (f'<figure><img src="data:image/jpeg;base64,{data}" alt="{escape(path.name)}">'
+            f"<figcaption>{escape(caption)}</figcaption></figure>")
+
+
+def _spread(items: list, n: int) -> list:
+    """At most n of ``items``, evenly spread, first and last included."""
+    if len(items) <= n:
+        return items
+    return [items[round(k * (len(items) - 1) / (n - 1))] for k in range(n)]
 
 
 # --------------------------------------------------------------------------- helpers
