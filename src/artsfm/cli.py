@@ -9,6 +9,7 @@ from __future__ import annotations
 import functools
 import math
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 
 import click
@@ -201,13 +202,16 @@ def simulate(outdir, scenario, seed, n_frames, n_links, points_per_link, noise_p
               help="Write figures (PNG) and a self-contained index.html to this folder.")
 @click.option("--truth", type=click.Path(path_type=Path), default=None,
               help="A truth.json to show beside the estimate in the report.")
-@click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors.")
+@click.option("--images", "images_dir", type=click.Path(path_type=Path), default=None, metavar="DIR",
+              help="The video frames, named by frame number (frame_000123.png, 000123.jpg): draw observed vs "
+                   "reprojected points and the skeleton on them into the --report folder (PNG, MP4, GIF).")
+@click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors (no progress bar).")
 @_input_options
 @_scale_options
 @_export_options
 @_exits
-def reconstruct(observations, camera, model, output, method, reference_frame, structure_frame, report_dir, truth, quiet,
-                link_names, colmap_camera_id, scale_track_distance, scale_link_length, scale_depth,
+def reconstruct(observations, camera, model, output, method, reference_frame, structure_frame, report_dir, truth,
+                images_dir, quiet, link_names, colmap_camera_id, scale_track_distance, scale_link_length, scale_depth,
                 urdf, angles_csv, ply, bvh, bvh_fps):
     """Recover joints, motion and 3D points from point tracks.
 
@@ -219,7 +223,7 @@ def reconstruct(observations, camera, model, output, method, reference_frame, st
     \b
     Examples:
       artsfm reconstruct obs.csv --camera camera.json --model model.json -o result.json
-      artsfm reconstruct obs.csv --camera calib.yaml -o result.json --report figures/
+      artsfm reconstruct obs.csv --camera calib.yaml -o result.json --report figures/ --images frames/
       artsfm reconstruct tracks.npz --link-names base,upper,fore --camera sparse/cameras.txt \\
           --model model.json -o result.json --scale-link-length upper 0.30 --urdf arm.urdf --bvh arm.bvh
     """
@@ -228,17 +232,22 @@ def reconstruct(observations, camera, model, output, method, reference_frame, st
 
     if output.is_dir():
         raise InputError(str(output), "--output", "is a directory; needs the name of the result file")
+    if images_dir is not None and report_dir is None:
+        raise InputError("--images", None, "draws the overlays into the --report folder; give --report DIR too")
     targets = _export_targets(output, urdf=urdf, angles_csv=angles_csv, ply=ply, bvh=bvh,
                               inputs=[(observations, "the observations"), (camera, "the camera file"),
                                       (model, "the model file"), (truth, "the truth file")])
     frame_time = _frame_time(bvh_fps)
     fact = _scale_fact(scale_track_distance, scale_link_length, scale_depth)
-    obs, cam, tree = _read_inputs(observations, link_names, camera, colmap_camera_id, model)
-    _check_fact_names(fact, obs.track_ids, tree.names if tree is not None else obs.link_names, observations)
-    truth_result = io.read_result(truth) if truth is not None else None
-    with _err.status("reconstructing", spinner="dots") if not quiet else _nothing():
+    with _progress(quiet) as progress:
+        progress("reading inputs", None)
+        obs, cam, tree = _read_inputs(observations, link_names, camera, colmap_camera_id, model)
+        _check_fact_names(fact, obs.track_ids, tree.names if tree is not None else obs.link_names, observations)
+        truth_result = io.read_result(truth) if truth is not None else None
+        images = _frame_images(images_dir, cam, obs)
+        progress("reading inputs", 1.0)
         result = run(obs, cam, tree, method=method, reference_frame=reference_frame,
-                     structure_frame=structure_frame, source=str(observations))
+                     structure_frame=structure_frame, source=str(observations), progress=progress)
     if not result.ok:
         click.echo(f"artsfm: estimation failed: {result.message}", err=True)
         sys.exit(EXIT_FAILED)
@@ -251,11 +260,12 @@ def reconstruct(observations, camera, model, output, method, reference_frame, st
         _summary(result, output)
         _export_summary(result, fact, targets)
     if report_dir is not None:
-        from .report_html import write_html_report
-
-        page = write_html_report(result, obs, cam, report_dir, truth=truth_result)
+        with _progress(quiet) as progress:
+            page, overlays = _write_report(result, obs, cam, report_dir, truth_result, images, progress)
         if not quiet:
-            _err.print(f"report: {page}")
+            if overlays is not None:
+                _err.print(_overlay_line(overlays))
+            _err.print(f"report: {escape(str(page))}")
 
 
 @main.command()
@@ -370,8 +380,8 @@ def demo(outdir, seed):
     scene = simulate_paper(seed)
     paths = write_scene(scene, outdir)
     _err.print(f"simulated the paper's Sec. 6.1 protocol (seed {seed}): {paths['observations.csv']}")
-    with _err.status("reconstructing with the paper's method", spinner="dots"):
-        result = run(scene.observations, scene.camera, scene.tree, method="paper")
+    with _progress(False) as progress:
+        result = run(scene.observations, scene.camera, scene.tree, method="paper", progress=progress)
     if not result.ok:
         click.echo(f"artsfm: estimation failed: {result.message}", err=True)
         sys.exit(EXIT_FAILED)
@@ -591,6 +601,77 @@ def _min_median_max(stats: dict, percent: bool = False) -> str:
     return " / ".join(text(stats[k]) for k in ("min", "median", "max"))
 
 
+def _frame_images(images_dir: Path | None, cam, obs):
+    """Frame index -> image of the --images folder, checked before anything is estimated; or None."""
+    if images_dir is None:
+        return None
+    from .report_overlay import check_frame_images, find_frame_images
+
+    images = find_frame_images(images_dir)
+    check_frame_images(images, cam, obs.frames, images_dir)
+    return images
+
+
+def _write_report(result, obs, cam, report_dir: Path, truth, images, progress):
+    """The overlays (with --images) and the HTML report: (index.html, Overlays or None)."""
+    from .report_html import write_html_report
+
+    overlays = None
+    if images is not None:
+        from .report_overlay import write_overlays
+
+        overlays = write_overlays(result, obs, cam, images, report_dir / "overlays", progress=progress)
+    page = write_html_report(result, obs, cam, report_dir, truth=truth, overlays=overlays, progress=progress)
+    return page, overlays
+
+
+def _overlay_line(overlays) -> str:
+    skipped = [f"{len(overlays.without_image)} without an image"] if overlays.without_image else []
+    skipped += [f"{len(overlays.unreadable)} unreadable"] if overlays.unreadable else []
+    files = ", ".join(p.name for p in overlays.animations) or "no animation"
+    video = f"; no MP4: {overlays.video_error}" if overlays.video is None and overlays.pngs else ""
+    return escape(f"overlays: {len(overlays.pngs)} frames drawn" + (f" ({', '.join(skipped)} skipped)" if skipped else "")
+                  + f" -> {overlays.directory} ({files}){video}")
+
+
+@contextmanager
+def _progress(quiet: bool):
+    """A progress callback ``(stage, fraction)`` shown as a rich progress bar on stderr.
+
+    Silent with --quiet, and when stderr is not a terminal: logs and pipes get no control codes.
+    """
+    if quiet or not _err.is_terminal:
+        yield lambda stage, fraction: None
+        return
+    from rich.progress import BarColumn, Progress, SpinnerColumn, TaskProgressColumn, TextColumn, TimeElapsedColumn
+
+    with Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(), TaskProgressColumn(),
+                  TimeElapsedColumn(), console=_err, transient=True) as bar:
+        yield _StageBar(bar)
+
+
+class _StageBar:
+    """The library's progress callback on a rich Progress: one bar per stage, earlier ones done.
+
+    fraction None: a stage of unknown length (a pulsing bar); else the part of the stage done.
+    """
+
+    def __init__(self, bar):
+        self.bar = bar
+        self.tasks: dict[str, int] = {}
+
+    def __call__(self, stage: str, fraction: float | None) -> None:
+        task = self.tasks.get(stage)
+        if task is None:
+            for earlier in self.tasks.values():
+                self.bar.update(earlier, total=1.0, completed=1.0)
+            task = self.tasks[stage] = self.bar.add_task(escape(stage), total=None)
+        if fraction is None:
+            self.bar.update(task, total=None)
+        else:
+            self.bar.update(task, total=1.0, completed=min(max(float(fraction), 0.0), 1.0))
+
+
 def _summary(result, output):
     d = result.diagnostics
     failed = d.get("failed_frames", [])
@@ -613,14 +694,6 @@ def _print_evaluation(rows):
         table.add_row(str(row["item"]), str(row["metric"]),
                       f"{value:.4g}" if isinstance(value, float) else str(value), str(row["unit"]))
     _out.print(table)
-
-
-class _nothing:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False
 
 
 if __name__ == "__main__":
