@@ -134,6 +134,7 @@ def main():
       artsfm evaluate result.json scene/truth.json
       artsfm validate tracks.npz --camera cameras.txt --link-names base,upper,fore
       artsfm export result.json --urdf arm.urdf --scale-depth 0.8
+      artsfm track-pose result.json new_frames.csv --camera camera.json -o poses.csv
     """
 
 
@@ -393,6 +394,94 @@ def demo(outdir, seed):
     _summary(result, output)
     page = write_html_report(result, scene.observations, scene.camera, outdir / "figures", truth=scene.truth)
     _err.print(f"report: {page}")
+
+
+@main.command("track-pose")
+@click.argument("result_path", metavar="RESULT", type=click.Path(path_type=Path))
+@click.argument("observations", type=click.Path(path_type=Path))
+@click.option("--camera", required=True, type=click.Path(path_type=Path),
+              help="camera.json, an OpenCV calibration file (YAML/JSON) or a COLMAP cameras.txt.")
+@click.option("--output", "-o", required=True, type=click.Path(path_type=Path),
+              help="poses.csv to write (one row per frame).")
+@click.option("--frames", default=None, metavar="LIST",
+              help="Frames to track, e.g. '0-99,120'; default every frame of OBSERVATIONS.")
+@click.option("--cold", is_flag=True, help="Start every frame by PnP instead of from the previous frame.")
+@click.option("--noise-px", type=float, default=None,
+              help="Pixel noise per coordinate for frames with few tracks; default the result's noise_px.")
+@click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors.")
+@_input_options
+@_exits
+def track_pose(result_path, observations, camera, output, frames, cold, noise_px, quiet, link_names,
+               colmap_camera_id):
+    """Base pose and joint angles of new frames against a solved model (articulated PnP).
+
+    RESULT is a result.json (the joints and the 3D points of its tracks); OBSERVATIONS the tracks
+    of the new frames (observations.csv or tracks.npz, the same track ids). Each frame starts from
+    the previous one (--cold: by PnP). Writes poses.csv; a frame that cannot be solved is a row with
+    status 'failed' and the reason. Exit status 1 if every frame failed.
+
+    \b
+    Examples:
+      artsfm track-pose result.json new_frames.csv --camera camera.json -o poses.csv
+      artsfm track-pose result.json tracks.npz --link-names base,upper,fore --camera cameras.txt \\
+          -o poses.csv --frames 100-199
+    """
+    from . import io
+    from .estimate.track_pose import TrackPoseOptions, track_pose_sequence
+    from .io.poses_csv import write_poses_csv
+
+    if output.is_dir():
+        raise InputError(str(output), "--output", "is a directory; needs the name of the poses file")
+    for path, what in ((result_path, "RESULT"), (observations, "OBSERVATIONS"), (camera, "--camera")):
+        if output.resolve() == path.resolve():
+            raise InputError(str(output), "--output", f"is also {what}; needs a file of its own")
+    if noise_px is not None and not (math.isfinite(noise_px) and noise_px > 0):
+        raise InputError("--noise-px", None, f"must be a positive number of pixels; got {noise_px!r}")
+    result = io.read_result(result_path)
+    obs = _read_observations(observations, link_names)
+    cam = _read_camera(camera, colmap_camera_id)
+    chosen = _frame_list(frames, obs.frames, observations)
+    if result.point_tracks and not set(obs.track_ids) & set(result.point_tracks):
+        raise InputError(str(observations), None, f"none of its tracks has a 3D point in {result_path}; "
+                                                  "needs the track ids of the reconstruction")
+    poses = track_pose_sequence(result, obs, cam, chosen, warm_start=not cold,
+                                options=TrackPoseOptions(noise_px=noise_px), source=str(result_path))
+    failed = [p for p in poses if not p.ok]
+    if len(failed) == len(poses):
+        click.echo(f"artsfm: estimation failed: every frame failed (frame {failed[0].frame}: {failed[0].message})",
+                   err=True)
+        sys.exit(EXIT_FAILED)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    write_poses_csv(output, poses)
+    if not quiet:
+        ms = 1e3 * sorted(p.runtime_s for p in poses)[len(poses) // 2]
+        _err.print(f"track-pose: {len(poses)} frames, {len(failed)} failed, {ms:.1f} ms per frame (median) "
+                   f"-> {escape(str(output))}")
+
+
+def _frame_list(text: str | None, available, observations: Path) -> list[int]:
+    """The frames of --frames ('0-99,120'): a range takes its observed frames, a single frame must be
+    observed; default every frame of OBSERVATIONS."""
+    available = [int(f) for f in available]
+    if text is None:
+        return available
+    observed = set(available)
+    frames: list[int] = []
+    for part in (p.strip() for p in text.split(",")):
+        lo, dash, hi = part.partition("-")
+        try:
+            first, last = int(lo), int(hi) if dash else int(lo)
+        except ValueError:
+            raise InputError("--frames", None, f"{part!r} is not a frame or a range; needs e.g. '0-99,120'") from None
+        if last < first:
+            raise InputError("--frames", None, f"range {part!r} ends before it starts")
+        inside = [f for f in range(first, last + 1) if f in observed] if dash else [first]
+        if not dash and first not in observed:
+            raise InputError("--frames", None, f"frame {first} has no observations in {observations}")
+        if not inside:
+            raise InputError("--frames", None, f"range {part!r} has no observed frame in {observations}")
+        frames.extend(inside)
+    return list(dict.fromkeys(frames))
 
 
 # ---------------------------------------------------------------------------------------------

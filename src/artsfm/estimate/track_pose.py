@@ -737,19 +737,21 @@ def track_pose(result: Result, track_ids, uv, camera: Camera, initial: PoseResul
 
 
 class PoseTracker:
-    """Pose tracking on a live stream: the model prepared once, each frame started from the last.
+    """Pose tracking on a live stream: the model prepared once, each frame started from the last::
 
-    >>> tracker = PoseTracker(result, camera)                       # doctest: +SKIP
-    >>> for frame, (ids, uv) in enumerate(stream):                  # doctest: +SKIP
-    ...     pose = tracker.update(ids, uv, frame=frame)
-    ...     if pose.ok: draw(pose.link_poses)
+        tracker = PoseTracker(result, camera)
+        for frame, (ids, uv) in enumerate(stream):
+            pose = tracker.update(ids, uv, frame=frame)
+            if pose.ok:
+                draw(pose.link_poses)
 
     warm_start: start each frame from the last successful one (False: every frame by PnP)
+    source: the result's name in the InputError raised if it cannot serve as a model
     """
 
     def __init__(self, result: Result, camera: Camera, options: TrackPoseOptions | None = None,
-                 warm_start: bool = True):
-        self.structure = KnownStructure.from_result(result)
+                 warm_start: bool = True, source: str = "result"):
+        self.structure = KnownStructure.from_result(result, source)
         self.camera = camera
         self.options = options or TrackPoseOptions()
         self.warm_start = warm_start
@@ -775,9 +777,10 @@ def frame_observations(observations: Observations, frame: int) -> tuple[tuple[st
 
 
 def track_pose_sequence(result: Result, observations: Observations, camera: Camera, frames=None, *,
-                        warm_start: bool = True, options: TrackPoseOptions | None = None) -> list[PoseResult]:
+                        warm_start: bool = True, options: TrackPoseOptions | None = None,
+                        source: str = "result") -> list[PoseResult]:
     """:func:`track_pose` of every frame (or of ``frames``, in the order given), each started from the
     last successful one when ``warm_start``; one PoseResult per frame, its ``frame`` set."""
-    tracker = PoseTracker(result, camera, options, warm_start)
+    tracker = PoseTracker(result, camera, options, warm_start, source)
     frames = observations.frames if frames is None else np.asarray(frames, dtype=np.int64)
     return [tracker.update(*frame_observations(observations, int(f)), frame=int(f)) for f in frames]
