@@ -365,3 +365,24 @@ def test_cli_bad_images_exit_2_before_anything_is_written(scene, scene_files, tm
     lines = [line for line in done.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("artsfm: error: ") and expected in lines[0], done.stderr
     assert not (tmp_path / "R.json").exists() and not (tmp_path / "report").exists()
+
+
+def test_demo_shows_overlays_on_synthetic_frames(tmp_path):
+    done = _runner().invoke(main, ["demo", "--output", str(tmp_path / "demo")], catch_exceptions=False)
+    assert done.exit_code == 0, done.stderr
+    frames = find_frame_images(tmp_path / "demo" / "frames")
+    assert list(frames) == list(range(10))
+    overlays = tmp_path / "demo" / "figures" / "overlays"
+    assert len(list(overlays.glob("frame_*.png"))) == 10 and (overlays / "overlays.gif").is_file()
+    assert "Overlays on the video frames" in (tmp_path / "demo" / "figures" / "index.html").read_text("utf-8")
+    assert "overlays: 10 frames drawn" in done.stderr
+
+
+def test_marker_frames_are_dots_at_the_positions(tmp_path):
+    camera = Camera(width=64, height=48, fx=50.0, fy=50.0, cx=31.5, cy=23.5)
+    paths = report_overlay.render_marker_frames([0, 0, 3], [[10.0, 10.0], [40.0, 30.0], [20.0, 5.0]], camera,
+                                                tmp_path / "frames")
+    assert list(paths) == [0, 3] and paths == find_frame_images(tmp_path / "frames")
+    image = cv2.imread(str(paths[0]))
+    assert image.shape == (48, 64, 3)
+    assert image[10, 10, 0] < 100 and image[30, 40, 0] < 100 and image[5, 20, 0] > 140

@@ -367,6 +367,9 @@ def validate(observations, camera, model, reference_frame, link_names, colmap_ca
 def demo(outdir, seed):
     """Simulate the paper's experiment, reconstruct it and show Table 1 and the figures.
 
+    The report (figures/index.html) also shows overlays on synthetic frames (frames/: a dot at
+    each true point position on grey), as 'artsfm reconstruct --images' draws them on a video.
+
     \b
     Example:
       artsfm demo --output demo/
@@ -375,7 +378,7 @@ def demo(outdir, seed):
     from .evaluate import evaluate as run_evaluation, evaluation_table
     from .pipeline import reconstruct as run
     from .report import joint_table, render_joint_table
-    from .report_html import write_html_report
+    from .report_overlay import render_marker_frames
     from .simulate import simulate_paper, write_scene
 
     scene = simulate_paper(seed)
@@ -392,8 +395,12 @@ def demo(outdir, seed):
     _out.print(render_joint_table(joint_table(result, scene.truth, frame=frame)))
     _print_evaluation(evaluation_table(run_evaluation(result, scene.truth)))
     _summary(result, output)
-    page = write_html_report(result, scene.observations, scene.camera, outdir / "figures", truth=scene.truth)
-    _err.print(f"report: {page}")
+    images = render_marker_frames(scene.observations.frame, scene.uv_clean, scene.camera, outdir / "frames")
+    with _progress(False) as progress:
+        page, overlays = _write_report(result, scene.observations, scene.camera, outdir / "figures", scene.truth,
+                                       images, progress)
+    _err.print(_overlay_line(overlays))
+    _err.print(f"report: {escape(str(page))}")
 
 
 @main.command("track-pose")
