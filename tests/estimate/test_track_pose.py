@@ -242,7 +242,8 @@ def test_the_tracker_keeps_the_last_good_frame(noisy):
 # The Jacobian of the pixel residuals
 
 
-def test_jacobian_matches_central_differences_through_distortion():
+@pytest.mark.parametrize("about_the_object", [False, True])
+def test_jacobian_matches_central_differences_through_distortion(about_the_object):
     scene = scene_of(14, noise_px=0.5, n_frames=4, distortion=(-0.2, 0.05, 0.001, -0.002, 0.01))
     structure = tp.KnownStructure.from_result(scene.truth)
     ids, uv = frame_observations(scene.observations, 3)
@@ -253,14 +254,15 @@ def test_jacobian_matches_central_differences_through_distortion():
                     scene.truth.base_translation[k] + rng.normal(scale=0.01, size=3),
                     scene.truth.angles[k] + rng.normal(scale=0.02, size=4) * [0, 1, 1, 1])
     free = np.array([False, True, True, True])
-    r, jac = tp.pose_jacobian(structure, scene.camera, pose, data, free)
+    pivot = tp._pivot(structure, pose, data) if about_the_object else None
+    r, jac = tp.pose_jacobian(structure, scene.camera, pose, data, free, pivot)
     h = 1e-6
     numeric = np.zeros_like(jac)
     for a in range(jac.shape[-1]):
         step = np.zeros(jac.shape[-1])
         step[a] = h
-        plus, _ = tp.pixel_residuals(structure, scene.camera, tp._retract(pose, step, free), data)
-        minus, _ = tp.pixel_residuals(structure, scene.camera, tp._retract(pose, -step, free), data)
+        plus, _ = tp.pixel_residuals(structure, scene.camera, tp._retract(pose, step, free, pivot), data)
+        minus, _ = tp.pixel_residuals(structure, scene.camera, tp._retract(pose, -step, free, pivot), data)
         numeric[..., a] = (plus - minus) / (2 * h)
     r0, _ = tp.pixel_residuals(structure, scene.camera, pose, data)
     assert np.allclose(r, r0)

@@ -47,7 +47,6 @@ from ..observations import Observations
 from ..result import Result
 from . import robust
 from .bundle import whitening
-from .bundle_model import Layout, State, jacobian_blocks, project
 
 # PnP needs 4 points (P3P and one to choose among its solutions).
 MIN_PNP_TRACKS = 4
@@ -176,6 +175,8 @@ class KnownStructure:
     point_row: track id -> row of xyz; xyz (P, 3) reference coordinates; point_link (P,)
     subtree (L, L) bool: [k, i] link i is below joint k (k itself included; row 0 all True)
     noise_px: the result's noise estimate per coordinate, NaN if it has none
+    axis_skew, axis_skew2 (L, 3, 3): [n]x and [n]x^2 of each axis (Rodrigues' formula)
+    parent_of (L,): parent index (0 for the base); moves (L, L): [i, k] joint k moves link i
     """
 
     tree: KinematicTree
@@ -188,6 +189,10 @@ class KnownStructure:
     point_link: np.ndarray
     subtree: np.ndarray
     noise_px: float
+    axis_skew: np.ndarray
+    axis_skew2: np.ndarray
+    parent_of: np.ndarray
+    moves: np.ndarray
 
     @classmethod
     def from_result(cls, result: Result, source: str = "result") -> "KnownStructure":
@@ -209,9 +214,11 @@ class KnownStructure:
         rows = np.nonzero(good)[0]
         noise = result.diagnostics.get("noise_px") if isinstance(result.diagnostics, dict) else None
         noise = float(noise) if isinstance(noise, (int, float)) and np.isfinite(noise) and noise > 0 else np.nan
+        axes = np.where(rigid[:, None], (0.0, 0.0, 1.0), axis)
+        skew = so3.skew(axes)
         return cls(
             tree=tree,
-            axes=np.where(rigid[:, None], (0.0, 0.0, 1.0), axis),
+            axes=axes,
             points_on_axis=np.nan_to_num(np.asarray(result.joint_point, dtype=np.float64), nan=0.0),
             rigid=rigid,
             rigid_reasons=reasons,
@@ -220,6 +227,10 @@ class KnownStructure:
             point_link=np.asarray(result.point_links, dtype=np.int64)[rows],
             subtree=tree.moved_by().T | (np.arange(len(tree)) == 0)[:, None],
             noise_px=noise,
+            axis_skew=skew,
+            axis_skew2=skew @ skew,
+            parent_of=np.maximum(np.asarray(tree.parents), 0),
+            moves=tree.moved_by(),
         )
 
     def __len__(self) -> int:
@@ -285,47 +296,100 @@ def _frame_data(structure: KnownStructure, camera: Camera, track_ids, uv) -> tup
 # Residuals and Jacobian
 
 
-def _state(structure: KnownStructure, pose: _Pose, xyz: np.ndarray) -> State:
-    return State(pose.rot[None], pose.trans[None], pose.angles[None], structure.axes, structure.points_on_axis, xyz)
+def _link_poses(structure: KnownStructure, pose: _Pose) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation (L, 3, 3) and translation (L, 3) of every link's ``cam_from_ref`` (paper Eq. 23).
+
+    The same forward kinematics as model.forward_kinematics, written for one frame with the joint
+    rotations in Rodrigues' closed form: per-call overhead is what a live stream pays for.
+    """
+    n_links = len(structure)
+    s, c = np.sin(pose.angles), 1.0 - np.cos(pose.angles)
+    joint_rot = np.eye(3) + s[:, None, None] * structure.axis_skew + c[:, None, None] * structure.axis_skew2
+    joint_trans = structure.points_on_axis - np.einsum("lij,lj->li", joint_rot, structure.points_on_axis)
+    rot, trans = np.empty((n_links, 3, 3)), np.empty((n_links, 3))
+    rot[0], trans[0] = pose.rot, pose.trans
+    for i in range(1, n_links):  # parents come first
+        p = structure.tree.parents[i]
+        rot[i] = rot[p] @ joint_rot[i]
+        trans[i] = rot[p] @ joint_trans[i] + trans[p]
+    return rot, trans
 
 
-def _obs_tuple(data: _Frame):
-    return np.zeros(len(data), np.int64), np.arange(len(data)), data.link, data.x
+def _camera_points(rot, trans, data: _Frame) -> np.ndarray:
+    """(n, 3) the observed points in the camera frame."""
+    return np.einsum("nij,nj->ni", rot[data.link], data.xyz) + trans[data.link]
 
 
-def pixel_residuals(structure: KnownStructure, camera: Camera, pose: _Pose, data: _Frame):
-    """Residuals in pixels, ``project(distort(Y)) - uv``, (n, 2), NaN for points behind the camera,
-    and the predicted normalized coordinates (n, 2)."""
-    frame, track, link, _ = _obs_tuple(data)
-    y, _ = project(_state(structure, pose, data.xyz), structure.tree, frame, track, link)
+def _pixels(camera: Camera, y: np.ndarray, data: _Frame):
+    """Residuals in pixels ``distort(pi(Y)) - uv`` (n, 2), NaN behind the camera, and pi(Y) (n, 2)."""
     with np.errstate(divide="ignore", invalid="ignore"):
         x = np.where(y[:, 2:3] > 0.0, y[:, :2] / y[:, 2:3], np.nan)
     return camera.pixels_from_normalized(x) - data.uv, x
 
 
-def pose_jacobian(structure: KnownStructure, camera: Camera, pose: _Pose, data: _Frame, free: np.ndarray):
+def pixel_residuals(structure: KnownStructure, camera: Camera, pose: _Pose, data: _Frame):
+    """Residuals in pixels, ``project(distort(Y)) - uv``, (n, 2), NaN for points behind the camera,
+    and the predicted normalized coordinates (n, 2)."""
+    rot, trans = _link_poses(structure, pose)
+    return _pixels(camera, _camera_points(rot, trans, data), data)
+
+
+def pose_jacobian(structure: KnownStructure, camera: Camera, pose: _Pose, data: _Frame, free: np.ndarray,
+                  pivot=None):
     """Pixel residuals (n, 2) and their Jacobian (n, 2, 6 + k) over (omega, T, the k free angles).
 
-    The model's Jacobian blocks (bundle_model.jacobian_blocks) are those of ``W pi(Y)``; with W the
-    Jacobian of distortion and intrinsics at the *predicted* point they are exactly the Jacobian of
-    the pixel projection, so the fit runs on true pixel residuals through the distortion model.
+    Perturbations (see :func:`_retract`): ``R <- exp(omega) R`` and ``T <- c + exp(omega) (T - c) + dT``,
+    a turn about the pivot c (camera frame, default the camera centre 0), and
+    ``theta <- theta + d theta``. Joint k turns the points below it about its axis
+    in the camera frame, ``dY = a_k x (Y - p_k) d theta``. The chain ends in W, the Jacobian of
+    distortion and intrinsics at the *predicted* point, so this is the exact Jacobian of the pixel
+    projection and the fit runs on true pixel residuals through the distortion model.
     """
-    r, x = pixel_residuals(structure, camera, pose, data)
+    rot, trans = _link_poses(structure, pose)
+    y = _camera_points(rot, trans, data)
+    r, x = _pixels(camera, y, data)
     ok = np.isfinite(x).all(axis=1)
-    jac = np.zeros((len(data), 2, 6 + int(free.sum())))
-    if ok.any():
-        sub = data.subset(ok)
-        layout = Layout(structure.tree, np.ones(1, bool), np.zeros(len(structure), bool), np.zeros(len(sub), bool))
-        _, j_frame, _, _ = jacobian_blocks(_state(structure, pose, sub.xyz), layout, _obs_tuple(sub),
-                                           whitening(camera, x[ok]))
-        jac[ok] = j_frame[:, :, np.concatenate([np.ones(6, bool), free[1:]])]
+    cols = np.nonzero(free)[0]
+    jac = np.zeros((len(data), 2, 6 + len(cols)))
+    if not ok.any():
+        return r, jac
+    y, link = y[ok], data.link[ok]
+    parent = structure.parent_of[cols]
+    axis_cam = np.einsum("kij,kj->ki", rot[parent], structure.axes[cols])  # (k, 3)
+    point_cam = np.einsum("kij,kj->ki", rot[parent], structure.points_on_axis[cols]) + trans[parent]
+    d_y = np.zeros((len(y), 3, 6 + len(cols)))
+    d_y[:, :, 0:3] = -so3.skew(y - (np.zeros(3) if pivot is None else pivot))
+    d_y[:, :, 3:6] = np.eye(3)
+    turn = np.cross(axis_cam[None], y[:, None, :] - point_cam[None])  # (n, k, 3)
+    d_y[:, :, 6:] = np.swapaxes(turn * structure.moves[link][:, cols, None], 1, 2)
+    z = y[:, 2]
+    d_pi = np.zeros((len(y), 2, 3))
+    d_pi[:, 0, 0] = d_pi[:, 1, 1] = 1.0 / z
+    d_pi[:, :, 2] = -x[ok] / z[:, None]
+    jac[ok] = whitening(camera, x[ok]) @ d_pi @ d_y
     return r, jac
 
 
-def _retract(pose: _Pose, delta: np.ndarray, free: np.ndarray) -> _Pose:
+def _retract(pose: _Pose, delta: np.ndarray, free: np.ndarray, pivot=None) -> _Pose:
+    """The pose moved by delta = (omega, dT, d theta of the free joints), turned about ``pivot`` (3,)."""
     angles = pose.angles.copy()
     angles[free] += delta[6:]
-    return _Pose(so3.exp(delta[:3]) @ pose.rot, pose.trans + delta[3:6], angles)
+    turn = so3.exp(delta[:3])
+    pivot = np.zeros(3) if pivot is None else pivot
+    return _Pose(turn @ pose.rot, pivot + turn @ (pose.trans - pivot) + delta[3:6], angles)
+
+
+def _pivot(structure: KnownStructure, pose: _Pose, data: _Frame) -> np.ndarray:
+    """(3,) centroid of the observed points in the camera frame.
+
+    Turning a distant object about the camera moves it mostly sideways, so its turn about itself is
+    a near cancellation of omega and dT: an ill-conditioned system that the damping slows to linear
+    convergence. About the object's centre that turn is omega alone (as bundle adjustment does).
+    """
+    rot, trans = _link_poses(structure, pose)
+    y = _camera_points(rot, trans, data)
+    y = y[np.isfinite(y).all(axis=1)]
+    return y.mean(axis=0) if len(y) else np.zeros(3)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -349,7 +413,8 @@ def _levenberg_marquardt(structure, camera, pose: _Pose, data: _Frame, free: np.
     """
     tolerance = _CONVERGED_ROBUST if scale is not None else _CONVERGED
     lam = 1e-3
-    r, jac = pose_jacobian(structure, camera, pose, data, free)
+    pivot = _pivot(structure, pose, data)
+    r, jac = pose_jacobian(structure, camera, pose, data, free, pivot)
     cost = _cost(r, scale)
     if not np.isfinite(cost):
         return pose, 0
@@ -373,7 +438,7 @@ def _levenberg_marquardt(structure, camera, pose: _Pose, data: _Frame, free: np.
             except np.linalg.LinAlgError:
                 lam *= 10.0
                 continue
-            trial = _retract(pose, delta, free)
+            trial = _retract(pose, delta, free, pivot)
             r_trial, _ = pixel_residuals(structure, camera, trial, data)
             cost_trial = _cost(r_trial, scale)
             if cost_trial <= cost:
@@ -384,7 +449,8 @@ def _levenberg_marquardt(structure, camera, pose: _Pose, data: _Frame, free: np.
             break
         pose, cost = trial, cost_trial
         lam = max(lam / 10.0, 1e-12)
-        r, jac = pose_jacobian(structure, camera, pose, data, free)
+        pivot = _pivot(structure, pose, data)
+        r, jac = pose_jacobian(structure, camera, pose, data, free, pivot)
     return pose, iterations
 
 
