@@ -8,8 +8,8 @@ determines; the 3D points and joints stay as the result has them.
 1. **Start.** From ``initial`` (the previous frame of a stream) when given; else robust PnP
    (``cv2.solvePnPRansac`` on undistorted normalized points) on the link with the most tracks
    seen, then every other joint's angle by a 1-D grid search over [-pi, pi), joint by joint
-   outwards from that link, on the tracks of the link the joint moves. A warm start that ends with
-   less than half the observations fitting is retried from PnP.
+   outwards from that link, on the tracks of the link the joint moves. A warm start that fails
+   (fewer than half the observations fit, say) is retried from PnP.
 2. **Robust fit.** Levenberg-Marquardt on the reprojection error in pixels through the
    distortion model, Cauchy loss with the noise scale re-estimated from the residuals (median
    absolute deviation) each round.
