@@ -76,7 +76,7 @@ def test_the_number_in_the_file_name_is_the_frame(tmp_path, names, frames):
     (["notes.txt"], "holds no images"),
     (["frame_000001.png", "cover.png"], "image 'cover.png' has no frame number in its name"),
     (["frame_1.png", "frame_2.png", "mask_1.png"], "holds images of 2 name patterns (frame_#.png: 2 files, "
-                                                   "mask_#.png: 1 files)"),
+                                                   "mask_#.png: 1 file); needs the frames of one video alone, named like frame_000123.png (# is the frame number)"),
     (["frame_1.png", "frame_2.jpg"], "holds images of 2 name patterns"),
     (["frame_1.png", "frame_001.png"], "images 'frame_001.png' and 'frame_1.png' are both frame 1; needs one "
                                        "image per frame"),

@@ -112,10 +112,10 @@ def _check_patterns(directory: Path, patterns: dict, unnumbered: list[str]) -> N
                                                f"name; needs every image named by its frame number, {example}")
     if len(patterns) > 1:
         listed = sorted(patterns.items(), key=lambda kv: -len(kv[1]))
-        shown = ", ".join(f"{p}: {len(files)} files" for p, files in listed[:3])
+        shown = ", ".join(f"{p}: {len(files)} file{'s' if len(files) != 1 else ''}" for p, files in listed[:3])
         shown += ", ..." if len(listed) > 3 else ""
         raise InputError(str(directory), None, f"holds images of {len(patterns)} name patterns ({shown}); "
-                                               f"needs the frames of one video alone, named like {example} "
+                                               "needs the frames of one video alone, named like frame_000123.png "
                                                "(# is the frame number)")
 
 
