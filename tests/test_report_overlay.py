@@ -16,7 +16,6 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from artsfm import io
 from artsfm.camera import Camera
 from artsfm.cli import main
 from artsfm.errors import InputError
