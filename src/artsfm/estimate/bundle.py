@@ -1,7 +1,8 @@
 """Articulated bundle adjustment: maximum likelihood over all frames at once (``--method ba``).
 
-1. Initial values in closed form over all frames (:mod:`.initialize`), or from the paper's
-   method (:mod:`.paper`) where that fails or its adjustment lands far from the tracks.
+1. Initial values in closed form over all frames (:mod:`.initialize`): both mirror images of
+   the links' rigid reconstructions are adjusted and the lower cost wins; the two-view start
+   and the paper's method (:mod:`.paper`) are tried where neither lands near the tracks.
 2. Robust refinement: Levenberg-Marquardt on the reprojection error in pixels with a Cauchy loss
    whose scale is the noise estimated from the residuals (median absolute deviation).
 3. Outliers: observations beyond the 99% quantile of the noise, and tracks with most of their
@@ -25,7 +26,7 @@ from ..result import SCALE_GAUGE, Result
 from . import robust
 from .bundle_model import Layout, State, depths, residuals
 from .bundle_solver import Observed, Problem, levenberg_marquardt
-from .initialize import initialize
+from .initialize import initializations
 from .paper import reconstruct_paper
 from .triangulate import triangulate_tracks
 
@@ -80,14 +81,15 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
                    reference_frame: int | None = None, options: BundleOptions = BundleOptions()) -> Result:
     """Articulated structure and motion by bundle adjustment over all frames (module docstring).
 
-    Initial values come from :func:`.initialize.initialize` (closed form over all frames) and,
-    where that gives no usable start or its adjustment stays far from the tracks, from the
-    paper's method; the adjustment with the lower robust cost wins.
+    Initial values come from :func:`.initialize.initializations` (closed form over all frames)
+    and, where no adjustment from them is consistent with the tracks, from the paper's method;
+    the adjustment with the lowest robust cost wins.
     """
     start = time.perf_counter()
     attempts = []
-    for name, start_from in (("closed-form", initialize), ("paper", reconstruct_paper)):
-        init = start_from(observations, camera, tree, reference_frame)
+    for name, init, always in _starts(observations, camera, tree, reference_frame):
+        if not always and any(result is not None and _consistent(result) for _, result, _ in attempts):
+            break
         if not init.ok or not np.isfinite(init.joint_point[1:]).all() or len(init.point_tracks) == 0:
             attempts.append((name, None, init.message or "no joint points or 3D points to start from"))
             continue
@@ -99,8 +101,6 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
             attempts.append((name, None, f"the adjustment broke down ({exc})"))
             continue
         attempts.append((name, result, cost))
-        if _consistent(result):
-            break
     done = [(cost, name, result) for name, result, cost in attempts if result is not None]
     if not done:
         why = "; ".join(f"{name}: {why}" for name, _, why in attempts)
@@ -111,6 +111,16 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
     result.diagnostics["initializations_tried"] = [n for n, _, _ in attempts]
     result.diagnostics["runtime_s"] = time.perf_counter() - start
     return result
+
+
+def _starts(observations, camera, tree, reference_frame):
+    """(name, initial Result, always) in the order tried: every closed-form start (the mirror
+    images of the links' rigid reconstructions, then two-view motions), always adjusted since
+    a wrong mirror image can fit nearly as well and only the costs decide; then the paper's
+    method, tried only where no adjustment is consistent with the tracks."""
+    for init in initializations(observations, camera, tree, reference_frame):
+        yield init.diagnostics.get("method", "closed-form"), init, True
+    yield "paper", reconstruct_paper(observations, camera, tree, reference_frame), False
 
 
 def _consistent(result: Result) -> bool:

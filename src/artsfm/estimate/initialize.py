@@ -1,6 +1,9 @@
 """Initial values for bundle adjustment from the tracks alone, in closed form over all frames.
 
-1. Every link's motion from the reference frame to every frame, alone (OpenCV 5-point, polished).
+1. Every link's motion from the reference frame to every frame, alone: from its rigid
+   reconstruction over all frames (:mod:`.rigid`: affine factorization, then a rigid bundle
+   adjustment; two mirror images, chosen through the joints), or from two views alone (OpenCV
+   5-point, polished) where that fails and as a further candidate.
 2. Each joint's axis: the principal axis of the relative rotations of its two links over the
    frames; its angle in every frame: the rotation about that axis closest to the relative one.
 3. The base rotation of every frame: the chordal mean, over the links, of the base rotation each
@@ -14,6 +17,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import scipy.sparse as sp
 
@@ -24,7 +29,12 @@ from ..observations import Observations
 from ..result import SCALE_GAUGE, Result
 from .bundle_model import across_basis
 from .init import mean_rotation_axis, noise_px, per_link_motions, signed_angle
+from .rigid import choose_mirrors, rigid_link_candidates
 from .triangulate import triangulate_tracks
+
+
+# Each is adjusted in full; with more links more choices are reached, the likely ones first.
+MAX_MIRROR_HYPOTHESES = 4
 
 
 def _joint_rotations(tree, motions):
@@ -117,16 +127,63 @@ def _translations_and_joint_points(tree, rot, axes, angles, solved, ref, rays, t
     return trans, points
 
 
-def initialize(observations: Observations, camera: Camera, tree: KinematicTree,
-               reference_frame: int | None = None, inlier_px: float = 3.0) -> Result:
-    """Joints, motion and points in closed form (module docstring); status "failed" with the
-    reason where the tracks do not determine them."""
+def initializations(observations: Observations, camera: Camera, tree: KinematicTree,
+                    reference_frame: int | None = None, inlier_px: float = 3.0) -> list[Result]:
+    """Candidate initial values in closed form (module docstring), most promising first.
+
+    The links' rotations come from their rigid reconstructions over all frames
+    (:mod:`.rigid`), once for each mirror image of the base (the other links' images follow
+    from the joints), then from the two-view motions alone. Each Result has status "failed"
+    with the reason where the tracks do not determine it.
+    """
     frames, uv = observations.dense()
     ref_frame = int(frames[0] if reference_frame is None else reference_frame)
     ref = int(np.searchsorted(frames, ref_frame))
     rays = camera.rays_from_pixels(uv)
     track_link = tree.link_indices(observations.track_links)
-    motions = per_link_motions(rays, track_link, len(tree), ref, inlier_px / camera.pixel_scale)
+    two_view = per_link_motions(rays, track_link, len(tree), ref, inlier_px / camera.pixel_scale)
+    noise = noise_px(two_view, camera)
+    candidates = rigid_link_candidates(rays, track_link, len(tree), ref, camera.pixel_scale, noise)
+    hypotheses = []
+    choices = _mirror_choices(tree, candidates)
+    for k, choice in enumerate(choices):
+        rotation = two_view.rotation.copy()
+        ok = two_view.ok.copy()
+        for link in np.nonzero(choice >= 0)[0]:
+            rigid = candidates.rotation[choice[link], :, link]
+            rotation[:, link] = rigid
+            ok[:, link] = np.isfinite(rigid).all(axis=(1, 2))
+        name = f"closed-form, rigid links (mirror images {k + 1} of {len(choices)})"
+        hypotheses.append((name, replace(two_view, rotation=rotation, ok=ok)))
+    hypotheses.append(("closed-form, two-view motions", two_view))
+    return [_closed_form(name, motions, tree, frames, ref, rays, track_link, observations.track_ids, noise)
+            for name, motions in hypotheses]
+
+
+def _mirror_choices(tree, candidates, most: int = MAX_MIRROR_HYPOTHESES) -> list[np.ndarray]:
+    """The distinct mirror-image choices (L,) reached from every link as the anchor, those
+    reached from most anchors first, then by the links' rigid costs; at most ``most``."""
+    found = {}
+    for anchor in range(len(tree)):
+        for mirror in (0, 1):
+            choice = choose_mirrors(tree, candidates, anchor, mirror)
+            if (choice >= 0).any():
+                count, _ = found.get(tuple(choice), (0, None))
+                cost = float(np.sum(candidates.cost[choice[choice >= 0], np.nonzero(choice >= 0)[0]]))
+                found[tuple(choice)] = (count + 1, cost)
+    ranked = sorted(found.items(), key=lambda item: (-item[1][0], item[1][1]))
+    return [np.array(choice) for choice, _ in ranked[:most]]
+
+
+def initialize(observations: Observations, camera: Camera, tree: KinematicTree,
+               reference_frame: int | None = None, inlier_px: float = 3.0) -> Result:
+    """The first of :func:`initializations`."""
+    return initializations(observations, camera, tree, reference_frame, inlier_px)[0]
+
+
+def _closed_form(name, motions, tree, frames, ref, rays, track_link, track_ids, noise) -> Result:
+    """Steps 2-5 of the module docstring from the links' motions."""
+    ref_frame = int(frames[ref])
     axes, angles = _joint_rotations(tree, motions)
     rot = _base_rotations(tree, motions, axes, angles)
     rot[ref] = np.eye(3)
@@ -157,9 +214,9 @@ def initialize(observations: Observations, camera: Camera, tree: KinematicTree,
         tree=tree, reference_frame=ref_frame, scale_gauge=SCALE_GAUGE,
         joint_axis=axes, joint_point=np.where(np.isfinite(axes), points * scale, np.nan), joint_reason=reasons,
         frames=frames[solved], base_rotation=rot[solved], base_translation=trans[solved] * scale,
-        angles=angles[solved], point_tracks=tuple(t for t, k in zip(observations.track_ids, ok) if k),
+        angles=angles[solved], point_tracks=tuple(t for t, k in zip(track_ids, ok) if k),
         point_links=track_link[ok], points=xyz[ok] * scale,
-        diagnostics={"method": "closed-form", "per_link_noise_px": noise_px(motions, camera),
+        diagnostics={"method": name, "per_link_noise_px": noise,
                      "failed_frames": [{"frame": int(frames[f]), "reason": "a link's motion is not known"}
                                        for f in np.nonzero(~solved)[0]]},
     )

@@ -1,0 +1,132 @@
+"""Rigid motion of a small object over many frames by affine factorization (Tomasi-Kanade).
+
+A link seen from afar spans a narrow field of view: its two-view essential matrices are close
+to the bas-relief ambiguity and err by degrees, while under weak perspective the image tracks
+of all frames form a rank-4 matrix whose factors hold every frame's rotation at once. The
+factorization fills missing observations by iterated rank-4 projection, the metric upgrade
+finds the rotations, and they come in the two mirror-image solutions (Necker reversal) that
+weak perspective cannot tell apart; the caller decides between them under full perspective.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..geometry import se3
+
+MIN_FRAMES = 3
+MIN_TRACKS = 4
+
+
+@dataclass(frozen=True)
+class AffineMotion:
+    """One of the two weak-perspective reconstructions of a rigid object.
+
+    cam_from_object: (F, 4, 4) per frame (NaN rows where the frame has too few tracks);
+    points: (P, 3) object coordinates (centroid at the origin; NaN where a track is unused);
+    residual: RMS of the affine fit, normalized units
+    """
+
+    cam_from_object: np.ndarray
+    points: np.ndarray
+    residual: float
+
+
+def _low_rank_fill(w, seen, rank: int = 4, iterations: int = 200, tol: float = 1e-12):
+    """Rank-``rank`` fit of w (m, n) observed where ``seen`` (m, n): (M (m, rank), S (rank, n))."""
+    filled = np.where(seen, w, 0.0)
+    filled = np.where(seen, w, np.sum(filled, axis=1, keepdims=True) / np.maximum(seen.sum(axis=1, keepdims=True), 1))
+    previous = np.inf
+    for _ in range(iterations):
+        u, s, vt = np.linalg.svd(filled, full_matrices=False)
+        approx = (u[:, :rank] * s[:rank]) @ vt[:rank]
+        change = float(np.sum((approx - filled)[~seen] ** 2))
+        filled = np.where(seen, w, approx)
+        if abs(previous - change) <= tol * max(change, 1e-300) or change == 0.0:
+            break
+        previous = change
+    return u[:, :rank] * s[:rank], vt[:rank]
+
+
+def _affine_form(m, s):
+    """Rewrite the factors so that the last row of the shape is all ones (translation column)."""
+    c = np.linalg.lstsq(s.T, np.ones(s.shape[1]), rcond=None)[0]  # c @ s ~ 1
+    basis = np.linalg.svd(c[None, :])[2][1:]  # (3, 4) rows across c
+    h = np.vstack([basis, c])
+    return m @ np.linalg.inv(h), h @ s
+
+
+def _metric_upgrade(rows_x, rows_y, ref: int):
+    """Q (3, 3) with the frames' rows times Q orthogonal and of equal length (scaled orthography).
+
+    rows_x, rows_y: (F, 3). Solves the symmetric L = Q Q^T linearly, scale fixed by the
+    reference frame's row length 1, then the nearest positive semidefinite L.
+    """
+    iu = np.triu_indices(3)
+    weight = np.where(iu[0] == iu[1], 1.0, 2.0)
+
+    def coef(a, b):  # a L b^T as a linear function of the 6 entries of L
+        return (0.5 * (a[:, :, None] * b[:, None, :] + b[:, :, None] * a[:, None, :]))[:, iu[0], iu[1]] * weight
+
+    rows = np.vstack([coef(rows_x, rows_x) - coef(rows_y, rows_y), coef(rows_x, rows_y), coef(rows_x[[ref]], rows_x[[ref]])])
+    rhs = np.zeros(len(rows))
+    rhs[-1] = 1.0
+    rows[-1] *= len(rows_x)  # the gauge equation holds, the others fit in least squares
+    rhs[-1] *= len(rows_x)
+    l6 = np.linalg.lstsq(rows, rhs, rcond=None)[0]
+    l = np.zeros((3, 3))
+    l[iu] = l6
+    l = l + np.triu(l, 1).T
+    vals, vecs = np.linalg.eigh(l)
+    vals = np.maximum(vals, 1e-6 * max(vals.max(), 1e-12))
+    return vecs * np.sqrt(vals)
+
+
+def _rotations(rows_x, rows_y, q):
+    """(F, 3, 3) rotations with first rows along rows_x Q, rows_y Q; (F,) scales."""
+    a, b = rows_x @ q, rows_y @ q
+    scale = 0.5 * (np.linalg.norm(a, axis=1) + np.linalg.norm(b, axis=1))
+    r1 = a / np.linalg.norm(a, axis=1, keepdims=True)
+    b = b - np.sum(b * r1, axis=1, keepdims=True) * r1
+    r2 = b / np.linalg.norm(b, axis=1, keepdims=True)
+    return np.stack([r1, r2, np.cross(r1, r2)], axis=1), scale
+
+
+def affine_motions(xy, ref: int) -> tuple[AffineMotion, AffineMotion] | None:
+    """The two weak-perspective reconstructions of one rigid object, or None if too little data.
+
+    xy: (F, P, 2) normalized image coordinates, NaN where unobserved; ref: a frame row that
+    must be among the solved ones. Frames with fewer than MIN_TRACKS of the used tracks, and
+    tracks seen in fewer than MIN_FRAMES frames, are left out (NaN).
+    """
+    seen = np.isfinite(xy).all(axis=-1)
+    use_tracks = seen.sum(axis=0) >= MIN_FRAMES
+    use_frames = seen[:, use_tracks].sum(axis=1) >= MIN_TRACKS
+    if not use_frames[ref] or use_frames.sum() < MIN_FRAMES or use_tracks.sum() < MIN_TRACKS:
+        return None
+    sub = xy[np.ix_(use_frames, use_tracks)]
+    mask = seen[np.ix_(use_frames, use_tracks)]
+    w = np.concatenate([sub[..., 0], sub[..., 1]], axis=0)  # (2F', P')
+    m, s = _affine_form(*_low_rank_fill(np.nan_to_num(w), np.concatenate([mask, mask], axis=0)))
+    n = int(use_frames.sum())
+    fit = (m @ s)[np.concatenate([mask, mask], axis=0)] - w[np.concatenate([mask, mask], axis=0)]
+    residual = float(np.sqrt(np.mean(fit**2)))
+    rows_x, rows_y, trans = m[:n, :3], m[n:, :3], np.column_stack([m[:n, 3], m[n:, 3]])
+    ref_row = int(np.sum(use_frames[:ref]))
+    q = _metric_upgrade(rows_x, rows_y, ref_row)
+    out = []
+    for mirror in (np.eye(3), np.diag([1.0, 1.0, -1.0])):
+        rot, scale = _rotations(rows_x, rows_y, q @ mirror)
+        shape = np.linalg.solve(q @ mirror, s[:3]).T  # (P', 3)
+        centre = shape.mean(axis=0)
+        # x ~ scale (R X)_xy + a, with X about its centroid: the centroid at depth 1/scale
+        lateral = trans / scale[:, None] + np.einsum("fij,j->fi", rot[:, :2], centre)
+        t = np.column_stack([lateral, 1.0 / scale])
+        poses = np.full((len(xy), 4, 4), np.nan)
+        poses[use_frames] = se3.make(rot, t)
+        points = np.full((xy.shape[1], 3), np.nan)
+        points[use_tracks] = shape - centre
+        out.append(AffineMotion(poses, points, residual))
+    return out[0], out[1]

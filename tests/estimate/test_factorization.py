@@ -1,0 +1,68 @@
+"""Affine factorization of a rigid object: exact under scaled orthography, both mirror images."""
+
+import numpy as np
+import pytest
+
+from artsfm.estimate.factorization import affine_motions
+from artsfm.geometry import so3
+
+MIRROR = np.diag([1.0, 1.0, -1.0])
+
+
+def _orthographic_tracks(rng, n_frames=8, n_points=10):
+    rot = so3.exp(0.5 * rng.normal(size=(n_frames, 3)))
+    scale = rng.uniform(0.15, 0.25, n_frames)
+    shift = rng.normal(scale=0.1, size=(n_frames, 2))
+    xyz = rng.normal(size=(n_points, 3)) * [1.0, 0.4, 0.3]
+    xy = scale[:, None, None] * np.einsum("fij,pj->fpi", rot[:, :2], xyz) + shift[:, None, :]
+    return xy, rot
+
+
+def _relative(poses, ref=0):
+    return poses[:, :3, :3] @ poses[ref, :3, :3].T
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_one_mirror_image_is_exact_under_scaled_orthography(seed):
+    rng = np.random.default_rng(seed)
+    xy, rot = _orthographic_tracks(rng)
+    pair = affine_motions(xy, 0)
+    truth = rot @ rot[0].T
+    errors = [np.max(np.linalg.norm(so3.log(np.swapaxes(truth, -1, -2) @ _relative(m.cam_from_object)), axis=-1))
+              for m in pair]
+    assert min(errors) < 1e-6
+    assert max(errors) > 1e-3  # the other image is a different motion
+    assert pair[0].residual < 1e-9
+
+
+def test_the_two_images_are_mirrored_in_depth():
+    rng = np.random.default_rng(7)
+    xy, _ = _orthographic_tracks(rng)
+    a, b = affine_motions(xy, 0)
+    np.testing.assert_allclose(MIRROR @ a.cam_from_object[:, :3, :3] @ MIRROR, b.cam_from_object[:, :3, :3], atol=1e-9)
+    np.testing.assert_allclose(a.points @ MIRROR, b.points, atol=1e-9)
+
+
+def test_missing_observations_are_filled_by_the_rank_four_fit():
+    rng = np.random.default_rng(3)
+    xy, rot = _orthographic_tracks(rng, n_frames=12, n_points=14)
+    missing = rng.random(xy.shape[:2]) < 0.3
+    missing[0] = False  # the reference frame sees every track
+    xy[missing] = np.nan
+    pair = affine_motions(xy, 0)
+    truth = rot @ rot[0].T
+    best = min(np.max(np.linalg.norm(so3.log(np.swapaxes(truth, -1, -2) @ _relative(m.cam_from_object)), axis=-1))
+               for m in pair)
+    assert best < 1e-4
+
+
+def test_too_little_data_gives_none():
+    rng = np.random.default_rng(0)
+    xy, _ = _orthographic_tracks(rng, n_frames=2, n_points=10)
+    assert affine_motions(xy, 0) is None
+    xy, _ = _orthographic_tracks(rng, n_frames=6, n_points=3)
+    assert affine_motions(xy, 0) is None
+    xy, _ = _orthographic_tracks(rng, n_frames=6, n_points=8)
+    xy[0, 5:] = np.nan  # the reference frame sees too few tracks
+    xy[0, :2] = np.nan
+    assert affine_motions(xy, 0) is None

@@ -1,0 +1,67 @@
+"""Links reconstructed as rigid objects over all frames; mirror images chosen through the joints."""
+
+import numpy as np
+import pytest
+
+from artsfm.estimate.initialize import _mirror_choices
+from artsfm.estimate.rigid import RigidCandidates, choose_mirrors, rigid_link_candidates
+from artsfm.geometry import so3
+from artsfm.model import KinematicTree
+from artsfm.simulate import SceneConfig, simulate_scene
+
+MIRROR = np.diag([1.0, 1.0, -1.0])
+
+
+def _chain_rotations(rng, n_frames=10):
+    """(F, 3, 3) link rotations of a 3-link chain with fixed joint axes, and the tree."""
+    tree = KinematicTree.chain(["base", "upper", "lower"])
+    base = so3.exp(0.3 * rng.normal(size=(n_frames, 3)))
+    axes = so3.exp(rng.normal(size=(2, 3))) @ [0.0, 0.0, 1.0]
+    angles = rng.uniform(-0.8, 0.8, size=(n_frames, 2))
+    upper = base @ so3.exp(axes[0] * angles[:, :1])
+    lower = upper @ so3.exp(axes[1] * angles[:, 1:])
+    return tree, np.stack([base, upper, lower], axis=1)
+
+
+def test_the_joints_pick_the_consistent_mirror_images():
+    rng = np.random.default_rng(1)
+    tree, rot = _chain_rotations(rng)
+    truth_choice = np.array([1, 0, 1])
+    images = np.stack([rot, MIRROR @ rot @ MIRROR])  # (2, F, L, 3, 3): image 0 true, 1 mirrored
+    rotation = np.where(truth_choice[None, None, :, None, None] == 0, images[[1, 0]], images)
+    candidates = RigidCandidates(rotation, np.ones((2, 3)))
+    np.testing.assert_array_equal(choose_mirrors(tree, candidates, 0, 1), truth_choice)
+    np.testing.assert_array_equal(choose_mirrors(tree, candidates, 2, 1), truth_choice)  # from a leaf
+    # anchored in the wrong image, the joints carry the whole mirrored solution
+    np.testing.assert_array_equal(choose_mirrors(tree, candidates, 0, 0), 1 - truth_choice)
+    choices = _mirror_choices(tree, candidates)
+    assert {tuple(c) for c in choices} == {tuple(truth_choice), tuple(1 - truth_choice)}
+
+
+def test_a_link_without_reconstruction_is_left_out():
+    rng = np.random.default_rng(2)
+    tree, rot = _chain_rotations(rng)
+    cost = np.ones((2, 3))
+    cost[:, 1] = np.inf
+    candidates = RigidCandidates(np.stack([rot, MIRROR @ rot @ MIRROR]), cost)
+    np.testing.assert_array_equal(choose_mirrors(tree, candidates, 0, 0), [0, -1, -1])
+    np.testing.assert_array_equal(choose_mirrors(tree, candidates, 1, 0), [-1, -1, -1])
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_rigid_reconstructions_of_a_simulated_arm_hold_its_rotations(seed):
+    """Thin links seen from 5 units away: one mirror choice puts every link within a few
+    degrees (two-view motions of the same links err by 5-15 deg)."""
+    config = SceneConfig(n_links=3, noise_px=0.5)
+    scene = simulate_scene(config, seed)
+    frames, uv = scene.observations.dense()
+    rays = scene.camera.rays_from_pixels(uv)
+    track_link = scene.tree.link_indices(scene.observations.track_links)
+    candidates = rigid_link_candidates(rays, track_link, 3, 0, scene.camera.pixel_scale, config.noise_px)
+    true_rot = scene.truth.link_poses()[:, :, :3, :3]
+    best = np.inf
+    for choice in _mirror_choices(scene.tree, candidates):
+        rot = candidates.rotation[choice, :, np.arange(3)]  # (L, F, 3, 3)
+        err = np.linalg.norm(so3.log(np.swapaxes(true_rot, -1, -2) @ np.swapaxes(rot, 0, 1)), axis=-1)
+        best = min(best, float(np.degrees(np.median(err))))
+    assert best < 3.0
