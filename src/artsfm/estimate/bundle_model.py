@@ -4,7 +4,9 @@ Parameters of one state (see :class:`State`): the base pose of every frame, the 
 point) of every joint, the joint angles of every frame and the 3D point of every track. The
 Jacobian is taken with respect to local perturbations at the current state:
 
-- frame f: ``omega`` (3, ``R <- exp(omega) R``), ``dT`` (3), ``d theta`` (one per joint);
+- frame f: ``omega`` (3) and ``dT`` (3), a rotation about the frame's pivot ``c_f``
+  (``R <- exp(omega) R``, ``T <- c_f + exp(omega) (T - c_f) + dT``, see :func:`frame_pivots`),
+  and ``d theta`` (one per joint);
 - joint k: ``a`` (2, ``n <- exp(B a) n``) and ``b`` (2, ``q <- q + B b``), with B (3, 2) an
   orthonormal basis across the axis, so the point never slides along its own axis (a gauge);
 - point p: ``dX`` (3, reference coordinates).
@@ -49,6 +51,22 @@ def across_basis(axes) -> np.ndarray:
     e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
     e2 = np.cross(axes, e1)
     return np.stack([e1, e2], axis=-1)
+
+
+def frame_pivots(state: State, layout: "Layout") -> np.ndarray:
+    """(F, 3) the centre of the frames' rotation perturbations: the centroid of the free points
+    (reference coordinates) carried by each frame's base pose.
+
+    Rotating about the camera (or the base origin, near the reference camera) moves a distant
+    object mostly sideways, so a turn of the object about itself is a near cancellation of
+    ``omega`` and ``dT``: an ill-conditioned frame block whose weak direction the diagonal
+    damping of Levenberg-Marquardt holds back (linear convergence, runs ending at their
+    iteration limit). About the object's centre that turn is ``omega`` alone.
+    """
+    xyz = state.xyz[layout.free_points]
+    xyz = xyz[np.isfinite(xyz).all(axis=1)]
+    centre = xyz.mean(axis=0) if len(xyz) else np.zeros(3)
+    return np.einsum("fij,j->fi", state.rot, centre) + state.trans
 
 
 @dataclass(frozen=True)
@@ -96,7 +114,7 @@ def project(state: State, tree, obs_frame, obs_track, obs_link):
     """Camera-frame points Y (n, 3) of the observations and the link poses (F, L, 4, 4)."""
     g = state.cam_from_ref_link(tree)
     pose = g[obs_frame, obs_link]
-    return np.einsum("nij,nj->ni", pose[:, :3, :3], state.xyz[obs_track]) + pose[:, :3, 3], g
+    return (pose[:, :3, :3] @ state.xyz[obs_track][:, :, None])[:, :, 0] + pose[:, :3, 3], g
 
 
 def residuals(state: State, tree, obs, whiten) -> np.ndarray:
@@ -108,7 +126,7 @@ def residuals(state: State, tree, obs, whiten) -> np.ndarray:
     y, _ = project(state, tree, frame, track, link)
     with np.errstate(divide="ignore", invalid="ignore"):
         x = np.where(y[:, 2:3] > 0.0, y[:, :2] / y[:, 2:3], np.nan)  # behind the camera: no image
-    return np.einsum("nij,nj->ni", whiten, x - x_obs)
+    return (whiten @ (x - x_obs)[:, :, None])[:, :, 0]
 
 
 def depths(state: State, tree, obs) -> np.ndarray:
@@ -121,48 +139,123 @@ def jacobian_blocks(state: State, layout: Layout, obs, whiten):
     """Residuals and their Jacobian, split by parameter block.
 
     returns: r (n, 2); j_frame (n, 2, 6 + N); j_joint (n, 2, 4 N) over all non-base joints
-        (columns of fixed joints are zero); j_point (n, 2, 3)
+        (fixed joints included); j_point (n, 2, 3)
     """
-    tree = layout.tree
+    frame, track, link, x_obs = obs
+    order = np.argsort(frame, kind="stable")  # parameter_jacobians wants the frames sorted
+    obs_sorted = (frame[order], track[order], link[order], x_obs[order])
+    r, j_y, y, g = projection_jacobian(state, layout.tree, obs_sorted, whiten[order])
+    blocks = parameter_jacobians(state, layout, obs_sorted[0], obs_sorted[2], j_y, y, g,
+                                 np.arange(1, len(layout.tree)))
+    back = np.argsort(order)
+    return (r[back],) + tuple(b[back] for b in blocks)
+
+
+def projection_jacobian(state: State, tree, obs, whiten):
+    """Residuals and their derivative by the camera-frame point.
+
+    returns: r (n, 2), j_y (n, 2, 3) = dr/dY, Y (n, 3), link poses g (F, L, 4, 4)
+    """
     frame, track, link, x_obs = obs
     y, g = project(state, tree, frame, track, link)
-    z = y[:, 2]
-    x = y[:, :2] / z[:, None]
-    r = np.einsum("nij,nj->ni", whiten, x - x_obs)
-    d_pi = np.zeros((len(z), 2, 3))
-    d_pi[:, 0, 0] = d_pi[:, 1, 1] = 1.0 / z
-    d_pi[:, :, 2] = -x / z[:, None]
-    j_y = whiten @ d_pi  # (n, 2, 3)
+    inv_z = 1.0 / y[:, 2]
+    x = y[:, :2] * inv_z[:, None]
+    r = (whiten @ (x - x_obs)[:, :, None])[:, :, 0]
+    # d pi / dY = [I | -x] / z, so W d pi = [W | -W x] / z
+    j_y = np.empty((len(y), 2, 3))
+    j_y[:, :, :2] = whiten * inv_z[:, None, None]
+    j_y[:, :, 2] = -(whiten @ x[:, :, None])[:, :, 0] * inv_z[:, None]
+    return r, j_y, y, g
 
-    n_joints = len(tree) - 1
-    j_frame = np.zeros((len(z), 2, 6 + n_joints))
-    j_frame[:, :, 0:3] = j_y @ -so3.skew(y - state.trans[frame])
-    j_frame[:, :, 3:6] = j_y
 
-    parent = np.array([max(p, 0) for p in tree.parents])
-    g_parent = g[:, parent]  # (F, L, 4, 4): pose of each joint's parent link
-    axis_now = np.einsum("flij,lj->fli", g_parent[..., :3, :3], state.axes)
-    point_now = np.einsum("flij,lj->fli", g_parent[..., :3, :3], state.points_on_axis) + g_parent[..., :3, 3]
-    moves = tree.moved_by()
-    lever = y[:, None, :] - point_now[frame]  # (n, L, 3)
-    d_theta = np.einsum("nij,nlj->nil", j_y, np.cross(axis_now[frame], lever)) * moves[link][:, None, :]
-    j_frame[:, :, 6:] = d_theta[:, :, 1:]
+def _cross(a, b) -> np.ndarray:
+    """cross(a, b) over broadcast leading axes (..., 3); np.cross is slower on small last axes."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
-    basis = across_basis(np.where(np.isfinite(state.axes), state.axes, [0.0, 0.0, 1.0]))  # (L, 3, 2)
-    w = state.axes[None] * state.angles[:, :, None]  # (F, L, 3)
-    rot_joint = so3.exp(w)
+
+def _joint_lines(state: State, tree, g):
+    """(F, N, 3) axis and (F, N, 3) point of every joint's line in every frame's camera."""
+    joints = np.arange(1, len(tree))
+    g_parent = g[:, np.array(tree.parents)[joints]]  # (F, N, 4, 4): each joint's parent link
     r_parent = g_parent[..., :3, :3]
+    axis_now = (r_parent @ state.axes[joints, :, None])[..., 0]
+    point_now = (r_parent @ state.points_on_axis[joints, :, None])[..., 0] + g_parent[..., :3, 3]
+    return axis_now, point_now
+
+
+def _line_motions(state: State, tree, g, joints):
+    """How the points move with the lines of ``joints`` (K,), per frame: m_axis (F, K, 2, 3)
+    and m_point (F, K, 2, 3) with ``dY = m_axis[j] x (Y - point_now) da_j`` and
+    ``dY = m_point[j] db_j``."""
+    r_parent = g[:, np.array(tree.parents)[joints], :3, :3]  # (F, K, 3, 3)
+    axes = state.axes[joints]
+    basis = across_basis(np.where(np.isfinite(axes), axes, [0.0, 0.0, 1.0]))  # (K, 3, 2)
+    angles = state.angles[:, joints]
+    w = axes[None] * angles[:, :, None]  # (F, K, 3)
     # n <- exp(B a) n: dn = -[n]x B a turns the joint rotation by J_l(theta n) theta dn, so
     # dY = -[Y - q']x R_parent J_l theta dn; q <- q + B b: dY = R_parent (I - R_joint) B b
-    m_axis = r_parent @ so3.left_jacobian(w) @ (-so3.skew(state.axes))[None] @ basis[None] * state.angles[:, :, None, None]
-    m_point = r_parent @ (np.eye(3) - rot_joint) @ basis[None]  # (F, L, 3, 2)
-    d_axis = np.einsum("nij,nljk->nlik", j_y, -np.einsum("nlab,nlbk->nlak", so3.skew(lever), m_axis[frame]))
-    d_point = np.einsum("nij,nljk->nlik", j_y, m_point[frame])
-    mask = moves[link][:, :, None, None]
-    j_joint = np.concatenate([d_axis * mask, d_point * mask], axis=-1)[:, 1:]  # (n, N, 2, 4)
-    j_joint = np.moveaxis(j_joint, 2, 1).reshape(len(z), 2, 4 * n_joints)
-    j_point = j_y @ g[frame, link, :3, :3]
-    return r, j_frame, j_joint, j_point
+    m_axis = r_parent @ so3.left_jacobian(w) @ (-so3.skew(axes) @ basis)[None] * angles[:, :, None, None]
+    m_point = r_parent @ (np.eye(3) - so3.exp(w)) @ basis[None]
+    return np.swapaxes(m_axis, -1, -2), np.swapaxes(m_point, -1, -2)
+
+
+def _joint_twists(state: State, tree, g, joints) -> np.ndarray:
+    """(F, 6, N + 4 K) twists ``(omega, v)`` of the joint parameters, ``dY = omega x Y + v``:
+    the N angles, then per joint of ``joints`` (K,) its line's (a_1, a_2, b_1, b_2)."""
+    axis_now, point_now = _joint_lines(state, tree, g)
+    m_axis, m_point = _line_motions(state, tree, g, joints)
+    n_frames, n_joints, k = len(g), len(tree) - 1, len(joints)
+    twists = np.zeros((n_frames, n_joints + 4 * k, 6))
+    # a turn about the line (axis n, point q): dY = n x (Y - q) = n x Y + q x n
+    twists[:, :n_joints, :3] = axis_now
+    twists[:, :n_joints, 3:] = _cross(point_now, axis_now)
+    line = twists[:, n_joints:].reshape(n_frames, k, 4, 6)
+    q = point_now[:, joints - 1, None, :]  # (F, K, 1, 3)
+    line[:, :, :2, :3] = m_axis
+    line[:, :, :2, 3:] = _cross(q, m_axis)
+    line[:, :, 2:, 3:] = m_point
+    return np.swapaxes(twists, 1, 2)
+
+
+def _column_mask(tree, joints) -> np.ndarray:
+    """(L, N + 4 K) whether each joint column of :func:`_joint_twists` moves a link's points."""
+    moves = tree.moved_by()
+    return np.concatenate([moves[:, 1:], np.repeat(moves[:, joints], 4, axis=1)], axis=1).astype(np.float64)
+
+
+def parameter_jacobians(state: State, layout: Layout, frame, link, j_y, y, g, joints, out=None):
+    """Jacobian blocks from dr/dY (:func:`projection_jacobian`), by the chain rule.
+
+    frame, link: (n,) of the observations, ``frame`` sorted; joints: (K,) joint indices (1..N)
+    whose lines get columns; out: optional (n, 2, W) array to write into, ``W >= 6 + N + 4 K + 3``:
+    columns ``[0, 6 + N)`` j_frame, then ``4 K`` j_joint, the last 3 j_point (the ones between
+    are the caller's). returns views: j_frame (n, 2, 6 + N); j_joint (n, 2, 4 K), per joint the
+    columns (a_1, a_2, b_1, b_2); j_point (n, 2, 3)
+    """
+    tree = layout.tree
+    n, n_joints = len(y), len(tree) - 1
+    joints = np.asarray(joints, dtype=np.int64)
+    fs, nj = 6 + n_joints, 4 * len(joints)
+    if out is None:
+        out = np.empty((n, 2, fs + nj + 3))
+    j_frame, j_joint, j_point = out[:, :, :fs], out[:, :, fs:fs + nj], out[:, :, -3:]
+    # R <- exp(omega) R about the pivot c: dY = omega x (Y - c), and u.(omega x l) = omega.(l x u)
+    j_frame[:, :, 0:3] = _cross((y - frame_pivots(state, layout)[frame])[:, None, :], j_y)
+    j_frame[:, :, 3:6] = j_y
+    # Each joint parameter moves every point of a frame by one twist, dY = omega x Y + v, so
+    # its column is u.(omega x Y + v) = (Y x u).omega + u.v with u a row of dr/dY: one
+    # (2 n_f, 6) x (6, columns) product per frame instead of per-observation cross products.
+    wu = np.concatenate([_cross(y[:, None, :], j_y), j_y], axis=2).reshape(2 * n, 6)
+    twists = _joint_twists(state, tree, g, joints)
+    rows = out.reshape(2 * n, -1)
+    bounds = 2 * np.searchsorted(frame, np.arange(len(g) + 1))
+    for f in np.nonzero(bounds[1:] > bounds[:-1])[0]:
+        np.matmul(wu[bounds[f]:bounds[f + 1]], twists[f], out=rows[bounds[f]:bounds[f + 1], 6:fs + nj])
+    out[:, :, 6:fs + nj] *= _column_mask(tree, joints)[link][:, None, :]
+    np.matmul(j_y, g[frame, link, :3, :3], out=j_point)
+    return j_frame, j_joint, j_point
 
 
 def retract(state: State, layout: Layout, delta) -> State:
@@ -176,8 +269,10 @@ def retract(state: State, layout: Layout, delta) -> State:
     d_point = delta[nf * fs + nj:].reshape(-1, 3)
     rot, trans, angles = state.rot.copy(), state.trans.copy(), state.angles.copy()
     ff = layout.free_frames
-    rot[ff] = so3.exp(d_frame[:, 0:3]) @ rot[ff]
-    trans[ff] += d_frame[:, 3:6]
+    turn = so3.exp(d_frame[:, 0:3])
+    pivot = frame_pivots(state, layout)[ff]
+    rot[ff] = turn @ rot[ff]
+    trans[ff] = pivot + np.einsum("fij,fj->fi", turn, trans[ff] - pivot) + d_frame[:, 3:6]
     angles[ff, 1:] += d_frame[:, 6:6 + n_joints]
     axes, points_on_axis = state.axes.copy(), state.points_on_axis.copy()
     fj = layout.free_joints

@@ -12,9 +12,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.linalg as sla
 import scipy.sparse as sp
 
-from .bundle_model import Layout, State, jacobian_blocks, residuals, retract
+from .bundle_model import Layout, State, parameter_jacobians, projection_jacobian, residuals, retract
 from .robust import cauchy
 
 
@@ -61,12 +62,50 @@ class NormalEquations:
 COVARIANCE_RCOND = 1e-10
 
 
-def _segment_sum(index, values, n_segments) -> np.ndarray:
-    """Sum of ``values`` (n, ...) by ``index`` (n,) into (n_segments, ...), via a sparse product."""
-    if len(index) == 0:
-        return np.zeros((n_segments,) + values.shape[1:])
-    ind = sp.csr_matrix((np.ones(len(index)), (index, np.arange(len(index)))), shape=(n_segments, len(index)))
-    return (ind @ values.reshape(len(index), -1)).reshape((n_segments,) + values.shape[1:])
+class _PointRows:
+    """The sparse (3 P, 2 n) matrix ``JP^T`` of the point columns of the stacked Jacobian, whose
+    pattern never changes: ``JP^T Z`` sums ``jp^T z`` over each point's observation rows in one
+    sparse product, without forming the per-observation products.
+
+    point_slot: (n,) point of each observation (-1: not free, left out); width: columns of the
+    (n, 2, width) row array whose last 3 columns are jp (the values are gathered from it)
+    """
+
+    def __init__(self, point_slot, n_points: int, width: int):
+        n = len(point_slot)
+        obs = np.nonzero(point_slot >= 0)[0]
+        obs = obs[np.argsort(point_slot[obs], kind="stable")]  # grouped by point, in row order
+        slot = point_slot[obs]
+        count = np.bincount(slot, minlength=n_points)
+        start = np.concatenate([[0], np.cumsum(count)[:-1]])
+        rank = np.arange(len(obs)) - start[slot]
+        # entry (point p, column j, its t-th observation, row k) of row 3 p + j, at position
+        # 6 start_p + 2 count_p j + 2 t + k; it holds jp[obs, k, j]
+        j, k = np.meshgrid(np.arange(3), np.arange(2), indexing="ij")
+        pos = (6 * start[slot] + 2 * rank)[:, None, None] + 2 * count[slot][:, None, None] * j + k
+        order = np.argsort(pos.ravel())
+        self.gather = ((2 * obs[:, None, None] + k) * width + width - 3 + j).ravel()[order]
+        self.indices = (2 * obs[:, None, None] + k + 0 * j).ravel()[order]
+        row_len = np.repeat(2 * count, 3)
+        self.indptr = np.concatenate([[0], np.cumsum(row_len)])
+        self.shape = (3 * n_points, 2 * n)
+
+    def matrix(self, rows) -> sp.csr_matrix:
+        """JP^T with the values of ``rows`` (n, 2, width)."""
+        return sp.csr_matrix((rows.reshape(-1)[self.gather], self.indices, self.indptr), shape=self.shape)
+
+
+def _frame_grams(frame, z, n_frames) -> np.ndarray:
+    """(n_frames, K, K) ``z_f^T z_f`` of each frame's rows of z (n, 2, K), ``frame`` (n,) sorted.
+
+    One BLAS product per frame: a loop over the frames, not over the observations."""
+    rows = z.reshape(-1, z.shape[2])
+    bounds = 2 * np.searchsorted(frame, np.arange(n_frames + 1))
+    grams = np.zeros((n_frames, z.shape[2], z.shape[2]))
+    for f in np.nonzero(bounds[1:] > bounds[:-1])[0]:
+        block = rows[bounds[f]:bounds[f + 1]]
+        np.matmul(block.T, block, out=grams[f])
+    return grams
 
 
 class Problem:
@@ -79,15 +118,27 @@ class Problem:
         self.scale_px = scale_px  # None: plain least squares
         self.depth_target = depth_target
         self.prior_weight = prior_weight
-        self.frame_slot = layout.frame_slot()[observed.frame]
-        self.point_slot = layout.point_slot()[observed.track]
-        free_joint_columns = np.repeat(layout.free_joints[1:], 4)
-        self.joint_columns = np.nonzero(free_joint_columns)[0]
+        # The Jacobian is formed frame by frame: the observations sorted by frame, once.
+        order = np.argsort(observed.frame, kind="stable")
+        self._sorted = observed.subset(order)
+        self.frame_slot = layout.frame_slot()[self._sorted.frame]
+        self.point_slot = layout.point_slot()[self._sorted.track]
+        self.free_joints = np.nonzero(layout.free_joints[1:])[0] + 1
+        fs, nj = layout.frame_size, layout.n_joint_params
+        self._width = fs + nj + 1 + 3  # the row array of normal_equations: [jf | jj | r | jp]
+        self._point_rows = _PointRows(self.point_slot, layout.n_points, self._width)
+        # where each observation's jf^T jp (fs, 3) goes in b (nF, fs, nj + 3 P), flattened; rows
+        # of fixed frames or points go to a scratch frame nF past the end
+        size = nj + 3 * layout.n_points
+        scratch = (self.frame_slot < 0) | (self.point_slot < 0)
+        f = np.where(scratch, layout.n_frames, self.frame_slot)[:, None, None]
+        p = np.where(scratch, 0, self.point_slot)[:, None, None]
+        self._b_index = ((f * fs + np.arange(fs)[:, None]) * size + nj + 3 * p + np.arange(3)).ravel()
 
     def _robust(self, r):
         s = np.einsum("ni,ni->n", r, r)
         if self.scale_px is None:
-            return s, np.ones_like(s)
+            return s, None
         return cauchy(s, self.scale_px)
 
     def _prior(self, state: State):
@@ -101,7 +152,8 @@ class Problem:
         return (value if np.isfinite(value) else np.inf), self.prior_weight / (len(z) * z)
 
     def cost(self, state: State) -> float:
-        r = residuals(state, self.layout.tree, self.observed.tuple, self.observed.whiten)
+        obs = self._sorted
+        r = residuals(state, self.layout.tree, obs.tuple, obs.whiten)
         if not np.isfinite(r).all():
             return np.inf
         rho, _ = self._robust(r)
@@ -109,58 +161,72 @@ class Problem:
         return 0.5 * float(rho.sum() + prior**2)
 
     def normal_equations(self, state: State) -> NormalEquations:
-        lay, obs = self.layout, self.observed
-        r, jf, jj, jp = jacobian_blocks(state, lay, obs.tuple, obs.whiten)
+        lay, obs = self.layout, self._sorted
+        r, j_y, y, g = projection_jacobian(state, lay.tree, obs.tuple, obs.whiten)
         rho, w = self._robust(r)
-        sw = np.sqrt(w)[:, None, None]
-        r, jf, jj, jp = r * sw[:, :, 0], jf * sw, jj[:, :, self.joint_columns] * sw, jp * sw
+        if w is not None:  # iteratively reweighted: the Jacobian and residual rows scaled by sqrt(w)
+            sw = np.sqrt(w)
+            r, j_y = r * sw[:, None], j_y * sw[:, None, None]
         nf, fs, nj, npt = lay.n_frames, lay.frame_size, lay.n_joint_params, lay.n_points
         size = nj + 3 * npt
-        in_frame = self.frame_slot >= 0
-        fslot, pslot = self.frame_slot[in_frame], self.point_slot[in_frame]
-        jf_, jj_, jp_, r_ = jf[in_frame], jj[in_frame], jp[in_frame], r[in_frame]
-        a = _segment_sum(fslot, np.einsum("nki,nkj->nij", jf_, jf_), nf)
-        g_frame = _segment_sum(fslot, np.einsum("nki,nk->ni", jf_, r_), nf)
-        b = np.zeros((nf, fs, size))
-        b[:, :, :nj] = _segment_sum(fslot, np.einsum("nki,nkj->nij", jf_, jj_), nf)
-        b_points = b[:, :, nj:].reshape(nf, fs, npt, 3)
-        b_points[fslot, :, pslot, :] = np.einsum("nki,nkj->nij", jf_, jp_)
-        b[:, :, nj:] = b_points.reshape(nf, fs, 3 * npt)
+        # one array per observation row: [jf | jj | r | jp], column ranges as sliced below
+        rows = np.empty((len(r), 2, self._width))
+        parameter_jacobians(state, lay, obs.frame, obs.link, j_y, y, g, self.free_joints, out=rows)
+        rows[:, :, fs + nj] = r
+        # frames and joints: one Gram matrix of [jf | jj | r] per frame holds a, the frame-joint
+        # coupling, the frame gradient and (summed over frames) the joint block and gradient
+        grams = _frame_grams(obs.frame, rows[:, :, :fs + nj + 1], len(lay.free_frames))
+        free = grams[lay.free_frames]
+        a, g_frame = free[:, :fs, :fs], free[:, :fs, -1]
+        total = grams.sum(axis=0)
+        # points: jp^T [jj | r | jp] summed over each point's rows, one sparse product
+        by_point = (self._point_rows.matrix(rows) @ rows.reshape(-1, self._width)[:, fs:]).reshape(npt, 3, -1)
+        # and each observation's own jf^T jp (fs, 3) in b
+        b_scratch = np.zeros((nf + 1, fs, size))
+        b_scratch.reshape(-1)[self._b_index] = (np.swapaxes(rows[:, :, :fs], 1, 2) @ rows[:, :, -3:]).reshape(-1)
+        b = b_scratch[:nf]
+        b[:, :, :nj] = free[:, :fs, fs:fs + nj]
 
         c = np.zeros((size, size))
-        jj_all = jj.reshape(jj.shape[0] * jj.shape[1], nj)  # nj may be 0: a rigid problem
-        c[:nj, :nj] = jj_all.T @ jj_all
-        cp = _segment_sum(self.point_slot, np.einsum("nki,nkj->nij", jp, jp), npt)  # (P, 3, 3)
+        c[:nj, :nj] = total[fs:fs + nj, fs:fs + nj]
         idx = nj + 3 * np.arange(npt)[:, None] + np.arange(3)
-        c[idx[:, :, None], idx[:, None, :]] = cp
-        cjp = _segment_sum(self.point_slot, np.einsum("nki,nkj->nij", jp, jj), npt)  # (P, 3, nj)
-        c[nj:, :nj] = cjp.reshape(3 * npt, nj)
+        c[idx[:, :, None], idx[:, None, :]] = by_point[:, :, -3:]
+        c[nj:, :nj] = by_point[:, :, :nj].reshape(3 * npt, nj)
         c[:nj, nj:] = c[nj:, :nj].T
         g_struct = np.zeros(size)
-        g_struct[:nj] = np.einsum("nki,nk->i", jj, r)
-        g_struct[nj:] = _segment_sum(self.point_slot, np.einsum("nki,nk->ni", jp, r), npt).ravel()
+        g_struct[:nj] = total[fs:fs + nj, -1]
+        g_struct[nj:] = by_point[:, :, nj].ravel()
         prior, dprior = self._prior(state)
         z_cols = nj + 3 * np.arange(npt) + 2
         c[np.ix_(z_cols, z_cols)] += np.outer(dprior, dprior)
         g_struct[z_cols] += dprior * prior
-        return NormalEquations(a, b, c, g_frame, g_struct, 0.5 * float(rho.sum() + prior**2))
+        return NormalEquations(np.ascontiguousarray(a), b, c, np.ascontiguousarray(g_frame), g_struct,
+                               0.5 * float(rho.sum() + prior**2))
 
     def solve(self, ne: NormalEquations, damping: float):
-        """Step of ``(H + damping diag(H)) delta = -g``; None where the damped system is singular."""
-        fs = ne.a.shape[1]
+        """Step of ``(H + damping diag(H)) delta = -g``; None where the damped system is singular.
+
+        With the frame blocks factored ``a = L L^T``, the reduced matrix is ``c - M^T M`` with
+        ``M = L^-1 b`` stacked over the frames: one symmetric rank-k update (half a product).
+        """
+        fs, size = ne.a.shape[1], ne.b.shape[2]
         a = ne.a + damping * np.einsum("fii->fi", ne.a)[:, :, None] * np.eye(fs) + 1e-12 * np.eye(fs)
-        c = ne.c + damping * np.diag(np.diag(ne.c)) + 1e-12 * np.eye(len(ne.c))
+        c = ne.c + damping * np.diag(np.diag(ne.c)) + 1e-12 * np.eye(size)
         try:
-            a_inv_b = np.linalg.solve(a, ne.b)  # (nF, fs, S)
-            a_inv_g = np.linalg.solve(a, ne.g_frame[..., None])[..., 0]
-            flat_b = ne.b.reshape(-1, ne.b.shape[2])
-            reduced = c - flat_b.T @ a_inv_b.reshape(-1, ne.b.shape[2])
-            rhs = -ne.g_struct + np.einsum("fks,fk->s", ne.b, a_inv_g)
-            chol = np.linalg.cholesky(reduced)
+            l_inv = np.linalg.inv(np.linalg.cholesky(a))  # (nF, fs, fs), lower triangular
         except np.linalg.LinAlgError:
             return None
-        d_struct = np.linalg.solve(chol.T, np.linalg.solve(chol, rhs))
-        d_frame = -a_inv_g - np.einsum("fks,s->fk", a_inv_b, d_struct)
+        m = (l_inv @ ne.b).reshape(-1, size)  # (nF fs, S)
+        m_g = (l_inv @ ne.g_frame[..., None]).reshape(-1)
+        # upper triangle of c - m^T m; m.T is Fortran-ordered, as BLAS wants, without a copy
+        reduced = sla.blas.dsyrk(-1.0, m.T, beta=1.0, c=np.asfortranarray(c), trans=0, lower=0)
+        rhs = -ne.g_struct + m.T @ m_g
+        try:
+            chol = sla.cho_factor(reduced, lower=False, overwrite_a=True, check_finite=False)
+        except np.linalg.LinAlgError:
+            return None
+        d_struct = sla.cho_solve(chol, rhs, check_finite=False)
+        d_frame = -np.swapaxes(l_inv, 1, 2) @ (m_g + m @ d_struct).reshape(-1, fs, 1)
         return np.concatenate([d_frame.ravel(), d_struct])
 
     def covariance(self, state: State, rcond: float = COVARIANCE_RCOND):
@@ -178,7 +244,9 @@ class Problem:
         size = ne.b.shape[2]
         reduced = ne.c - ne.b.reshape(-1, size).T @ a_inv_b.reshape(-1, size)
         cov_struct = np.linalg.pinv(reduced, rcond=rcond, hermitian=True)
-        cov_frame = a_inv + np.einsum("fis,st,fjt->fij", a_inv_b, cov_struct, a_inv_b)
+        # a_inv_b cov a_inv_b^T per frame: one product over all frames, then batched (fs, S) x (S, fs)
+        spread = (a_inv_b.reshape(-1, size) @ cov_struct).reshape(a_inv_b.shape)
+        cov_frame = a_inv + spread @ np.swapaxes(a_inv_b, 1, 2)
         return cov_struct, cov_frame
 
 
@@ -190,12 +258,36 @@ class Solution:
     converged: bool
 
 
+def predicted_decrease(ne: NormalEquations, delta, damping: float) -> float:
+    """Decrease of the cost the Gauss-Newton model predicts for the step ``delta`` of damping
+    ``damping``: ``-g.d - d.H d / 2``, which with ``(H + damping D) d = -g`` is
+    ``(-g.d + damping d.D d) / 2`` (no product with H needed)."""
+    diag = np.concatenate([np.einsum("fii->fi", ne.a).ravel(), np.diag(ne.c)])
+    g = np.concatenate([ne.g_frame.ravel(), ne.g_struct])
+    return 0.5 * float(-g @ delta + damping * delta @ (diag * delta))
+
+
 def levenberg_marquardt(problem: Problem, state: State, max_iterations: int = 100,
-                        tolerance: float = 1e-10) -> Solution:
-    """Minimize the problem's cost from ``state``; stops when the relative decrease < tolerance."""
+                        tolerance: float = 1e-6) -> Solution:
+    """Minimize the problem's cost from ``state``.
+
+    Stops (converged) at an accepted step whose actual and predicted decrease of the cost are
+    both below ``tolerance`` times the noise variance per residual (``2 cost / m``, m residual
+    coordinates): near the minimum, with the information matrix ``H / sigma^2``, any
+    estimate's distance to the minimum in its own standard deviations is at most
+    ``sqrt(2 (cost - min) / sigma^2)``, so the stop leaves ~``sqrt(2 tolerance)`` standard
+    deviations at worst (and much less for most quantities), while a criterion relative to the
+    cost would tighten as the number of observations grows. Also stops when no step decreases
+    the cost (rounding).
+
+    The damping follows Nielsen: scaled by ``max(1/3, 1 - (2 rho - 1)^3)`` after a step with
+    gain ratio rho (actual over predicted decrease), so it settles where the model holds
+    instead of cycling down by 3 and back up by rejected steps.
+    """
     damping, nu = 1e-4, 2.0
     ne = problem.normal_equations(state)
     cost = ne.cost
+    n_residuals = 2 * len(problem.observed.frame)
     for it in range(1, max_iterations + 1):
         delta = problem.solve(ne, damping)
         if delta is None:
@@ -205,10 +297,13 @@ def levenberg_marquardt(problem: Problem, state: State, max_iterations: int = 10
         candidate = retract(state, problem.layout, delta)
         new_cost = problem.cost(candidate)
         if new_cost < cost:
-            decrease = (cost - new_cost) / max(cost, 1e-300)
+            predicted = predicted_decrease(ne, delta, damping)
+            gain = (cost - new_cost) / predicted if predicted > 0 else 0.0
+            small = tolerance * 2.0 * cost / max(n_residuals, 1)
+            done = cost - new_cost < small and predicted < small
             state, cost = candidate, new_cost
-            damping, nu = max(damping / 3.0, 1e-12), 2.0
-            if decrease < tolerance:
+            damping, nu = max(damping * max(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3), 1e-12), 2.0
+            if done:
                 return Solution(state, cost, it, True)
             ne = problem.normal_equations(state)
         else:

@@ -1,0 +1,107 @@
+"""Articulated bundle adjustment solver: the block normal equations, the reduced solve and the
+covariance against dense linear algebra on the stacked Jacobian, and Levenberg-Marquardt's stop."""
+
+import numpy as np
+import pytest
+
+from artsfm.estimate import bundle_model as bm
+from artsfm.estimate.bundle_solver import Observed, Problem, levenberg_marquardt
+from artsfm.geometry import so3
+from artsfm.model import KinematicTree
+
+
+def _problem(seed, scale_px):
+    """A small random problem: a tree of 4 links, 5 frames (frame 0 and 3 fixed), 12 points, one
+    joint fixed, observations in random order with some frames seen more than others."""
+    rng = np.random.default_rng(seed)
+    tree = KinematicTree.from_parent_names([("b", None), ("a", "b"), ("c", "a"), ("d", "b")])
+    n_frames, n_points = 5, 12
+    axes = rng.normal(size=(4, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    state = bm.State(rot=so3.exp(0.2 * rng.normal(size=(n_frames, 3))), trans=0.2 * rng.normal(size=(n_frames, 3)),
+                     angles=0.5 * rng.normal(size=(n_frames, 4)), axes=axes,
+                     points_on_axis=0.5 * rng.normal(size=(4, 3)) + [0, 0, 5],
+                     xyz=rng.normal(size=(n_points, 3)) + [0, 0, 5])
+    layout = bm.Layout(tree, np.array([False, True, True, False, True]), np.array([False, True, False, True]),
+                       np.ones(n_points, bool))
+    point_link = rng.integers(0, 4, n_points)
+    frame = np.repeat(np.arange(n_frames), n_points)
+    track = np.tile(np.arange(n_points), n_frames)
+    keep = rng.random(len(frame)) < 0.8
+    order = rng.permutation(int(keep.sum()))
+    frame, track = frame[keep][order], track[keep][order]
+    y, _ = bm.project(state, tree, frame, track, point_link[track])
+    x = y[:, :2] / y[:, 2:] + 0.01 * rng.normal(size=(len(frame), 2))
+    whiten = np.tile(np.array([[500.0, 3.0], [0.0, 510.0]]), (len(frame), 1, 1))
+    observed = Observed(frame, track, point_link[track], x, whiten)
+    return Problem(layout, observed, scale_px, depth_target=5.0), state
+
+
+def _dense(problem, state):
+    """The stacked weighted Jacobian (rows: 2 per observation, then the prior) and residual."""
+    lay, obs = problem.layout, problem.observed
+    r, jf, jj, jp = bm.jacobian_blocks(state, lay, obs.tuple, obs.whiten)
+    _, w = problem._robust(r)
+    sw = np.ones(len(r)) if w is None else np.sqrt(w)
+    fs, nf, nj, npt = lay.frame_size, lay.n_frames, lay.n_joint_params, lay.n_points
+    jj = jj[:, :, np.repeat(lay.free_joints[1:], 4)]
+    n = len(r)
+    jac = np.zeros((2 * n + 1, nf * fs + nj + 3 * npt))
+    fslot, pslot = lay.frame_slot()[obs.frame], lay.point_slot()[obs.track]
+    for o in range(n):
+        rows = slice(2 * o, 2 * o + 2)
+        if fslot[o] >= 0:
+            jac[rows, fslot[o] * fs:(fslot[o] + 1) * fs] = sw[o] * jf[o]
+        jac[rows, nf * fs:nf * fs + nj] = sw[o] * jj[o]
+        jac[rows, nf * fs + nj + 3 * pslot[o]:nf * fs + nj + 3 * pslot[o] + 3] = sw[o] * jp[o]
+    prior, dprior = problem._prior(state)
+    jac[-1, nf * fs + nj + 2::3] = dprior
+    res = np.concatenate([(sw[:, None] * r).ravel(), [prior]])
+    return jac, res
+
+
+@pytest.mark.parametrize("seed,scale_px", [(0, None), (1, 2.0), (2, None)])
+def test_normal_equations_and_step_match_dense_linear_algebra(seed, scale_px):
+    problem, state = _problem(seed, scale_px)
+    jac, res = _dense(problem, state)
+    h, g = jac.T @ jac, jac.T @ res
+    ne = problem.normal_equations(state)
+    nf, fs = ne.a.shape[:2]
+    blocks = np.zeros_like(h)
+    for f in range(nf):
+        blocks[f * fs:(f + 1) * fs, f * fs:(f + 1) * fs] = ne.a[f]
+    blocks[:nf * fs, nf * fs:] = ne.b.reshape(nf * fs, -1)
+    blocks[nf * fs:, :nf * fs] = ne.b.reshape(nf * fs, -1).T
+    blocks[nf * fs:, nf * fs:] = ne.c
+    np.testing.assert_allclose(blocks, h, rtol=0, atol=1e-10 * np.abs(h).max())
+    np.testing.assert_allclose(np.concatenate([ne.g_frame.ravel(), ne.g_struct]), g, rtol=0,
+                               atol=1e-10 * np.abs(g).max())
+    damping = 1e-3
+    damped = h + damping * np.diag(np.diag(h)) + 1e-12 * np.eye(len(h))
+    np.testing.assert_allclose(problem.solve(ne, damping), np.linalg.solve(damped, -g), rtol=1e-8, atol=1e-12)
+    cost = problem.cost(state)
+    assert ne.cost == pytest.approx(cost, rel=1e-12)
+
+
+def test_covariance_matches_the_dense_inverse():
+    problem, state = _problem(3, None)
+    jac, _ = _dense(problem, state)
+    cov = np.linalg.inv(jac.T @ jac)
+    cov_struct, cov_frame = problem.covariance(state)
+    nf, fs = cov_frame.shape[:2]
+    np.testing.assert_allclose(cov_struct, cov[nf * fs:, nf * fs:], rtol=1e-6, atol=1e-9 * np.abs(cov).max())
+    for f in range(nf):
+        block = cov[f * fs:(f + 1) * fs, f * fs:(f + 1) * fs]
+        np.testing.assert_allclose(cov_frame[f], block, rtol=1e-6, atol=1e-9 * np.abs(cov).max())
+
+
+def test_levenberg_marquardt_stops_at_the_minimum():
+    """From a perturbed state it reaches the minimum to within a tiny fraction of the noise:
+    a further long run (to rounding) lowers the cost by far less than the noise variance."""
+    problem, state = _problem(4, None)
+    start = bm.retract(state, problem.layout, 1e-3 * np.random.default_rng(0).normal(size=_dense(problem, state)[0].shape[1]))
+    sol = levenberg_marquardt(problem, start, 200)
+    assert sol.converged and sol.iterations < 200
+    polished = levenberg_marquardt(problem, sol.state, 200, tolerance=0.0)
+    sigma2 = 2.0 * sol.cost / (2 * len(problem.observed.frame))
+    assert sol.cost - polished.cost < 1e-4 * sigma2
