@@ -18,6 +18,11 @@ from ..geometry import se3
 
 MIN_FRAMES = 3
 MIN_TRACKS = 4
+# An observation farther than this many noise sigmas from the affine fit is left out of it.
+OUTLIER_SIGMAS = 4.0
+# Noise floor, normalized units (~0.01 px at 800 px focal length): below it residuals are the
+# fill's convergence, not noise.
+MIN_SIGMA = 1e-5
 
 
 @dataclass(frozen=True)
@@ -34,19 +39,22 @@ class AffineMotion:
     residual: float
 
 
-def _low_rank_fill(w, seen, rank: int = 4, iterations: int = 200, tol: float = 1e-12):
-    """Rank-``rank`` fit of w (m, n) observed where ``seen`` (m, n): (M (m, rank), S (rank, n))."""
+def _low_rank_fill(w, seen, rank: int = 4, iterations: int = 5000, tol: float = 1e-12):
+    """Rank-``rank`` fit of w (m, n) observed where ``seen`` (m, n): (M (m, rank), S (rank, n)).
+
+    Missing entries are filled by the last fit and the fit repeated (hard impute) until the
+    filled values move by less than ``tol`` relative to the data.
+    """
     filled = np.where(seen, w, 0.0)
     filled = np.where(seen, w, np.sum(filled, axis=1, keepdims=True) / np.maximum(seen.sum(axis=1, keepdims=True), 1))
-    previous = np.inf
+    size = float(np.sum(w[seen] ** 2)) + 1e-300
     for _ in range(iterations):
         u, s, vt = np.linalg.svd(filled, full_matrices=False)
         approx = (u[:, :rank] * s[:rank]) @ vt[:rank]
         change = float(np.sum((approx - filled)[~seen] ** 2))
         filled = np.where(seen, w, approx)
-        if abs(previous - change) <= tol * max(change, 1e-300) or change == 0.0:
+        if change <= tol * size:
             break
-        previous = change
     return u[:, :rank] * s[:rank], vt[:rank]
 
 
@@ -94,6 +102,26 @@ def _rotations(rows_x, rows_y, q):
     return np.stack([r1, r2, np.cross(r1, r2)], axis=1), scale
 
 
+def _robust_factors(xy, seen, rounds: int = 5):
+    """Affine factors of xy (F, P, 2) observed where ``seen`` (F, P), refitted without the
+    observations beyond OUTLIER_SIGMAS of the noise the others show (a tracker slipping, a
+    wrongly labelled track): M (2F, 4), S (4, P) and the inlier mask (F, P). Gross outliers
+    pull a least-squares fit everywhere: they are for the caller to remove before.
+    """
+    w = np.nan_to_num(np.concatenate([xy[..., 0], xy[..., 1]], axis=0))  # (2F, P)
+    inlier = seen.copy()
+    for _ in range(rounds):
+        m, s = _affine_form(*_low_rank_fill(w, np.concatenate([inlier, inlier], axis=0)))
+        fit = m @ s - w
+        error = np.hypot(fit[:len(xy)], fit[len(xy):])  # (F, P)
+        sigma = np.median(error[inlier]) / np.sqrt(np.log(4.0))  # from the median of a Rayleigh law
+        keep = seen & (error <= OUTLIER_SIGMAS * max(sigma, MIN_SIGMA))
+        if np.array_equal(keep, inlier) or (keep.sum(axis=0) < MIN_FRAMES).any() or (keep.sum(axis=1) < MIN_TRACKS).any():
+            break
+        inlier = keep
+    return m, s, inlier
+
+
 def affine_motions(xy, ref: int) -> tuple[AffineMotion, AffineMotion] | None:
     """The two weak-perspective reconstructions of one rigid object, or None if too little data.
 
@@ -107,12 +135,10 @@ def affine_motions(xy, ref: int) -> tuple[AffineMotion, AffineMotion] | None:
     if not use_frames[ref] or use_frames.sum() < MIN_FRAMES or use_tracks.sum() < MIN_TRACKS:
         return None
     sub = xy[np.ix_(use_frames, use_tracks)]
-    mask = seen[np.ix_(use_frames, use_tracks)]
-    w = np.concatenate([sub[..., 0], sub[..., 1]], axis=0)  # (2F', P')
-    m, s = _affine_form(*_low_rank_fill(np.nan_to_num(w), np.concatenate([mask, mask], axis=0)))
+    m, s, inlier = _robust_factors(sub, seen[np.ix_(use_frames, use_tracks)])
     n = int(use_frames.sum())
-    fit = (m @ s)[np.concatenate([mask, mask], axis=0)] - w[np.concatenate([mask, mask], axis=0)]
-    residual = float(np.sqrt(np.mean(fit**2)))
+    fit = np.stack([m[:n] @ s, m[n:] @ s], axis=-1) - sub
+    residual = float(np.sqrt(np.mean(fit[inlier] ** 2)))
     rows_x, rows_y, trans = m[:n, :3], m[n:, :3], np.column_stack([m[:n, 3], m[n:, 3]])
     ref_row = int(np.sum(use_frames[:ref]))
     q = _metric_upgrade(rows_x, rows_y, ref_row)

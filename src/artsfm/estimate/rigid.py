@@ -66,12 +66,16 @@ def _adjust_link(poses, xyz, rays, ref, pixel_scale, noise_px):
 
 
 def rigid_link_candidates(rays, track_link, n_links: int, ref: int, pixel_scale: float,
-                          noise_px: float) -> RigidCandidates:
+                          noise_px: float, usable=None) -> RigidCandidates:
     """Both mirror-image reconstructions of every link (module docstring).
 
     rays: (F, P, 3) normalized rays, NaN where unobserved; track_link: (P,) link index or -1;
-    ref: reference frame row; pixel_scale: pixels per normalized unit; noise_px: robust loss scale
+    ref: reference frame row; pixel_scale: pixels per normalized unit; noise_px: robust loss
+    scale; usable: (F, P) bool, observations to use (e.g. the two-view fits' inliers: the
+    factorization is a least-squares fit that gross outliers would pull), default all
     """
+    if usable is not None:
+        rays = np.where(usable[..., None], rays, np.nan)
     n_frames = rays.shape[0]
     rotation = np.full((2, n_frames, n_links, 3, 3), np.nan)
     cost = np.full((2, n_links), np.inf)
