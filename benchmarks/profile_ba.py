@@ -57,7 +57,11 @@ def _instrument():
     bundle.levenberg_marquardt = lm_counted
     for name in ("normal_equations", "solve", "cost", "covariance"):
         setattr(bundle_solver.Problem, name, _timed(name, getattr(bundle_solver.Problem, name)))
-    bundle.initialize = _timed("initialize", initialize.initialize)
+    if hasattr(bundle, "initializations"):  # every closed-form start (a list)
+        bundle.initializations = _timed("initialize", initialize.initializations)
+    else:
+        bundle.initialize = _timed("initialize", initialize.initialize)
+    bundle._adjust = _timed("_adjust", bundle._adjust)
     bundle.reconstruct_paper = _timed("paper init", paper.reconstruct_paper)
     bundle._fits_another_link = _timed("_fits_another_link", bundle._fits_another_link)
 
@@ -106,10 +110,11 @@ def main(argv=None):
         print(profiler.output_text(unicode=False, color=False, show_all=False))
     init = TIMES["initialize"] + TIMES["paper init"]
     print(f"scene {args.size} seed {args.seed}: {len(scene.observations.frame)} observations, "
-          f"status {result.status}, init {result.diagnostics.get('initialization')}")
+          f"status {result.status}, init {result.diagnostics.get('initialization')}, "
+          f"tried {result.diagnostics.get('initializations_tried')}")
     print(f"total CPU {total:.3f} s; solver (total - initialization) {total - init:.3f} s")
     print(f"LM runs {LM_ITERATIONS} = {sum(LM_ITERATIONS)} iterations")
-    for name in ("initialize", "paper init", "levenberg_marquardt", "normal_equations", "solve", "cost",
+    for name in ("initialize", "paper init", "_adjust", "levenberg_marquardt", "normal_equations", "solve", "cost",
                  "covariance", "_fits_another_link"):
         if CALLS[name]:
             print(f"  {name:20s} {TIMES[name]:8.3f} s  {CALLS[name]:4d} calls  "
