@@ -98,7 +98,7 @@ def test_least_squares_attains_the_bound_in_monte_carlo():
         uv = sc.uv_clean + rng.normal(scale=noise, size=sc.uv_clean.shape)
         obs = Observations(sc.observations.frame, sc.observations.track, uv, sc.observations.track_ids,
                            sc.observations.track_links)
-        result, _ = bundle._adjust(sc.truth, obs, sc.camera, sc.tree, BundleOptions(robust=False))
+        result, _ = bundle.adjust(sc.truth, obs, sc.camera, sc.tree, BundleOptions(robust=False))
         ev = evaluate(result, sc.truth)
         assert not ev.missing_frames
         sign = np.array([-1.0 if j.flipped else 1.0 for j in ev.joints])

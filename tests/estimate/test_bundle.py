@@ -104,8 +104,8 @@ def test_gross_outliers_are_found_and_do_not_pull_the_solution():
     clean = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, points_per_link=20), 3)
     dirty = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, points_per_link=20, outlier_fraction=0.1), 3)
     options = BundleOptions()
-    r_clean, _ = bundle._adjust(_perturbed_truth(clean, 0), clean.observations, clean.camera, clean.tree, options)
-    r_dirty, _ = bundle._adjust(_perturbed_truth(dirty, 0), dirty.observations, dirty.camera, dirty.tree, options)
+    r_clean, _ = bundle.adjust(_perturbed_truth(clean, 0), clean.observations, clean.camera, clean.tree, options)
+    r_dirty, _ = bundle.adjust(_perturbed_truth(dirty, 0), dirty.observations, dirty.camera, dirty.tree, options)
     injected = int(dirty.outlier.sum())
     found = r_dirty.diagnostics["outlier_observations"]
     assert 0.8 * injected <= found <= 1.3 * injected
@@ -119,7 +119,7 @@ def test_angle_uncertainty_is_calibrated():
     z = []
     for seed in range(4):
         sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, points_per_link=15), 10 + seed)
-        result, _ = bundle._adjust(_perturbed_truth(sc, seed), sc.observations, sc.camera, sc.tree,
+        result, _ = bundle.adjust(_perturbed_truth(sc, seed), sc.observations, sc.camera, sc.tree,
                                    BundleOptions(robust=False))
         ev = evaluate(result, sc.truth)
         sign = np.array([-1.0 if j.flipped else 1.0 for j in ev.joints])
@@ -150,7 +150,7 @@ def test_a_joint_that_never_moves_is_reported_undetermined():
     dense = np.full_like(uv, np.nan)
     dense[:, order] = np.where(np.isfinite(uv[:, order]), uv_new, np.nan)
     obs = Observations.from_dense(frames, dense, sc.observations.track_ids, sc.observations.track_links)
-    result, _ = bundle._adjust(still, obs, sc.camera, sc.tree, BundleOptions())
+    result, _ = bundle.adjust(still, obs, sc.camera, sc.tree, BundleOptions())
     assert np.isnan(result.joint_axis[2]).all()
     assert "not determined" in result.joint_reason[2]
     assert np.isfinite(result.joint_axis[1]).all()

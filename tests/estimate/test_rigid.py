@@ -57,7 +57,7 @@ def test_rigid_reconstructions_of_a_simulated_arm_hold_its_rotations(seed):
     frames, uv = scene.observations.dense()
     rays = scene.camera.rays_from_pixels(uv)
     track_link = scene.tree.link_indices(scene.observations.track_links)
-    candidates = rigid_link_candidates(rays, track_link, 3, 0, scene.camera.pixel_scale, config.noise_px)
+    candidates = rigid_link_candidates(rays, track_link, 3, 0, scene.camera.pixel_scale, config.noise_px, 3.0)
     true_rot = scene.truth.link_poses()[:, :, :3, :3]
     best = np.inf
     for choice in _mirror_choices(scene.tree, candidates):

@@ -37,11 +37,15 @@ MIN_JOINT_RANGE = np.deg2rad(0.5)
 class BundleOptions:
     """max_iterations: per Levenberg-Marquardt run; robust: use the Cauchy loss and reject
     outliers (off: plain least squares on every observation); robust_rounds: at most this many
-    robust runs, each with the noise scale re-estimated from the last."""
+    robust runs, each with the noise scale re-estimated from the last; screen_iterations: the
+    short robust adjustment that ranks the closed-form starts; adjusted_starts: how many of
+    the best ranked are adjusted in full."""
 
     max_iterations: int = 50
     robust: bool = True
     robust_rounds: int = 4
+    screen_iterations: int = 10
+    adjusted_starts: int = 2
 
 
 def whitening(camera: Camera, x) -> np.ndarray:
@@ -85,22 +89,27 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
     and, where no adjustment from them is consistent with the tracks, from the paper's method;
     the adjustment with the lowest robust cost wins.
     """
-    start = time.perf_counter()
-    attempts = []
-    for name, init, always in _starts(observations, camera, tree, reference_frame):
-        if not always and any(result is not None and _consistent(result) for _, result, _ in attempts):
-            break
-        if not init.ok or not np.isfinite(init.joint_point[1:]).all() or len(init.point_tracks) == 0:
-            attempts.append((name, None, init.message or "no joint points or 3D points to start from"))
-            continue
-        try:
-            result, cost = _adjust(init, observations, camera, tree, options)
-        except (ValueError, np.linalg.LinAlgError) as exc:
-            # e.g. outlier rejection left a free frame without observations: a failed start,
-            # reported as such rather than raised
-            attempts.append((name, None, f"the adjustment broke down ({exc})"))
-            continue
-        attempts.append((name, result, cost))
+    clock = time.perf_counter()
+    attempts = []  # (name, Result or None, robust cost or why it failed)
+    starts = []
+    for init in initializations(observations, camera, tree, reference_frame):
+        start = _usable_start(init.diagnostics.get("method", "closed-form"), init, observations, camera, tree, attempts)
+        if start is not None:
+            starts.append(start)
+    # A wrong mirror image can fit nearly as well as the right one, so the costs decide; a
+    # short adjustment of each is enough to rank them, and only the best are adjusted in full.
+    screened = sorted((_screen(start, options.screen_iterations), k) for k, (_, start) in enumerate(starts))
+    for rank, (_, k) in enumerate(screened):
+        name, start = starts[k]
+        if rank < options.adjusted_starts:
+            _run(name, start, observations, options, attempts)
+        else:
+            attempts.append((name, None, "left out: a higher cost after a short adjustment than the starts adjusted"))
+    if not any(result is not None and _consistent(result) for _, result, _ in attempts):
+        paper = reconstruct_paper(observations, camera, tree, reference_frame)
+        start = _usable_start("paper", paper, observations, camera, tree, attempts)
+        if start is not None:
+            _run(*start, observations, options, attempts)
     done = [(cost, name, result) for name, result, cost in attempts if result is not None]
     if not done:
         why = "; ".join(f"{name}: {why}" for name, _, why in attempts)
@@ -108,19 +117,44 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
         return Result.failure(tree, ref_frame, f"no initialization: {why}", {"method": "ba"})
     cost, name, result = min(done, key=lambda d: d[0])
     result.diagnostics["initialization"] = name
-    result.diagnostics["initializations_tried"] = [n for n, _, _ in attempts]
-    result.diagnostics["runtime_s"] = time.perf_counter() - start
+    result.diagnostics["initializations_tried"] = [n for n, r, _ in attempts if r is not None]
+    result.diagnostics["runtime_s"] = time.perf_counter() - clock
     return result
 
 
-def _starts(observations, camera, tree, reference_frame):
-    """(name, initial Result, always) in the order tried: every closed-form start (the mirror
-    images of the links' rigid reconstructions, then two-view motions), always adjusted since
-    a wrong mirror image can fit nearly as well and only the costs decide; then the paper's
-    method, tried only where no adjustment is consistent with the tracks."""
-    for init in initializations(observations, camera, tree, reference_frame):
-        yield init.diagnostics.get("method", "closed-form"), init, True
-    yield "paper", reconstruct_paper(observations, camera, tree, reference_frame), False
+def adjust(init: Result, observations: Observations, camera: Camera, tree: KinematicTree,
+           options: BundleOptions = BundleOptions()) -> tuple[Result, float]:
+    """Bundle adjustment from one given initial Result (a previous result, a hand-made guess)
+    instead of the automatic starts: the Result and its robust cost at the start's noise scale."""
+    return _adjust(_prepare(init, observations, camera, tree), observations, options)
+
+
+def _dof_factor(layout: Layout, n_observations: int) -> float:
+    """Residuals of a fit are smaller than the noise by sqrt(dof / n): the noise scale
+    estimated from them is corrected by the inverse, so that the outlier test keeps its level."""
+    n_params = layout.n_frames * layout.frame_size + layout.n_joint_params + 3 * layout.n_points - 1
+    n_res = 2 * n_observations
+    return float(np.sqrt(n_res / max(n_res - n_params, 1)))
+
+
+def _usable_start(name, init, observations, camera, tree, attempts):
+    """(name, _Start) of an initial Result, or None with the reason appended to ``attempts``."""
+    if not init.ok or not np.isfinite(init.joint_point[1:]).all() or len(init.point_tracks) == 0:
+        attempts.append((name, None, init.message or "no joint points or 3D points to start from"))
+        return None
+    return name, _prepare(init, observations, camera, tree)
+
+
+def _run(name, start, observations, options, attempts) -> None:
+    """Adjust one start in full; its Result and cost, or why it broke down, go to ``attempts``."""
+    try:
+        result, cost = _adjust(start, observations, options)
+    except (ValueError, np.linalg.LinAlgError) as exc:
+        # e.g. outlier rejection left a free frame without observations: a failed start,
+        # reported as such rather than raised
+        attempts.append((name, None, f"the adjustment broke down ({exc})"))
+        return
+    attempts.append((name, result, cost))
 
 
 def _consistent(result: Result) -> bool:
@@ -132,11 +166,31 @@ def _consistent(result: Result) -> bool:
             and d["outlier_observations"] < 0.25 * n_obs)
 
 
-def _adjust(init: Result, observations: Observations, camera: Camera, tree: KinematicTree, options: BundleOptions):
-    """Robust adjustment, outlier rejection and the final least squares from one initial Result.
+@dataclass
+class _Start:
+    """One initial Result set up for adjustment: its state over all frames and tracks, the
+    layout of the free parameters, the observations it can explain, and what it leaves out.
 
-    returns: the Result and the robust cost of its residuals (to compare initializations)
+    common_px: the noise scale at which starts are compared (the per-link fits', which every
+    start shares); behind: observations in front of no camera under the initial values
     """
+
+    init: Result
+    state: State
+    layout: Layout
+    observed: Observed
+    solved: np.ndarray
+    failed: dict
+    reasons: list
+    depth: float
+    ref: int
+    track_link: np.ndarray
+    behind: int
+    common_px: float
+
+
+def _prepare(init: Result, observations: Observations, camera: Camera, tree: KinematicTree) -> _Start:
+    """The initial Result over all frames and tracks, with the frames and joints it can free."""
     frames = observations.frames
     ref = int(np.searchsorted(frames, init.reference_frame))
     state, initialized, has_point = _state_from(init, frames, observations.track_ids, tree)
@@ -178,6 +232,34 @@ def _adjust(init: Result, observations: Observations, camera: Camera, tree: Kine
     free_frames[ref] = False
     layout = Layout(tree, free_frames, free_joints, has_point.copy())
     depth = float(np.exp(np.mean(np.log(state.xyz[has_point & (state.xyz[:, 2] > 0), 2]))))
+    common = init.diagnostics.get("per_link_noise_px", np.nan)
+    common = common if np.isfinite(common) else robust.noise_scale(residuals(state, tree, observed.tuple, observed.whiten))
+    return _Start(init, state, layout, observed, solved, failed, reasons, depth, ref, track_link, behind, common)
+
+
+def _robust_cost(start: _Start, state: State, observed: Observed) -> float:
+    """Cauchy cost of ``observed`` at the common noise scale; an observation with no image
+    (behind the camera) costs as much as a 1000 px residual."""
+    r = residuals(state, start.layout.tree, observed.tuple, observed.whiten)
+    rho = robust.cauchy(np.einsum("ni,ni->n", r, r), start.common_px)[0]
+    unexplained = float(robust.cauchy(np.array([1e6]), start.common_px)[0][0])
+    return float(np.sum(np.where(np.isfinite(rho), rho, unexplained))) + start.behind * unexplained
+
+
+def _screen(start: _Start, iterations: int) -> float:
+    """Robust cost after a short robust adjustment at the common noise scale."""
+    sol = levenberg_marquardt(Problem(start.layout, start.observed, start.common_px, start.depth), start.state, iterations)
+    return _robust_cost(start, sol.state, start.observed)
+
+
+def _adjust(start: _Start, observations: Observations, options: BundleOptions):
+    """Robust adjustment, outlier rejection and the final least squares from one start.
+
+    returns: the Result and the robust cost of its residuals (to compare initializations)
+    """
+    init, state, layout, observed, solved = start.init, start.state, start.layout, start.observed, start.solved.copy()
+    failed, reasons, depth, ref, track_link, behind = dict(start.failed), start.reasons, start.depth, start.ref, start.track_link, start.behind
+    tree, frames = layout.tree, observations.frames
     diagnostics = {"method": "ba", "structure_frame": init.diagnostics.get("structure_frame")}
 
     outlier_obs = np.zeros(len(observed.frame), bool)
@@ -191,7 +273,7 @@ def _adjust(init: Result, observations: Observations, camera: Camera, tree: Kine
             sol = levenberg_marquardt(Problem(layout, observed, scale, depth), state, options.max_iterations)
             state, iterations = sol.state, iterations + sol.iterations
             r = residuals(state, tree, observed.tuple, observed.whiten)
-            previous, scale = scale, robust.noise_scale(r)
+            previous, scale = scale, robust.noise_scale(r) * _dof_factor(layout, len(r))
             if scale > 0.9 * previous:
                 break
         outlier_obs = robust.outlier_observations(r, scale)
@@ -239,13 +321,7 @@ def _adjust(init: Result, observations: Observations, camera: Camera, tree: Kine
     )
     result.diagnostics = diagnostics
     # Initializations are compared at one noise scale, the per-link fits', which all share.
-    all_r = residuals(state, tree, observed.tuple, observed.whiten)
-    common = init.diagnostics.get("per_link_noise_px", np.nan)
-    common = common if np.isfinite(common) else scale
-    # An observation with no image (behind the camera) costs as much as a 1000 px residual.
-    rho = robust.cauchy(np.einsum("ni,ni->n", all_r, all_r), common)[0]
-    unexplained = float(robust.cauchy(np.array([1e6]), common)[0][0])
-    robust_cost = float(np.sum(np.where(np.isfinite(rho), rho, unexplained))) + behind * unexplained
+    robust_cost = _robust_cost(start, state, observed)
     return result, robust_cost
 
 

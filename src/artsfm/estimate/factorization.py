@@ -20,6 +20,7 @@ MIN_FRAMES = 3
 MIN_TRACKS = 4
 # An observation farther than this many noise sigmas from the affine fit is left out of it.
 OUTLIER_SIGMAS = 4.0
+REMOVE_FRACTION = 0.02
 # Noise floor, normalized units (~0.01 px at 800 px focal length): below it residuals are the
 # fill's convergence, not noise.
 MIN_SIGMA = 1e-5
@@ -102,24 +103,101 @@ def _rotations(rows_x, rows_y, q):
     return np.stack([r1, r2, np.cross(r1, r2)], axis=1), scale
 
 
-def _robust_factors(xy, seen, rounds: int = 5):
+def _robust_factors(xy, seen, rounds: int = 40):
     """Affine factors of xy (F, P, 2) observed where ``seen`` (F, P), refitted without the
-    observations beyond OUTLIER_SIGMAS of the noise the others show (a tracker slipping, a
-    wrongly labelled track): M (2F, 4), S (4, P) and the inlier mask (F, P). Gross outliers
-    pull a least-squares fit everywhere: they are for the caller to remove before.
+    observations beyond OUTLIER_SIGMAS of the noise the others show (wrong pixels, a wrongly
+    labelled track): M (2F, 4), S (4, P) and the inlier mask (F, P).
+
+    A least-squares fit is pulled by gross outliers and then shows good observations off it
+    too, so each round leaves out only the worst REMOVE_FRACTION of the observations beyond
+    the limit and refits, until none is beyond it.
     """
     w = np.nan_to_num(np.concatenate([xy[..., 0], xy[..., 1]], axis=0))  # (2F, P)
     inlier = seen.copy()
+    step = max(1, int(np.ceil(REMOVE_FRACTION * seen.sum())))
     for _ in range(rounds):
         m, s = _affine_form(*_low_rank_fill(w, np.concatenate([inlier, inlier], axis=0)))
         fit = m @ s - w
-        error = np.hypot(fit[:len(xy)], fit[len(xy):])  # (F, P)
+        error = np.where(inlier, np.hypot(fit[:len(xy)], fit[len(xy):]), 0.0)  # (F, P)
         sigma = np.median(error[inlier]) / np.sqrt(np.log(4.0))  # from the median of a Rayleigh law
-        keep = seen & (error <= OUTLIER_SIGMAS * max(sigma, MIN_SIGMA))
-        if np.array_equal(keep, inlier) or (keep.sum(axis=0) < MIN_FRAMES).any() or (keep.sum(axis=1) < MIN_TRACKS).any():
+        beyond = error > OUTLIER_SIGMAS * max(sigma, MIN_SIGMA)
+        if not beyond.any():
+            break
+        worst = np.argsort(np.where(beyond, error, -1.0), axis=None)[::-1][:min(step, int(beyond.sum()))]
+        keep = inlier.copy()
+        keep.flat[worst] = False
+        if (keep.sum(axis=0) < MIN_FRAMES).any() or (keep.sum(axis=1) < MIN_TRACKS).any():
             break
         inlier = keep
     return m, s, inlier
+
+
+def consensus_inliers(xy, seen, threshold: float, n_pairs: int = 30, n_subsets: int = 40, seed: int = 0):
+    """(F, P) bool: the observations consistent with one rigid object under weak perspective,
+    found by random sampling so that gross outliers (wrong pixels, tracks of another object)
+    cannot pull the estimate.
+
+    Two views span the row space of the affine factorization: every frame's image coordinates
+    are, for all tracks, one linear combination of (1, x, y) of two frames. A hypothesis is a
+    pair of frames; each other frame's combination is fitted by least median of squares over
+    random minimal sets of its tracks, and the pair whose combinations explain the most
+    observations within ``threshold`` (normalized units) wins. An observation of the pair's own
+    frames counts as an inlier where its track is an inlier in most other frames.
+    """
+    n_frames, n_tracks = seen.shape
+    rng = np.random.default_rng(seed)
+    pairs = [(a, b) for a in range(n_frames) for b in range(a + 1, n_frames)
+             if np.sum(seen[a] & seen[b]) >= 2 * PAIR_BASIS]
+    if not pairs:
+        return seen.copy()
+    pairs = [pairs[k] for k in rng.choice(len(pairs), min(n_pairs, len(pairs)), replace=False)]
+    best, best_count = seen.copy(), -1
+    for a, b in pairs:
+        inlier = _pair_inliers(xy, seen, a, b, threshold, n_subsets, rng)
+        count = int(inlier.sum())
+        if count > best_count:
+            best, best_count = inlier, count
+    return best
+
+
+PAIR_BASIS = 5  # (1, x_a, y_a, x_b, y_b): a minimal set has five tracks
+
+
+def _pair_inliers(xy, seen, a, b, threshold, n_subsets, rng):
+    """(F, P) inliers of the hypothesis that frames a, b span the row space (see above)."""
+    n_frames, n_tracks = seen.shape
+    common = seen[a] & seen[b]
+    basis = np.column_stack([np.ones(n_tracks), xy[a], xy[b]])  # (P, 5)
+    inlier = np.zeros((n_frames, n_tracks), bool)
+    for f in range(n_frames):
+        if f in (a, b):
+            continue
+        use = np.nonzero(common & seen[f])[0]
+        if len(use) < PAIR_BASIS + 2:
+            continue
+        subsets = np.array([rng.choice(use, PAIR_BASIS, replace=False) for _ in range(n_subsets)])  # (K, 5)
+        lhs = basis[subsets]  # (K, 5, 5)
+        rhs = xy[f, subsets]  # (K, 5, 2)
+        with np.errstate(all="ignore"):
+            try:
+                c = np.linalg.solve(lhs + 1e-12 * np.eye(PAIR_BASIS), rhs)  # (K, 5, 2)
+            except np.linalg.LinAlgError:
+                continue
+            error = np.linalg.norm(np.einsum("pi,kij->kpj", basis[use], c) - xy[f, use][None], axis=-1)  # (K, n)
+        median = np.where(np.isfinite(error).all(axis=1), np.median(error, axis=1), np.inf)
+        k = int(np.argmin(median))
+        good = error[k] < threshold
+        if good.sum() >= PAIR_BASIS + 2:  # refit on the consensus, then judge again
+            c = np.linalg.lstsq(basis[use[good]], xy[f, use[good]], rcond=None)[0]
+            good = np.linalg.norm(basis[use] @ c - xy[f, use], axis=-1) < threshold
+        inlier[f, use[good]] = True
+    others = np.sum(seen, axis=0) - seen[a] - seen[b]
+    votes = inlier.sum(axis=0)
+    track_ok = votes > 0.5 * np.maximum(others, 1)
+    inlier[a] = seen[a] & track_ok
+    inlier[b] = seen[b] & track_ok
+    inlier |= seen & ~common[None, :]  # tracks the pair does not see are not judged
+    return inlier
 
 
 def affine_motions(xy, ref: int) -> tuple[AffineMotion, AffineMotion] | None:

@@ -143,7 +143,8 @@ def initializations(observations: Observations, camera: Camera, tree: KinematicT
     track_link = tree.link_indices(observations.track_links)
     two_view = per_link_motions(rays, track_link, len(tree), ref, inlier_px / camera.pixel_scale)
     noise = noise_px(two_view, camera)
-    candidates = rigid_link_candidates(rays, track_link, len(tree), ref, camera.pixel_scale, noise, two_view.inlier)
+    candidates = rigid_link_candidates(rays, track_link, len(tree), ref, camera.pixel_scale, noise,
+                                       max(inlier_px, 4.0 * noise))
     hypotheses = []
     choices = _mirror_choices(tree, candidates)
     for k, choice in enumerate(choices):

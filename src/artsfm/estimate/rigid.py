@@ -20,7 +20,7 @@ from ..geometry import se3, so3
 from ..model import KinematicTree
 from .bundle_model import Layout, State
 from .bundle_solver import Observed, Problem, levenberg_marquardt
-from .factorization import affine_motions
+from .factorization import affine_motions, consensus_inliers
 from .init import mean_rotation_axis
 
 MIN_OBSERVATIONS = 12
@@ -66,21 +66,23 @@ def _adjust_link(poses, xyz, rays, ref, pixel_scale, noise_px):
 
 
 def rigid_link_candidates(rays, track_link, n_links: int, ref: int, pixel_scale: float,
-                          noise_px: float, usable=None) -> RigidCandidates:
+                          noise_px: float, inlier_px: float) -> RigidCandidates:
     """Both mirror-image reconstructions of every link (module docstring).
 
     rays: (F, P, 3) normalized rays, NaN where unobserved; track_link: (P,) link index or -1;
     ref: reference frame row; pixel_scale: pixels per normalized unit; noise_px: robust loss
-    scale; usable: (F, P) bool, observations to use (e.g. the two-view fits' inliers: the
-    factorization is a least-squares fit that gross outliers would pull), default all
+    scale; inlier_px: how far an observation may be from the sampled consensus of its link
+    (:func:`.factorization.consensus_inliers`) to enter the factorization, a least-squares
+    fit that gross outliers would pull
     """
-    if usable is not None:
-        rays = np.where(usable[..., None], rays, np.nan)
     n_frames = rays.shape[0]
     rotation = np.full((2, n_frames, n_links, 3, 3), np.nan)
     cost = np.full((2, n_links), np.inf)
     for link in range(n_links):
         sub = rays[:, track_link == link]
+        seen = np.isfinite(sub[..., 0])
+        usable = consensus_inliers(sub[..., :2], seen, inlier_px / pixel_scale, seed=link)
+        sub = np.where(usable[..., None], sub, np.nan)
         pair = affine_motions(sub[..., :2], ref)
         if pair is None:
             continue
