@@ -129,7 +129,7 @@ def test_reconstruct_writes_the_result_and_figures(reconstructed, scene):
     assert np.allclose(res.base_rotation[0], np.eye(3)) and np.allclose(res.base_translation[0], 0)
     assert np.all(np.isfinite(res.joint_axis[1:])) and np.allclose(np.linalg.norm(res.joint_axis[1:], axis=1), 1)
     assert np.allclose(res.angles[0], 0)
-    assert res.diagnostics["method"] == "paper"
+    assert res.diagnostics["method"] == "ba"  # the default
     assert res.diagnostics["topology"] == "from the model"
     obs = io.read_observations(scene / "observations.csv")
     assert set(res.point_tracks) <= set(obs.track_ids) and len(res.point_tracks) > 0

@@ -261,7 +261,7 @@ def test_tracks_npz_input_gives_the_same_result(scene, exported, tmp_path):
     io.write_tracks_npz(tmp_path / "tracks.npz", obs)
     output = tmp_path / "R.json"
     result = run("reconstruct", tmp_path / "tracks.npz", "--camera", scene / "camera.json",
-                 "--model", scene / "model.json", "-o", output, "-q")
+                 "--model", scene / "model.json", "--method", "paper", "-o", output, "-q")
     assert result.exit_code == 0, result.stderr
     res, ref = io.read_result(output), io.read_result(exported[1] / "result.json")
     assert res.point_tracks == ref.point_tracks
@@ -282,7 +282,7 @@ def test_colmap_cameras_txt_input(scene, exported, tmp_path):
     assert (read.cx, read.cy) == (cam.cx, cam.cy)
     output = tmp_path / "R.json"
     result = run("reconstruct", scene / "observations.csv", "--camera", cameras, "--colmap-camera-id", 7,
-                 "--model", scene / "model.json", "-o", output, "-q")
+                 "--model", scene / "model.json", "--method", "paper", "-o", output, "-q")
     assert result.exit_code == 0, result.stderr
     res, ref = io.read_result(output), io.read_result(exported[1] / "result.json")
     assert np.allclose(res.joint_axis[1:], ref.joint_axis[1:], atol=1e-9)

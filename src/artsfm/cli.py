@@ -9,6 +9,7 @@ from __future__ import annotations
 import functools
 import math
 import sys
+import time
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -194,8 +195,8 @@ def simulate(outdir, scenario, seed, n_frames, n_links, points_per_link, noise_p
 @click.option("--model", type=click.Path(path_type=Path), default=None,
               help="model.json; without it the topology is found from the motion.")
 @click.option("--output", "-o", required=True, type=click.Path(path_type=Path), help="result.json to write.")
-@click.option("--method", type=click.Choice(["paper", "ba", "opencv"]), default="paper", show_default=True,
-              help="paper: Zhang & Liu; ba: bundle adjustment over all frames (robust, with uncertainty); "
+@click.option("--method", type=click.Choice(["ba", "paper", "opencv"]), default="ba", show_default=True,
+              help="ba: bundle adjustment over all frames (robust, with uncertainty); paper: Zhang & Liu; "
                    "opencv: each link alone (baseline).")
 @click.option("--reference-frame", type=int, default=None, help="Default: the smallest frame index.")
 @click.option("--structure-frame", type=int, default=None, help="paper: second frame of the structure step (default: automatic).")
@@ -363,9 +364,16 @@ def validate(observations, camera, model, reference_frame, link_names, colmap_ca
 @click.option("--output", "outdir", type=click.Path(file_okay=False, path_type=Path), default=Path("artsfm-demo"),
               show_default=True, help="Folder for the scene, the result and the figures.")
 @click.option("--seed", type=int, default=2005, show_default=True)
+@click.option("--method", type=click.Choice(["ba", "paper", "opencv"]), default="ba", show_default=True,
+              help="The method whose result, Table 1 and report are shown.")
+@click.option("--compare/--no-compare", default=True, show_default=True,
+              help="Also run the other two methods on the same data and print their errors.")
 @_exits
-def demo(outdir, seed):
+def demo(outdir, seed, method, compare):
     """Simulate the paper's experiment, reconstruct it and show Table 1 and the figures.
+
+    With --compare (the default) the other methods run on the same tracks too, and a table sets
+    their errors against the truth beside each other.
 
     The report (figures/index.html) also shows overlays on synthetic frames (frames/: a dot at
     each true point position on grey), as 'artsfm reconstruct --images' draws them on a video.
@@ -384,8 +392,10 @@ def demo(outdir, seed):
     scene = simulate_paper(seed)
     paths = write_scene(scene, outdir)
     _err.print(f"simulated the paper's Sec. 6.1 protocol (seed {seed}): {paths['observations.csv']}")
+    start = time.perf_counter()
     with _progress(False) as progress:
-        result = run(scene.observations, scene.camera, scene.tree, method="paper", progress=progress)
+        result = run(scene.observations, scene.camera, scene.tree, method=method, progress=progress)
+    elapsed_s = time.perf_counter() - start
     if not result.ok:
         click.echo(f"artsfm: estimation failed: {result.message}", err=True)
         sys.exit(EXIT_FAILED)
@@ -395,6 +405,8 @@ def demo(outdir, seed):
     _out.print(render_joint_table(joint_table(result, scene.truth, frame=frame)))
     _print_evaluation(evaluation_table(run_evaluation(result, scene.truth)))
     _summary(result, output)
+    if compare:
+        _print_method_comparison(scene, method, result, elapsed_s)
     images = render_marker_frames(scene.observations.frame, scene.uv_clean, scene.camera, outdir / "frames")
     with _progress(False) as progress:
         page, overlays = _write_report(result, scene.observations, scene.camera, outdir / "figures", scene.truth,
@@ -766,6 +778,33 @@ class _StageBar:
             self.bar.update(task, total=None)
         else:
             self.bar.update(task, total=1.0, completed=min(max(float(fraction), 0.0), 1.0))
+
+
+def _print_method_comparison(scene, method, result, elapsed_s):
+    """Errors of every method on the demo's tracks, one row each (the shown one already solved
+    in ``elapsed_s``)."""
+    import numpy as np
+    from rich.table import Table
+
+    from .evaluate import evaluate as run_evaluation
+    from .pipeline import METHODS, reconstruct as run
+
+    table = Table(title="All methods on the same tracks (errors against the truth)")
+    for col in ("method", "status", "angle RMSE (deg)", "axis error (deg)", "line distance", "time (s)"):
+        table.add_column(col, justify="left" if col in ("method", "status") else "right")
+    for name in METHODS:
+        start = time.perf_counter()
+        res = result if name == method else run(scene.observations, scene.camera, scene.tree, method=name)
+        elapsed = elapsed_s if name == method else time.perf_counter() - start
+        if not res.ok:
+            table.add_row(name, "failed", "", "", "", f"{elapsed:.1f}")
+            continue
+        ev = run_evaluation(res, scene.truth)
+        ok = [j for j in ev.joints if j.status == "ok"]
+        axis = np.mean([j.axis_error_deg for j in ok]) if ok else np.nan
+        line = np.mean([j.line_distance for j in ok]) if ok else np.nan
+        table.add_row(name, res.status, f"{ev.angle_rmse_deg:.2f}", f"{axis:.2f}", f"{line:.3f}", f"{elapsed:.1f}")
+    _out.print(table)
 
 
 def _summary(result, output):

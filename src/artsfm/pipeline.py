@@ -56,14 +56,14 @@ def topology_from_data(observations: Observations, camera: Camera, reference_fra
 
 
 def reconstruct(observations: Observations, camera: Camera, tree: KinematicTree | None = None,
-                method: str = "paper", reference_frame: int | None = None, *,
+                method: str = "ba", reference_frame: int | None = None, *,
                 structure_frame: int | None = None, source: str = "observations",
                 progress: Callable[[str, float | None], None] | None = None) -> Result:
     """Joints, motion and points of an articulated object seen by one calibrated camera.
 
     observations: tracks with link labels; tree: the kinematic tree (None: found from the data)
-    method: "paper" (Zhang & Liu), "ba" (bundle adjustment over all frames) or "opencv" (each
-        link alone, the baseline)
+    method: "ba" (bundle adjustment over all frames, the default), "paper" (Zhang & Liu) or
+        "opencv" (each link alone, the baseline)
     reference_frame: default the smallest observed frame
     progress: called as ``progress(stage, fraction)`` at the stage boundaries ("checking inputs",
         "topology from the motion", "estimating (METHOD)"); fraction is the part of the stage done
