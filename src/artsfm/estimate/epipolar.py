@@ -5,6 +5,13 @@ from __future__ import annotations
 import numpy as np
 
 
+def _cross(x, y):
+    """Row-wise cross product of (m, 3) arrays (np.cross costs more than the products here)."""
+    return np.column_stack([x[:, 1] * y[:, 2] - x[:, 2] * y[:, 1],
+                            x[:, 2] * y[:, 0] - x[:, 0] * y[:, 2],
+                            x[:, 0] * y[:, 1] - x[:, 1] * y[:, 0]])
+
+
 def sampson(rot, trans, rays_a, rays_b):
     """Sampson-weighted epipolar residual of ``E = [T]x R`` and its derivatives.
 
@@ -15,25 +22,25 @@ def sampson(rot, trans, rays_a, rays_b):
         arbitrary scale of E (unweighted, least squares shrinks T towards the degenerate E = 0);
         d_omega (m, 3) and d_trans (m, 3): derivatives for ``dR = [omega]x R`` and ``dT``.
     """
-    rot = np.broadcast_to(rot, (len(rays_a), 3, 3))
+    one_motion = np.ndim(rot) == 2
     trans = np.broadcast_to(trans, (len(rays_a), 3))
-    a = np.einsum("mij,mj->mi", rot, rays_a)
-    u = np.cross(trans, a)  # E P
-    b = np.cross(rays_b, trans)
-    w = np.einsum("mji,mj->mi", rot, b)  # E^T P'
+    a = rays_a @ rot.T if one_motion else np.einsum("mij,mj->mi", rot, rays_a)
+    u = _cross(trans, a)  # E P
+    b = _cross(rays_b, trans)
+    w = b @ rot if one_motion else np.einsum("mji,mj->mi", rot, b)  # E^T P'
     r = np.einsum("mi,mi->m", rays_b, u)
     s = np.sqrt(u[:, 0] ** 2 + u[:, 1] ** 2 + w[:, 0] ** 2 + w[:, 1] ** 2)
     s = np.maximum(s, 1e-300)
     ta = np.einsum("mi,mi->m", trans, a)
     pa = np.einsum("mi,mi->m", rays_b, a)
     dr_omega = ta[:, None] * rays_b - pa[:, None] * trans
-    dr_trans = np.cross(a, rays_b)
+    dr_trans = _cross(a, rays_b)
     # du/domega = (T.a) I - a T^T ; du/dT = -[a]x ; dw/domega = R^T [b]x ; dw/dT = R^T [P']x
     u2, w2 = u.copy(), w.copy()
     u2[:, 2] = 0.0
     w2[:, 2] = 0.0
-    rw = np.einsum("mij,mj->mi", rot, w2)  # w2 . R^T(x) = (R w2) . x
-    ds_omega = (ta[:, None] * u2 - np.einsum("mi,mi->m", u2, a)[:, None] * trans + np.cross(rw, b)) / s[:, None]
-    ds_trans = (np.cross(a, u2) + np.cross(rw, rays_b)) / s[:, None]
+    rw = w2 @ rot.T if one_motion else np.einsum("mij,mj->mi", rot, w2)  # w2 . R^T(x) = (R w2) . x
+    ds_omega = (ta[:, None] * u2 - np.einsum("mi,mi->m", u2, a)[:, None] * trans + _cross(rw, b)) / s[:, None]
+    ds_trans = (_cross(a, u2) + _cross(rw, rays_b)) / s[:, None]
     res = r / s
     return res, (dr_omega - res[:, None] * ds_omega) / s[:, None], (dr_trans - res[:, None] * ds_trans) / s[:, None]
