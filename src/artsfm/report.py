@@ -11,6 +11,7 @@ and the sign of each joint axis ((n, theta) ~ (-n, -theta)). Nothing else is ali
 
 from __future__ import annotations
 
+import io
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +24,7 @@ from matplotlib.ticker import MaxNLocator
 from rich.table import Table
 
 from .camera import Camera
+from .io.atomic import write_bytes_atomic
 from .evaluate import Evaluation, evaluate, rereference
 from .geometry import se3
 from .observations import Observations
@@ -361,7 +363,9 @@ def write_figures(result: Result, observations: Observations, camera: Camera, ou
         progress("figures", 0.0)
     for k, (name, draw) in enumerate(figures.items()):
         path = out_dir / name
-        draw().savefig(path, dpi=_DPI)
+        png = io.BytesIO()
+        draw().savefig(png, dpi=_DPI, format="png")
+        write_bytes_atomic(path, png.getvalue())
         paths.append(path)
         if progress is not None:
             progress("figures", (k + 1) / len(figures))

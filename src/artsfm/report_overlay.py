@@ -45,6 +45,7 @@ from .camera import Camera
 from .errors import InputError
 from .estimate.robust import CHI_2DOF_999, MIN_SCALE_PX, noise_scale
 from .geometry import se3
+from .io.atomic import write_bytes_atomic
 from .observations import Observations
 from .report import _link_colours, _point_index_of_tracks, reprojection_residuals
 from .result import Result
@@ -539,19 +540,8 @@ def _write_png(path: Path, image: np.ndarray) -> Path:
     ok, data = cv2.imencode(".png", image)
     if not ok:
         raise OSError(f"{path}: cv2 could not encode the image as PNG")
-    _write_bytes_atomic(path, data.tobytes())
+    write_bytes_atomic(path, data.tobytes())
     return path
-
-
-def _write_bytes_atomic(path: Path, data: bytes) -> None:
-    tmp = _temporary(path)
-    try:
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
-    except BaseException:
-        with suppress(FileNotFoundError):
-            tmp.unlink()
-        raise
 
 
 class _Video:

@@ -48,3 +48,16 @@ def test_permissions_are_those_of_a_plain_open(tmp_path):
 def test_newlines_are_written_as_given(tmp_path):
     write_text_atomic(tmp_path / "out", "a\nb\r\n")
     assert (tmp_path / "out").read_bytes() == b"a\nb\r\n"
+
+
+def test_bytes_replace_the_file_whole_or_not_at_all(tmp_path):
+    from artsfm.io.atomic import write_bytes_atomic
+
+    path = tmp_path / "figure.png"
+    write_bytes_atomic(path, b"old")
+    write_bytes_atomic(path, b"\x89PNG new")
+    assert path.read_bytes() == b"\x89PNG new"
+    with pytest.raises(TypeError):
+        write_bytes_atomic(path, "not bytes")
+    assert path.read_bytes() == b"\x89PNG new"
+    assert [p.name for p in tmp_path.iterdir()] == ["figure.png"]

@@ -41,3 +41,20 @@ def write_text_atomic(path, text: str) -> None:
     """Write ``text`` to ``path`` as UTF-8 via :func:`atomic_open`."""
     with atomic_open(path) as f:
         f.write(text)
+
+
+def write_bytes_atomic(path, data: bytes) -> None:
+    """Write ``data`` to ``path`` so that it appears whole or not at all (temporary file in the
+    same directory, then a rename; an existing ``path`` survives a failed write)."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{secrets.token_hex(6)}.tmp")
+    try:
+        with open(tmp, "xb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
