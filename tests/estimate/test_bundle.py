@@ -62,8 +62,6 @@ def test_robust_helpers():
     out = np.zeros(20, bool)
     out[15:18] = True  # track 3: 3 of 5 outliers
     np.testing.assert_array_equal(robust.outlier_tracks(track, out, 5), [False, False, False, True, False])
-    values = np.array([3.0, 1.0, 2.0, 10.0, 4.0, 0.5])
-    np.testing.assert_allclose(bundle._track_medians(np.array([0, 0, 0, 1, 1, 2]), values, 4), [2.0, 7.0, 0.5, np.nan])
 
 
 @pytest.mark.parametrize("scene", ["paper", "chain", "tree"])

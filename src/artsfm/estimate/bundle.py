@@ -23,12 +23,11 @@ from ..camera import Camera
 from ..model import KinematicTree
 from ..observations import Observations
 from ..result import SCALE_GAUGE, Result
-from . import robust
+from . import robust, track_labels
 from .bundle_model import Layout, State, depths, residuals
 from .bundle_solver import Observed, Problem, levenberg_marquardt
 from .initialize import initializations
 from .paper import reconstruct_paper
-from .triangulate import triangulate_tracks
 
 MIN_JOINT_RANGE = np.deg2rad(0.5)
 
@@ -187,6 +186,8 @@ class _Start:
     track_link: np.ndarray
     behind: int
     common_px: float
+    rows: np.ndarray
+    behind_rows: np.ndarray
 
 
 def _prepare(init: Result, observations: Observations, camera: Camera, tree: KinematicTree) -> _Start:
@@ -219,6 +220,7 @@ def _prepare(init: Result, observations: Observations, camera: Camera, tree: Kin
     in_front = z > 1e-3 * np.median(z[z > 0]) if np.any(z > 0) else z > 0
     behind = int(np.sum(~in_front))
     observed = observed.subset(in_front)
+    rows = np.nonzero(keep)[0]  # the observation row of each observed one
 
     angle_range = np.ptp(state.angles[initialized], axis=0)
     free_joints = np.arange(len(tree)) > 0
@@ -234,7 +236,8 @@ def _prepare(init: Result, observations: Observations, camera: Camera, tree: Kin
     depth = float(np.exp(np.mean(np.log(state.xyz[has_point & (state.xyz[:, 2] > 0), 2]))))
     common = init.diagnostics.get("per_link_noise_px", np.nan)
     common = common if np.isfinite(common) else robust.noise_scale(residuals(state, tree, observed.tuple, observed.whiten))
-    return _Start(init, state, layout, observed, solved, failed, reasons, depth, ref, track_link, behind, common)
+    return _Start(init, state, layout, observed, solved, failed, reasons, depth, ref, track_link, behind, common,
+                  rows[in_front], rows[~in_front])
 
 
 def _robust_cost(start: _Start, state: State, observed: Observed) -> float:
@@ -265,21 +268,16 @@ def _adjust(start: _Start, observations: Observations, options: BundleOptions):
     outlier_obs = np.zeros(len(observed.frame), bool)
     bad_tracks = np.zeros(len(observations.track_ids), bool)
     iterations = 0
-    scale = robust.noise_scale(residuals(state, tree, observed.tuple, observed.whiten))
     if options.robust:
-        # The noise scale of the loss starts at what the initial values leave and shrinks as
-        # the solution improves; outliers lose their pull as it does.
-        for _ in range(options.robust_rounds):
-            sol = levenberg_marquardt(Problem(layout, observed, scale, depth), state, options.max_iterations)
-            state, iterations = sol.state, iterations + sol.iterations
-            r = residuals(state, tree, observed.tuple, observed.whiten)
-            previous, scale = scale, robust.noise_scale(r) * _dof_factor(layout, len(r))
-            if scale > 0.9 * previous:
-                break
-        outlier_obs = robust.outlier_observations(r, scale)
+        state, observed, track_link, bad_tracks, scale, iterations = _robust_rounds(
+            start, state, layout, observed, options)
+        layout = replace(layout, free_points=layout.free_points & ~bad_tracks)
+        kept = ~bad_tracks[observed.track]
+        r = residuals(state, tree, observed.tuple, observed.whiten)
+        outlier_obs = robust.outlier_observations(r, scale) | ~kept
         # A frame the adjustment could not fit (most of its observations outliers) is dropped.
-        frame_bad = np.bincount(observed.frame, weights=outlier_obs, minlength=len(frames))
-        frame_all = np.bincount(observed.frame, minlength=len(frames))
+        frame_bad = np.bincount(observed.frame[kept], weights=outlier_obs[kept], minlength=len(frames))
+        frame_all = np.bincount(observed.frame[kept], minlength=len(frames))
         unfit = solved & (frame_bad > 0.5 * np.maximum(frame_all, 1))
         unfit[ref] = False
         for f in np.nonzero(unfit)[0]:
@@ -287,8 +285,6 @@ def _adjust(start: _Start, observations: Observations, options: BundleOptions):
         solved &= ~unfit
         layout = replace(layout, free_frames=layout.free_frames & solved)
         outlier_obs |= unfit[observed.frame]
-        bad_tracks = robust.outlier_tracks(observed.track, outlier_obs, len(observations.track_ids))
-        bad_tracks |= _fits_another_link(state, tree, observed.subset(~outlier_obs), len(observations.track_ids), scale)
     far = _receding(state, layout.free_points & ~bad_tracks)
     layout = replace(layout, free_points=layout.free_points & ~bad_tracks & ~far)
     inlier = ~outlier_obs & layout.free_points[observed.track]
@@ -315,6 +311,11 @@ def _adjust(start: _Start, observations: Observations, options: BundleOptions):
         outlier_tracks=[observations.track_ids[t] for t in np.nonzero(bad_tracks)[0]],
         depth_not_observable=[observations.track_ids[t] for t in np.nonzero(far)[0]],
         outlier_observations=int(np.sum(outlier_obs & ~bad_tracks[observed.track])) + behind,
+        outlier_observation_ids=_observation_ids(
+            observations, np.concatenate([start.rows[outlier_obs & ~bad_tracks[observed.track]], start.behind_rows])),
+        relabelled_tracks=[{"track": observations.track_ids[t], "from": tree.names[start.track_link[t]],
+                            "to": tree.names[track_link[t]]}
+                           for t in np.nonzero(track_link != start.track_link)[0]],
         inlier_observations=int(inlier.sum()),
         per_link_noise_px=init.diagnostics.get("per_link_noise_px", np.nan),
         iterations=iterations, converged=bool(sol.converged),
@@ -325,45 +326,68 @@ def _adjust(start: _Start, observations: Observations, options: BundleOptions):
     return result, robust_cost
 
 
-def _fits_another_link(state: State, tree, observed: Observed, n_tracks: int, scale: float,
-                       ratio: float = 0.6) -> np.ndarray:
-    """(P,) bool: tracks that another link explains much better than their own (wrong labels).
+def _robust_rounds(start: _Start, state: State, layout: Layout, observed: Observed, options: BundleOptions):
+    """Cauchy adjustments with an annealed noise scale, the tracks' links checked after each.
 
-    Every track is triangulated on every link's motion and scored by the median length of its
-    residuals; a track is flagged when some other link's median is below ``ratio`` times its
-    own and its own exceeds twice the noise.
+    The scale starts at what the initial values leave and shrinks as the solution improves, so
+    outliers lose their pull as it does. After each adjustment every track is scored on every
+    link (:mod:`.track_labels`): a wrongly labelled track moves to the link that explains it,
+    one no link explains is left out, and the next adjustment runs without their pull; the
+    decisions are made afresh each round from the given labels, so an early one at a coarse
+    scale is not final.
+    returns: state, observed (with the links decided), track_link (P,), bad_tracks (P,), the
+    noise scale (px) of the last adjustment's inliers and the iterations
     """
-    frames = int(observed.frame.max()) + 1
-    rays = np.full((frames, n_tracks, 3), np.nan)
-    rays[observed.frame, observed.track] = np.column_stack([observed.x, np.ones(len(observed.x))])
-    poses = state.cam_from_ref_link(tree)[:frames]
-    own = np.full(n_tracks, -1)
-    own[observed.track] = observed.link
-    def medians(trial, link):
-        r = residuals(trial, tree, (observed.frame, observed.track, link, observed.x), observed.whiten)
-        norm = np.linalg.norm(r, axis=1)
-        return _track_medians(observed.track, np.where(np.isfinite(norm), norm, np.inf), n_tracks)
+    tree, n_tracks = layout.tree, len(start.track_link)
+    given = start.track_link
+    link, bad, held = given.copy(), np.zeros(n_tracks, bool), np.zeros(n_tracks, bool)
+    scale = robust.noise_scale(residuals(state, tree, observed.tuple, observed.whiten))
+    iterations = 0
+    for round_ in range(options.robust_rounds):
+        out = bad | held
+        use = observed.subset(~out[observed.track])
+        problem = Problem(replace(layout, free_points=layout.free_points & ~out), use, scale, start.depth)
+        sol = levenberg_marquardt(problem, state, options.max_iterations)
+        state, iterations = sol.state, iterations + sol.iterations
+        r = residuals(state, tree, use.tuple, use.whiten)
+        previous, scale = scale, robust.inlier_scale(r)
+        n_inliers = int(np.sum(~robust.outlier_observations(r, scale)))
+        scale *= _dof_factor(problem.layout, n_inliers)
+        changed = False
+        if round_ < options.robust_rounds - 1:
+            scores = track_labels.link_scores(state.cam_from_ref_link(tree), state.xyz, given, observed.frame,
+                                              observed.track, observed.x, observed.whiten, n_tracks, scale)
+            new_link, new_bad, new_held = track_labels.decide(scores, given)
+            new_bad &= layout.free_points
+            new_held &= layout.free_points & _few_per_link(new_held, new_link, layout.free_points, len(tree))
+            moved = np.nonzero(new_link != link)[0]
+            changed = len(moved) > 0 or bool(np.any(new_bad != bad)) or bool(np.any(new_held != held))
+            xyz = state.xyz.copy()
+            # a track adjusted on another link, or not adjusted, starts from its scored point
+            fresh = np.nonzero((new_link != link) | held)[0]
+            xyz[fresh] = scores.xyz[fresh, new_link[fresh]]
+            state = replace(state, xyz=xyz)
+            link, bad, held = new_link, new_bad, new_held
+            observed = replace(observed, link=link[observed.track])
+        if not changed and scale > 0.9 * previous:
+            break
+    return state, observed, link, bad, scale, iterations
 
-    mine = medians(state, observed.link)  # the adjusted points on their own links
-    best_other = np.full(n_tracks, np.inf)
-    for link in range(len(tree)):
-        xyz, _ = triangulate_tracks(rays, np.where((own >= 0) & (own != link), link, -1), poses)
-        other = medians(replace(state, xyz=np.nan_to_num(xyz)), np.full(len(observed.frame), link))
-        best_other = np.fmin(best_other, np.where(own != link, other, np.inf))
-    return (own >= 0) & (mine > 2.0 * scale) & (best_other < ratio * mine)
+
+def _few_per_link(flag, link, has_point, n_links: int, fraction: float = 1.0 / 3.0) -> np.ndarray:
+    """(P,) bool: the tracks of links on which at most ``fraction`` of the tracks are flagged.
+    Where more are ambiguous, two links move alike (a joint that hardly turns): holding them out
+    would leave a link without tracks for what is the joint's ambiguity, not the labels'."""
+    total = np.bincount(link[has_point], minlength=n_links)
+    flagged = np.bincount(link[has_point & flag], minlength=n_links)
+    return (flagged <= fraction * total)[np.where(link >= 0, link, 0)]
 
 
-def _track_medians(track, values, n_tracks) -> np.ndarray:
-    """(n_tracks,) median of ``values`` (n,) per track (NaN where a track has none)."""
-    order = np.lexsort((values, track))
-    counts = np.bincount(track, minlength=n_tracks)
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    out = np.full(n_tracks, np.nan)
-    has = counts > 0
-    lo = starts[has] + (counts[has] - 1) // 2
-    hi = starts[has] + counts[has] // 2
-    out[has] = 0.5 * (values[order][lo] + values[order][hi])
-    return out
+def _observation_ids(observations: Observations, rows) -> list:
+    """[frame, track id] of the given observation rows, in frame then track order."""
+    rows = np.asarray(rows, dtype=np.int64)
+    rows = rows[np.lexsort((observations.track[rows], observations.frame[rows]))]
+    return [[int(observations.frame[k]), observations.track_ids[observations.track[k]]] for k in rows]
 
 
 def _receding(state: State, candidates, factor: float = 20.0) -> np.ndarray:

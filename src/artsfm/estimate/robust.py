@@ -39,3 +39,34 @@ def outlier_tracks(track, outliers, n_tracks: int, fraction: float = 0.5) -> np.
     seen = np.bincount(track, minlength=n_tracks)
     bad = np.bincount(track, weights=outliers.astype(float), minlength=n_tracks)
     return (seen > 0) & (bad > fraction * seen)
+
+
+# E[r^2 | r < c sigma] / (2 sigma^2) for the length r of 2-D Gaussian residuals, c = CHI_2DOF_999:
+# the bias of a noise estimate from the residuals within the outlier test
+_TRUNCATED_SECOND_MOMENT = (1.0 - np.exp(-0.5 * CHI_2DOF_999**2) * (1.0 + 0.5 * CHI_2DOF_999**2)) / (
+    1.0 - np.exp(-0.5 * CHI_2DOF_999**2))
+
+
+def inlier_scale(residuals, iterations: int = 10) -> float:
+    """Per-coordinate noise sigma of (n, 2) residuals of which some are gross outliers.
+
+    The median absolute deviation of all coordinates grows with the outliers (by ~15% at 10%
+    of them) and an outlier test at that scale keeps bad observations; here the first value,
+    from the median residual length (Rayleigh: sigma sqrt(2 ln 2)), is refined to the RMS of
+    the lengths within the outlier test, corrected for the truncation, until it settles.
+    """
+    norm = np.linalg.norm(np.asarray(residuals, dtype=np.float64), axis=-1).ravel()
+    norm = norm[np.isfinite(norm)]
+    if not norm.size:
+        return float("nan")
+    sigma = max(float(np.median(norm)) / np.sqrt(2.0 * np.log(2.0)), MIN_SCALE_PX)
+    for _ in range(iterations):
+        inside = norm[norm <= CHI_2DOF_999 * sigma]
+        if not inside.size:
+            break
+        new = max(float(np.sqrt(np.mean(inside**2) / (2.0 * _TRUNCATED_SECOND_MOMENT))), MIN_SCALE_PX)
+        if abs(new - sigma) < 1e-6 * sigma:
+            sigma = new
+            break
+        sigma = new
+    return sigma

@@ -1,0 +1,160 @@
+"""Which link explains each track: wrongly labelled tracks found and relabelled, and tracks no
+link explains (a tracker that jumped between objects) found, from the adjusted link motions.
+
+Every track is triangulated robustly on every link's motion (Gauss-Newton on its reprojection
+error with a Cauchy loss, from two starts) and scored by a truncated quadratic cost: an
+observation within the 99.9% quantile of the noise costs its squared residual in noise units,
+one beyond it the quantile. A gross outlier in a track thus costs the same on every link, and a
+link that does not carry the track pays for nearly all of its observations.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import robust
+from .triangulate import triangulate_tracks
+
+# A track moves to another link when that link's cost is below this fraction of its own label's
+# and lower by at least RELABEL_MARGIN (in squared noise units: two observations' worth of the
+# truncation, so that links moving alike, near a joint, do not trade tracks on noise).
+RELABEL_RATIO = 0.8
+RELABEL_MARGIN = 2.0 * robust.CHI_2DOF_999**2
+# A track is an outlier when, on its best link, fewer than this fraction of its observations fit.
+TRACK_INLIER_FRACTION = 0.5
+_GAUSS_NEWTON_STEPS = 8
+
+
+@dataclass(frozen=True)
+class LinkScores:
+    """cost: (P, L) truncated cost of each track on each link (inf where it cannot be placed);
+    inliers: (P, L) its observations within the outlier test; seen: (P,) its observations;
+    xyz: (P, L, 3) its robust point on each link, reference coordinates"""
+
+    cost: np.ndarray
+    inliers: np.ndarray
+    seen: np.ndarray
+    xyz: np.ndarray
+
+
+def _dense(frame, track, values, shape, fill=np.nan):
+    """Scatter per-observation ``values`` (n, ...) into a (F, P, ...) array."""
+    out = np.full(shape + values.shape[1:], fill)
+    out[frame, track] = values
+    return out
+
+
+def _project(poses, xyz, x, whiten):
+    """Pixel residuals (F, P, 2) of points xyz (P, 3) under poses (F, P, 4, 4) and their
+    Jacobians (F, P, 2, 3) by the point; NaN where unobserved or behind the camera."""
+    y = np.einsum("fpij,pj->fpi", poses[..., :3, :3], xyz) + poses[..., :3, 3]
+    z = y[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = np.where(z > 0, 1.0 / z, np.nan)
+        proj = y[..., :2] * inv[..., None]
+        d_proj = np.zeros(y.shape[:2] + (2, 3))
+        d_proj[..., 0, 0] = d_proj[..., 1, 1] = inv
+        d_proj[..., :, 2] = -proj * inv[..., None]
+    r = np.einsum("fpij,fpj->fpi", whiten, proj - x)
+    jac = whiten @ d_proj @ poses[..., :3, :3]
+    return r, jac
+
+
+def robust_points(poses, xyz, x, whiten, scale: float, steps: int = _GAUSS_NEWTON_STEPS):
+    """Points (P, 3) minimizing a Cauchy loss of their reprojection errors, from ``xyz``.
+
+    poses: (F, P, 4, 4) the pose each track's point is carried by in each frame; x: (F, P, 2)
+    normalized observations (NaN where unobserved); whiten: (F, P, 2, 2) pixels per normalized
+    unit; scale: noise sigma, px. The loss scale of a track starts at its median residual (a
+    start off by tens of pixels would otherwise give every observation the weight of an
+    outlier) and never goes below ``scale``.
+    """
+    xyz = xyz.copy()
+    for _ in range(steps):
+        r, jac = _project(poses, xyz, x, whiten)
+        sq = np.einsum("fpi,fpi->fp", r, r)
+        ok = np.isfinite(sq)
+        norm = np.sqrt(np.where(ok, sq, np.nan))
+        median = np.full(norm.shape[1], scale * np.sqrt(2.0 * np.log(2.0)))
+        some = ok.any(axis=0)
+        median[some] = np.nanmedian(norm[:, some], axis=0)
+        track_scale = np.fmax(median / np.sqrt(2.0 * np.log(2.0)), scale)
+        w = np.where(ok, 1.0 / (1.0 + np.where(ok, sq, 0.0) / (robust.CAUCHY_C * track_scale) ** 2), 0.0)
+        jac = np.where(ok[..., None, None], jac, 0.0)
+        r = np.where(ok[..., None], r, 0.0)
+        h = np.einsum("fp,fpki,fpkj->pij", w, jac, jac) + 1e-9 * np.eye(3)
+        g = np.einsum("fp,fpki,fpk->pi", w, jac, r)
+        with np.errstate(all="ignore"):
+            step = np.linalg.solve(h, -g[..., None])[..., 0]
+        xyz = np.where(np.isfinite(step).all(axis=1, keepdims=True) & (ok.sum(axis=0) >= 2)[:, None], xyz + step, xyz)
+    return xyz
+
+
+def _truncated(poses, xyz, x, whiten, scale):
+    """Truncated cost (P,) and inlier count (P,) of points xyz (P, 3); inf where a point has
+    no image in a frame that observes it (behind the camera)."""
+    r, _ = _project(poses, xyz, x, whiten)
+    observed = np.isfinite(x[..., 0])
+    sq = np.einsum("fpi,fpi->fp", r, r) / max(scale, robust.MIN_SCALE_PX) ** 2
+    limit = robust.CHI_2DOF_999**2
+    inside = observed & (sq <= limit)
+    per = np.where(inside, sq, limit)
+    cost = np.where(observed, per, 0.0).sum(axis=0)
+    return cost, inside.sum(axis=0)
+
+
+def link_scores(cam_from_ref_link, xyz, own, frame, track, x, whiten, n_tracks: int, scale: float) -> LinkScores:
+    """Every track's truncated cost on every link (module docstring).
+
+    cam_from_ref_link: (F, L, 4, 4); xyz: (P, 3) the adjusted points (on their own links, NaN
+    where none); own: (P,) each track's link; frame, track: (n,) rows of the observations;
+    x: (n, 2) normalized; whiten: (n, 2, 2); scale: noise sigma, px.
+    """
+    n_frames, n_links = cam_from_ref_link.shape[:2]
+    xd = _dense(frame, track, x, (n_frames, n_tracks))
+    wd = _dense(frame, track, whiten, (n_frames, n_tracks), fill=0.0)
+    rays = np.concatenate([xd, np.ones(xd.shape[:2] + (1,))], axis=-1)
+    seen = np.isfinite(xd[..., 0]).sum(axis=0)
+    cost = np.full((n_tracks, n_links), np.inf)
+    inliers = np.zeros((n_tracks, n_links), np.int64)
+    points = np.full((n_tracks, n_links, 3), np.nan)
+    # at the reference frame every link is where the reference coordinates are, so the
+    # adjusted point is a start on every link; the linear triangulation is the other
+    adjusted = np.where(np.isfinite(xyz), xyz, 0.0)
+    for link in range(n_links):
+        poses = np.broadcast_to(cam_from_ref_link[:, link, None], (n_frames, n_tracks, 4, 4))
+        linear, _ = triangulate_tracks(rays, np.full(n_tracks, link), cam_from_ref_link)
+        for start in (adjusted, np.where(np.isfinite(linear), linear, adjusted)):
+            p = robust_points(poses, start, xd, wd, scale)
+            c, n_in = _truncated(poses, p, xd, wd, scale)
+            c = np.where(np.isfinite(c), c, np.inf)
+            better = c < cost[:, link]
+            cost[better, link], inliers[better, link], points[better, link] = c[better], n_in[better], p[better]
+    return LinkScores(cost, inliers, seen, points)
+
+
+def decide(scores: LinkScores, own: np.ndarray):
+    """Each track's link after the scores, the tracks no link explains, and the ambiguous ones.
+
+    own: (P,) the given link of each track (-1: none) -> link (P,), outlier (P,) bool,
+    ambiguous (P,) bool: another link explains the track within RELABEL_MARGIN of its link. A
+    track the adjustment has fitted pulls its link's motion towards it, so its own cost is
+    too low: an ambiguous track is judged again after an adjustment without it.
+    """
+    n_tracks = len(own)
+    rows = np.arange(n_tracks)
+    safe = np.where(own >= 0, own, 0)
+    own_cost = scores.cost[rows, safe]
+    best = np.argmin(scores.cost, axis=1)
+    best_cost = scores.cost[rows, best]
+    move = (own >= 0) & (best != own) & (best_cost < RELABEL_RATIO * own_cost) & (best_cost < own_cost - RELABEL_MARGIN)
+    link = np.where(move, best, own)
+    chosen = np.where(link >= 0, link, 0)
+    fits = scores.inliers[rows, chosen]
+    outlier = (own >= 0) & (scores.seen > 0) & (fits < TRACK_INLIER_FRACTION * scores.seen)
+    others = scores.cost.copy()
+    others[rows, chosen] = np.inf
+    ambiguous = (own >= 0) & ~outlier & (others.min(axis=1) < scores.cost[rows, chosen] + RELABEL_MARGIN)
+    return link, outlier, ambiguous
