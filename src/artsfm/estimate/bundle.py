@@ -321,7 +321,8 @@ def _adjust(start: _Start, observations: Observations, options: BundleOptions):
         iterations=iterations, converged=bool(sol.converged),
     )
     result.diagnostics = diagnostics
-    # Initializations are compared at one noise scale, the per-link fits', which all share.
+    # Initializations are compared at one noise scale, the per-link fits', which all share, with
+    # the links the adjustment decided.
     robust_cost = _robust_cost(start, state, observed)
     return result, robust_cost
 

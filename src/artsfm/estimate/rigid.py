@@ -22,6 +22,8 @@ from .bundle_model import Layout, State
 from .bundle_solver import Observed, Problem, levenberg_marquardt
 from .factorization import affine_motions, consensus_inliers
 from .init import mean_rotation_axis
+from .track_labels import _project, robust_points
+from .triangulate import triangulate_tracks
 
 MIN_OBSERVATIONS = 12
 _ONE_LINK = KinematicTree(("link",), (-1,))
@@ -33,11 +35,14 @@ class RigidCandidates:
 
     rotation: (2, F, L, 3, 3) rotation of each link from the reference frame to each frame
         (NaN where unsolved); cost: (2, L) robust cost of each link's adjustment (inf where
-        the link could not be reconstructed)
+        the link could not be reconstructed); inlier: (F, P) the observations its link's rigid
+        fit holds (all of a link's observations where it has none), to be used by whatever is
+        fitted next by least squares
     """
 
     rotation: np.ndarray
     cost: np.ndarray
+    inlier: np.ndarray | None = None
 
 
 def _adjust_link(poses, xyz, rays, ref, pixel_scale, noise_px):
@@ -78,21 +83,86 @@ def rigid_link_candidates(rays, track_link, n_links: int, ref: int, pixel_scale:
     n_frames = rays.shape[0]
     rotation = np.full((2, n_frames, n_links, 3, 3), np.nan)
     cost = np.full((2, n_links), np.inf)
+    inlier = np.isfinite(rays[..., 0])
     for link in range(n_links):
-        sub = rays[:, track_link == link]
-        seen = np.isfinite(sub[..., 0])
-        usable = consensus_inliers(sub[..., :2], seen, inlier_px / pixel_scale, seed=link)
-        sub = np.where(usable[..., None], sub, np.nan)
-        pair = affine_motions(sub[..., :2], ref)
-        if pair is None:
-            continue
-        for k, affine in enumerate(pair):
-            ref_from_object = affine.cam_from_object[ref]
-            poses = affine.cam_from_object @ se3.inverse(ref_from_object)
-            xyz = affine.points @ ref_from_object[:3, :3].T + ref_from_object[:3, 3]
-            poses, cost[k, link] = _adjust_link(poses, xyz, sub, ref, pixel_scale, noise_px)
-            rotation[k, :, link] = poses[:, :3, :3]
-    return RigidCandidates(rotation, cost)
+        every = rays[:, track_link == link]
+        seen = np.isfinite(every[..., 0])
+        usable = consensus_inliers(every[..., :2], seen, inlier_px / pixel_scale, seed=link)
+        fits = _link_fits(every, usable, ref, pixel_scale, noise_px)
+        # each round's fit is judged like a sampled hypothesis, by the observations it holds
+        # within inlier_px; the best is kept (a round can break a fit that was nearly right)
+        best, limit = (-1, usable, fits), np.inf
+        for round_ in range(RESELECT_ROUNDS + 1 if fits is not None else 0):
+            reselected, next_limit, held = _reselect(fits, every, seen, pixel_scale, noise_px, inlier_px, limit)
+            if held > best[0]:
+                best = (held, usable if round_ == 0 else reselected, fits)
+            if round_ == RESELECT_ROUNDS:
+                break
+            limit = next_limit
+            refit = _link_fits(every, reselected, ref, pixel_scale, max(noise_px, limit / 3.717))
+            if refit is None:
+                break
+            fits = refit
+        _, usable, fits = best
+        if fits is not None:
+            for k, (poses, c) in enumerate(fits):
+                rotation[k, :, link], cost[k, link] = poses[:, :3, :3], c
+            inlier[:, track_link == link] = usable
+    return RigidCandidates(rotation, cost, inlier)
+
+
+# Rounds of choosing the inliers again under full perspective after the first rigid fits.
+RESELECT_ROUNDS = 3
+
+
+def _link_fits(every, usable, ref, pixel_scale, noise_px):
+    """Both mirror-image rigid fits [(poses (F, 4, 4), cost), ...] of one link on its ``usable``
+    observations (every: (F, P, 3) rays, NaN where unobserved), or None if too little data."""
+    sub = np.where(usable[..., None], every, np.nan)
+    pair = affine_motions(sub[..., :2], ref)
+    if pair is None:
+        return None
+    fits = []
+    for affine in pair:
+        ref_from_object = affine.cam_from_object[ref]
+        poses = affine.cam_from_object @ se3.inverse(ref_from_object)
+        xyz = affine.points @ ref_from_object[:3, :3].T + ref_from_object[:3, 3]
+        fits.append(_adjust_link(poses, xyz, sub, ref, pixel_scale, noise_px))
+    return fits
+
+
+def _reselect(fits, every, seen, pixel_scale, noise_px, inlier_px, previous):
+    """(F, P) bool: the link's observations near its better rigid fit, the limit (px) and how
+    many observations are within ``inlier_px`` of the fit.
+
+    The sampled consensus judges under weak perspective and from few frames; the rigid fit
+    under full perspective, from all frames and robust to what it kept wrongly, judges every
+    observation again: each track is triangulated robustly on the fit's poses (so a track
+    left out before is judged by all of its observations), and the fit redone on the result.
+    A fit degrees off leaves good observations pixels off, so the limit starts at a few times
+    the median residual (gross outliers are hundreds of pixels off) and shrinks, round by
+    round, to ``inlier_px``.
+    """
+    poses, _ = min(fits, key=lambda fit: fit[1])
+    n_frames, n_tracks = seen.shape
+    solved = np.isfinite(poses[:, 0, 0])
+    safe = np.where(solved[:, None, None], poses, np.eye(4))
+    carried = np.broadcast_to(safe[:, None], (n_frames, n_tracks, 4, 4))
+    x = np.where((seen & solved[:, None])[..., None], every[..., :2], np.nan)
+    whiten = np.broadcast_to(pixel_scale * np.eye(2), (n_frames, n_tracks, 2, 2))
+    linear, _ = triangulate_tracks(every, np.zeros(n_tracks, np.int64), safe[:, None])
+    xyz = robust_points(carried, np.nan_to_num(linear), x, whiten, noise_px)
+    r, _ = _project(carried, xyz, x, whiten)
+    error = np.linalg.norm(r, axis=-1)
+    finite = error[np.isfinite(error)]
+    if not finite.size:
+        return seen, previous, 0
+    limit = min(previous, max(inlier_px, RESELECT_MEDIANS * float(np.median(finite))))
+    held = int(np.sum(error < inlier_px))
+    return seen & solved[:, None] & (error < limit), limit, held
+
+
+RESELECT_MEDIANS = 3.0
 
 
 def _off_axis(rot_parent, rot_child) -> float:

@@ -84,8 +84,15 @@ def robust_points(poses, xyz, x, whiten, scale: float, steps: int = _GAUSS_NEWTO
         w = np.where(ok, 1.0 / (1.0 + np.where(ok, sq, 0.0) / (robust.CAUCHY_C * track_scale) ** 2), 0.0)
         jac = np.where(ok[..., None, None], jac, 0.0)
         r = np.where(ok[..., None], r, 0.0)
-        h = np.einsum("fp,fpki,fpkj->pij", w, jac, jac) + 1e-9 * np.eye(3)
-        g = np.einsum("fp,fpki,fpk->pi", w, jac, r)
+        with np.errstate(all="ignore"):
+            h = np.einsum("fp,fpki,fpkj->pij", w, jac, jac)
+            g = np.einsum("fp,fpki,fpk->pi", w, jac, r)
+        # a point at the camera (huge Jacobian) or without observations takes no step; the
+        # ridge relative to the trace keeps every system positive definite
+        usable = np.isfinite(h).all(axis=(1, 2)) & np.isfinite(g).all(axis=1)
+        h = np.where(usable[:, None, None], h, np.eye(3))
+        g = np.where(usable[:, None], g, 0.0)
+        h = h + (1e-12 * np.trace(h, axis1=1, axis2=2) + 1e-12)[:, None, None] * np.eye(3)
         with np.errstate(all="ignore"):
             step = np.linalg.solve(h, -g[..., None])[..., 0]
         xyz = np.where(np.isfinite(step).all(axis=1, keepdims=True) & (ok.sum(axis=0) >= 2)[:, None], xyz + step, xyz)
