@@ -359,7 +359,17 @@ def case_link_with_too_few_tracks(d):
     keep = set(sorted(keep, key=int)[:3])
     write_lines(path, [line for line in csv_lines(path)
                        if line.split(",")[2] != "link2" or line.split(",")[1] in keep])
-    return {}, [f"{path}: link 'link2':", "has 3 tracks", f"needs at least {MIN_TRACKS_PER_LINK}"]
+    return {"extra": ["--method", "paper"]}, [f"{path}: link 'link2':", "has 3 tracks",
+                                              f"needs at least {MIN_TRACKS_PER_LINK}"]
+
+
+def case_base_with_too_few_tracks(d):
+    path = d / "observations.csv"
+    keep = {x["track"] for x in rows(path) if x["link"] == "base"}
+    keep = set(sorted(keep, key=int)[:3])
+    write_lines(path, [line for line in csv_lines(path)
+                       if line.split(",")[2] != "base" or line.split(",")[1] in keep])
+    return {}, [f"{path}: link 'base':", "has 3 tracks", f"the base needs at least {MIN_TRACKS_PER_LINK}"]
 
 
 def case_camera_missing(d):
@@ -410,6 +420,7 @@ BAD_INPUTS = [
     case_minus_inf_v, case_duplicate_observation, case_track_on_two_links, case_link_not_in_model,
     case_model_with_two_roots, case_model_with_a_cycle, case_model_without_links, case_zero_fx,
     case_negative_fx, case_one_frame, case_two_frames_without_model, case_link_with_too_few_tracks,
+    case_base_with_too_few_tracks,
     case_camera_missing, case_camera_garbage_bytes, case_camera_garbage_text, case_camera_not_a_mapping,
     case_camera_is_a_directory, case_observations_is_a_directory, case_unknown_reference_frame,
 ]

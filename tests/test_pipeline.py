@@ -90,22 +90,82 @@ def test_model_free_topology_needs_enough_frames(paper):
     assert "model file" in e.value.what
 
 
+@pytest.mark.parametrize("method", ["paper", "opencv"])
 @pytest.mark.parametrize("kept", [0, 1, MIN_TRACKS_PER_LINK - 1])
-def test_link_with_too_few_tracks_is_refused(paper, kept):
+def test_link_with_too_few_tracks_is_refused_by_the_per_link_methods(paper, kept, method):
     obs = paper.observations
     on_link2 = [i for i, l in enumerate(obs.track_links) if l == "link2"]
     drop = np.isin(obs.track, on_link2[kept:])
     with pytest.raises(InputError) as e:
-        check_inputs(subset(obs, ~drop), paper.tree, None, SOURCE)
+        check_inputs(subset(obs, ~drop), paper.tree, None, SOURCE, method)
     assert (e.value.source, e.value.where) == (SOURCE, "link 'link2'")
     assert e.value.what == f"has {kept} tracks; needs at least {MIN_TRACKS_PER_LINK}"
+
+
+@pytest.mark.parametrize("method", [None, "ba"])
+@pytest.mark.parametrize("kept", [1, MIN_TRACKS_PER_LINK - 1])
+def test_bundle_adjustment_takes_a_link_with_one_track(paper, kept, method):
+    obs = paper.observations
+    on_link2 = [i for i, l in enumerate(obs.track_links) if l == "link2"]
+    drop = np.isin(obs.track, on_link2[kept:])
+    check_inputs(subset(obs, ~drop), paper.tree, None, SOURCE, method)
+
+
+def test_bundle_adjustment_refuses_a_link_without_tracks(paper):
+    obs = paper.observations
+    on_link2 = [i for i, l in enumerate(obs.track_links) if l == "link2"]
+    with pytest.raises(InputError) as e:
+        check_inputs(subset(obs, ~np.isin(obs.track, on_link2)), paper.tree, None, SOURCE, "ba")
+    assert (e.value.where, e.value.what) == ("link 'link2'", "has 0 tracks; needs at least 1")
+
+
+def test_bundle_adjustment_needs_five_tracks_on_the_base(paper):
+    obs = paper.observations
+    on_base = [i for i, l in enumerate(obs.track_links) if l == "base"]
+    drop = np.isin(obs.track, on_base[MIN_TRACKS_PER_LINK - 1:])
+    with pytest.raises(InputError) as e:
+        check_inputs(subset(obs, ~drop), paper.tree, None, SOURCE, "ba")
+    assert e.value.where == "link 'base'"
+    assert e.value.what == (f"has {MIN_TRACKS_PER_LINK - 1} tracks; the base needs at least {MIN_TRACKS_PER_LINK} "
+                            "(its own motion starts the initialization)")
+
+
+def test_bundle_adjustment_counts_the_observations_of_a_sparse_link(paper):
+    # one track on link2 seen in the reference frame and 2 others: 6 coordinates for 4 + 2 + 3 unknowns
+    obs = paper.observations
+    track = next(i for i, l in enumerate(obs.track_links) if l == "link2")
+    others = [i for i, l in enumerate(obs.track_links) if l == "link2" and i != track]
+    drop = np.isin(obs.track, others) | ((obs.track == track) & (obs.frame > 2))
+    with pytest.raises(InputError) as e:
+        check_inputs(subset(obs, ~drop), paper.tree, None, SOURCE, "ba")
+    assert e.value.where == "link 'link2'"
+    assert e.value.what == ("has 1 track(s) seen in the reference frame, observed 3 times in 3 frames: 6 coordinates "
+                            "for 9 unknowns (joint 4, angles 2, points 3); needs more frames or tracks")
+
+
+def test_sparse_link_not_seen_in_the_reference_frame_is_refused(paper):
+    obs = paper.observations
+    track = next(i for i, l in enumerate(obs.track_links) if l == "link2")
+    others = [i for i, l in enumerate(obs.track_links) if l == "link2" and i != track]
+    drop = np.isin(obs.track, others) | ((obs.track == track) & (obs.frame == 0))
+    with pytest.raises(InputError, match="link2.*none seen in the reference frame 0; needs at least 1 there"):
+        check_inputs(subset(obs, ~drop), paper.tree, None, SOURCE, "ba")
+
+
+def test_without_a_model_every_link_needs_its_own_motion(paper):
+    obs = paper.observations
+    on_link2 = [i for i, l in enumerate(obs.track_links) if l == "link2"]
+    drop = np.isin(obs.track, on_link2[3:])
+    with pytest.raises(InputError) as e:
+        check_inputs(subset(obs, ~drop), None, None, SOURCE, "ba")
+    assert e.value.what.startswith(f"has 3 tracks; needs at least {MIN_TRACKS_PER_LINK} (the topology is found")
 
 
 def test_link_with_exactly_enough_tracks_is_accepted(paper):
     obs = paper.observations
     on_link2 = [i for i, l in enumerate(obs.track_links) if l == "link2"]
     drop = np.isin(obs.track, on_link2[MIN_TRACKS_PER_LINK:])
-    check_inputs(subset(obs, ~drop), paper.tree, None, SOURCE)
+    check_inputs(subset(obs, ~drop), paper.tree, None, SOURCE, "paper")
 
 
 def test_unlabelled_tracks_do_not_count_for_a_link(paper):
@@ -113,7 +173,15 @@ def test_unlabelled_tracks_do_not_count_for_a_link(paper):
     on_link2 = [t for t, l in zip(obs.track_ids, obs.track_links) if l == "link2"]
     obs = relabel(obs, {t: None for t in on_link2[2:]})
     with pytest.raises(InputError, match=f"has 2 tracks; needs at least {MIN_TRACKS_PER_LINK}"):
-        check_inputs(obs, paper.tree, None, SOURCE)
+        check_inputs(obs, paper.tree, None, SOURCE, "paper")
+
+
+def test_reconstruct_refuses_the_paper_method_on_a_sparse_link(paper):
+    obs = paper.observations
+    on_link2 = [i for i, l in enumerate(obs.track_links) if l == "link2"]
+    sparse = subset(obs, ~np.isin(obs.track, on_link2[2:]))
+    with pytest.raises(InputError, match=f"has 2 tracks; needs at least {MIN_TRACKS_PER_LINK}"):
+        reconstruct(sparse, paper.camera, paper.tree, method="paper", source=SOURCE)
 
 
 def test_model_link_without_tracks_is_refused(paper):

@@ -21,10 +21,19 @@ METHODS = ("paper", "ba", "opencv")
 
 
 def check_inputs(observations: Observations, tree: KinematicTree | None, reference_frame: int | None,
-                 source: str = "observations") -> None:
+                 source: str = "observations", method: str | None = None) -> None:
     """Raise InputError where the observations cannot support a reconstruction.
 
     source: name of the observations (a file name) for the messages
+    method: the estimator the inputs are for; None: whether any can run (the rules of "ba")
+
+    Tracks per link: "paper" and "opencv" estimate every link's motion from its own tracks and
+    need ``MIN_TRACKS_PER_LINK`` (5, two-view geometry) on every link; so does any method
+    when the topology is found from the motion (no model). "ba" with a model needs them on the
+    base only (its motion starts the initialization); every other link is initialized through
+    its joint from its parent and needs at least 1 track, seen in the reference frame, with
+    at least as many observed coordinates (2 per observation) as its unknowns: 4 for the joint
+    line, an angle per frame it is seen in besides the reference, and 3 per track.
     """
     frames = observations.frames
     if len(frames) < 2:
@@ -38,10 +47,44 @@ def check_inputs(observations: Observations, tree: KinematicTree | None, referen
     if tree is None and len(frames) < MIN_FRAMES:
         raise InputError(source, None, f"without a model the topology is found from the motion and needs "
                                        f"{MIN_FRAMES} frames, {len(frames)} observed; give a model file")
-    for name in names:
-        have = int(np.sum([l == name for l in observations.track_links]))
-        if have < MIN_TRACKS_PER_LINK:
-            raise InputError(source, f"link '{name}'", f"has {have} tracks; needs at least {MIN_TRACKS_PER_LINK}")
+    links = np.array(observations.track_links, dtype=object)
+    per_link = tree is None or method in ("paper", "opencv")
+    for k, name in enumerate(names):
+        have = int(np.sum(links == name))
+        if per_link and have < MIN_TRACKS_PER_LINK:
+            why = " (the topology is found from every link's own motion; give a model file for fewer)" if tree is None else ""
+            raise InputError(source, f"link '{name}'", f"has {have} tracks; needs at least {MIN_TRACKS_PER_LINK}{why}")
+        if per_link:
+            continue
+        if k == 0 and have < MIN_TRACKS_PER_LINK:
+            raise InputError(source, f"link '{name}'",
+                             f"has {have} tracks; the base needs at least {MIN_TRACKS_PER_LINK} "
+                             f"(its own motion starts the initialization)")
+        if k > 0 and have < MIN_TRACKS_PER_LINK:  # no motion of its own: through its joint
+            _check_joint_link(observations, links == name, name, reference_frame, source)
+
+
+def _check_joint_link(observations: Observations, on_link, name: str, reference_frame: int | None,
+                      source: str) -> None:
+    """A non-base link for "ba": enough observations for its joint, angles and points."""
+    where = f"link '{name}'"
+    if not on_link.any():
+        raise InputError(source, where, "has 0 tracks; needs at least 1")
+    ref = observations.frames[0] if reference_frame is None else reference_frame
+    rows = on_link[observations.track]
+    in_ref = np.unique(observations.track[rows & (observations.frame == ref)])
+    if len(in_ref) == 0:
+        raise InputError(source, where, f"has {int(on_link.sum())} track(s), none seen in the reference frame "
+                                        f"{ref}; needs at least 1 there")
+    used = rows & np.isin(observations.track, in_ref)
+    n_obs = int(used.sum())
+    n_frames = len(np.unique(observations.frame[used]))
+    unknowns = 4 + (n_frames - 1) + 3 * len(in_ref)
+    if 2 * n_obs < unknowns:
+        raise InputError(source, where,
+                         f"has {len(in_ref)} track(s) seen in the reference frame, observed {n_obs} times in "
+                         f"{n_frames} frames: {2 * n_obs} coordinates for {unknowns} unknowns (joint 4, "
+                         f"angles {n_frames - 1}, points {3 * len(in_ref)}); needs more frames or tracks")
 
 
 def topology_from_data(observations: Observations, camera: Camera, reference_frame: int | None) -> KinematicTree:
@@ -75,7 +118,7 @@ def reconstruct(observations: Observations, camera: Camera, tree: KinematicTree 
     if method not in METHODS:
         raise InputError("--method", None, f"unknown method '{method}'; choose one of {', '.join(METHODS)}")
     report("checking inputs", 0.0)
-    check_inputs(observations, tree, reference_frame, source)
+    check_inputs(observations, tree, reference_frame, source, method)
     if structure_frame is not None and structure_frame not in observations.frames:
         raise InputError(source, "--structure-frame", f"frame {structure_frame} is not observed")
     report("checking inputs", 1.0)

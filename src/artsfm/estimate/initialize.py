@@ -13,6 +13,10 @@
    joins), so all of them, for all frames at once, are the null vector of one sparse system:
    the global scale is its only freedom.
 5. The points, triangulated from the resulting link poses.
+6. Links whose own motion is not known (fewer than ``MIN_OWN_TRACKS`` tracks: too few for
+   two-view geometry; or below such a link) are initialized through their joint from their
+   parent's poses, parents first (:mod:`.sparse_links`); one whose joint the tracks cannot
+   determine keeps a NaN axis and the reason, and is held rigid to its parent.
 """
 
 from __future__ import annotations
@@ -27,14 +31,19 @@ from ..geometry import se3, so3
 from ..model import KinematicTree, forward_kinematics
 from ..observations import Observations
 from ..result import SCALE_GAUGE, Result
-from .bundle_model import across_basis
+from .bundle_model import Layout, State, across_basis
+from .bundle_solver import Observed, Problem, levenberg_marquardt
 from .init import mean_rotation_axis, noise_px, per_link_motions, signed_angle
 from .rigid import choose_mirrors, rigid_link_candidates
+from .sparse_links import fit_sparse_link, turn_threshold
 from .triangulate import triangulate_tracks
 
 
 # Each is adjusted in full; with more links more choices are reached, the likely ones first.
 MAX_MIRROR_HYPOTHESES = 4
+# A link with fewer tracks has no motion of its own (two-view geometry needs 5): it is
+# initialized through its joint from its parent (:mod:`.sparse_links`).
+MIN_OWN_TRACKS = 5
 
 
 def _joint_rotations(tree, motions):
@@ -75,10 +84,55 @@ def _base_rotations(tree, motions, axes, angles):
     return rot
 
 
+def _known_links(tree, axes) -> np.ndarray:
+    """(L,) bool: links whose every joint above them has an axis (their motion follows)."""
+    return np.array([bool(np.isfinite(axes[tree.path(i)]).all()) for i in range(len(tree))])
+
+
+def _rigid_base_translations(rot, solved, ref, rays, base_tracks):
+    """Base translations (F, 3) up to one scale when no joint couples the frames, from the
+    base's tracks: ``[x]x (R_f X_p + T_f) = 0`` is linear in the translations and the points
+    together (the epipolar form, without the points, leaves every frame its own scale)."""
+    n_frames = len(rot)
+    frames = [f for f in range(n_frames) if solved[f] and f != ref]
+    col_frame = np.full(n_frames, -1)
+    col_frame[frames] = 3 * np.arange(len(frames))
+    tracks = np.nonzero(base_tracks)[0]
+    col_point = 3 * len(frames) + 3 * np.arange(len(tracks))
+    f, k = np.nonzero(np.isfinite(rays[:, tracks, 0]) & solved[:, None])
+    if not frames or len(f) == 0:
+        return None
+    unit = rays[f, tracks[k]] / np.linalg.norm(rays[f, tracks[k]], axis=1, keepdims=True)
+    skew = so3.skew(unit)  # (n, 3, 3)
+    n_cols = 3 * len(frames) + 3 * len(tracks)
+    row = 3 * np.arange(len(f))[:, None, None] + np.arange(3)[None, :, None]  # (n, 3, 1)
+    blocks = [(skew @ rot[f], col_point[k])]
+    moving = f != ref
+    blocks.append((skew[moving], col_frame[f[moving]]))
+    rows, cols, vals = [], [], []
+    for k_block, (block, start) in enumerate(blocks):
+        r = row if k_block == 0 else row[moving]
+        rows.append(np.broadcast_to(r, block.shape).ravel())
+        cols.append(np.broadcast_to(start[:, None, None] + np.arange(3)[None, None, :], block.shape).ravel())
+        vals.append(block.ravel())
+    if 2 * len(f) < n_cols:
+        return None
+    mat = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                        shape=(3 * len(f), n_cols))
+    null = np.linalg.eigh((mat.T @ mat).toarray())[1][:, 0]
+    trans = np.zeros((n_frames, 3))
+    trans[frames] = null[:3 * len(frames)].reshape(-1, 3)
+    return trans
+
+
 def _translations_and_joint_points(tree, rot, axes, angles, solved, ref, rays, track_link):
-    """Base translations (F, 3) and joint points (L, 3) up to one scale, from the linear system."""
+    """Base translations (F, 3) and joint points (L, 3) up to one scale, from the linear system
+    of the tracks on links whose motion is known (:func:`_known_links`)."""
     n_frames = len(rot)
     joints = [i for i in tree.joints if np.isfinite(axes[i]).all()]
+    if not joints:
+        trans = _rigid_base_translations(rot, solved, ref, rays, track_link == 0)
+        return None if trans is None else (trans, np.zeros((len(tree), 3)))
     basis = across_basis(np.where(np.isfinite(axes), axes, [0.0, 0.0, 1.0]))
     frames = [f for f in range(n_frames) if solved[f] and f != ref]
     col_frame = {f: 3 * k for k, f in enumerate(frames)}
@@ -86,6 +140,7 @@ def _translations_and_joint_points(tree, rot, axes, angles, solved, ref, rays, t
     n_cols = 3 * len(frames) + 2 * len(joints)
     safe_axes = np.nan_to_num(axes)
     moves = tree.moved_by()
+    known = _known_links(tree, axes)
     rows, cols, vals = [], [], []
     n_rows = 0
     for f in frames:
@@ -93,6 +148,7 @@ def _translations_and_joint_points(tree, rot, axes, angles, solved, ref, rays, t
         g = forward_kinematics(tree, base, safe_axes, np.zeros((len(tree), 3)), np.nan_to_num(angles[f]))
         parent_rot = g[[max(p, 0) for p in tree.parents], :3, :3]  # (L, 3, 3)
         seen = np.isfinite(rays[ref, :, 0]) & np.isfinite(rays[f, :, 0]) & (track_link >= 0)
+        seen &= known[np.maximum(track_link, 0)]
         link = track_link[seen]
         a = np.cross(np.einsum("nij,nj->ni", g[link, :3, :3], rays[ref, seen]), rays[f, seen])
         a /= np.maximum(np.linalg.norm(a, axis=1, keepdims=True), 1e-12)
@@ -157,8 +213,9 @@ def initializations(observations: Observations, camera: Camera, tree: KinematicT
         name = f"closed-form, rigid links (mirror images {k + 1} of {len(choices)})"
         hypotheses.append((name, replace(two_view, rotation=rotation, ok=ok)))
     hypotheses.append(("closed-form, two-view motions", two_view))
-    return [_closed_form(name, motions, tree, frames, ref, rays, track_link, observations.track_ids, noise)
-            for name, motions in hypotheses]
+    return [result for name, motions in hypotheses
+            for result in _closed_form(name, motions, tree, frames, ref, rays, track_link, observations.track_ids,
+                                       noise, camera.pixel_scale)]
 
 
 def _mirror_choices(tree, candidates, most: int = MAX_MIRROR_HYPOTHESES) -> list[np.ndarray]:
@@ -182,42 +239,246 @@ def initialize(observations: Observations, camera: Camera, tree: KinematicTree,
     return initializations(observations, camera, tree, reference_frame, inlier_px)[0]
 
 
-def _closed_form(name, motions, tree, frames, ref, rays, track_link, track_ids, noise) -> Result:
-    """Steps 2-5 of the module docstring from the links' motions."""
+def _closed_form(name, motions, tree, frames, ref, rays, track_link, track_ids, noise, pixel_scale) -> list[Result]:
+    """Steps 2-6 of the module docstring from the links' motions: one Result, or with links
+    fitted through their joints the few best of step 6 (lowest cost first)."""
     ref_frame = int(frames[ref])
+    n_links = len(tree)
     axes, angles = _joint_rotations(tree, motions)
+    reasons = [None if i == 0 or np.isfinite(axes[i]).all() else "the joint does not turn in any frame"
+               for i in range(n_links)]
+    counts = np.bincount(track_link[track_link >= 0], minlength=n_links)
+    for i in tree.joints:
+        if counts[i] < MIN_OWN_TRACKS:  # its own motion is no better than a guess
+            axes[i], angles[:, i], reasons[i] = np.nan, np.nan, None
+    known = _known_links(tree, axes)
+    for i in tree.joints:
+        if not known[i]:
+            reasons[i] = None  # decided by its joint fit below
     rot = _base_rotations(tree, motions, axes, angles)
     rot[ref] = np.eye(3)
     angles[ref] = 0.0
-    solved = np.isfinite(rot).all(axis=(1, 2)) & np.isfinite(angles[:, [i for i in tree.joints if np.isfinite(axes[i]).all()]]).all(axis=1)
+    determined = [i for i in tree.joints if np.isfinite(axes[i]).all()]
+    solved = np.isfinite(rot).all(axis=(1, 2)) & np.isfinite(angles[:, determined]).all(axis=1)
     solved[ref] = True
     linear = _translations_and_joint_points(tree, rot, axes, angles, solved, ref, rays, track_link)
     if linear is None:
-        return Result.failure(tree, ref_frame, "too few frames with every link's motion to solve for the translations")
+        return [Result.failure(tree, ref_frame, "too few frames with every link's motion to solve for the translations")]
     trans, points = linear
-    angles = np.nan_to_num(angles)
-    axes_fk = np.where(np.isfinite(axes), axes, [0.0, 0.0, 1.0])
-    poses = np.full((len(frames), len(tree), 4, 4), np.nan)
-    poses[solved] = forward_kinematics(tree, se3.make(rot[solved], trans[solved]), axes_fk, points, angles[solved])
-    xyz, _ = triangulate_tracks(rays, track_link, poses)
-    ok = np.isfinite(xyz).all(axis=1)
+
+    def link_poses():
+        out = np.full((len(frames), n_links, 4, 4), np.nan)
+        fk_axes = np.where(np.isfinite(axes), axes, [0.0, 0.0, 1.0])
+        fk_points = np.where(np.isfinite(points), points, 0.0)
+        out[solved] = forward_kinematics(tree, se3.make(rot[solved], trans[solved]), fk_axes, fk_points,
+                                         np.nan_to_num(angles[solved]))
+        return out
+
+    def triangulated(poses, links):
+        xyz, _ = triangulate_tracks(rays, np.where(links[np.maximum(track_link, 0)], track_link, -1), poses)
+        return xyz, np.isfinite(xyz).all(axis=1)
+
+    poses = link_poses()
+    xyz, ok = triangulated(poses, known)
     if not ok.any():
-        return Result.failure(tree, ref_frame, "no track could be triangulated")
+        return [Result.failure(tree, ref_frame, "no track could be triangulated")]
     if np.median(xyz[ok, 2]) < 0:  # the null vector's sign is arbitrary
         trans, points = -trans, -points
-        poses[solved] = forward_kinematics(tree, se3.make(rot[solved], trans[solved]), axes_fk, points, angles[solved])
-        xyz, _ = triangulate_tracks(rays, track_link, poses)
-        ok = np.isfinite(xyz).all(axis=1)
+        poses = link_poses()
+        xyz, ok = triangulated(poses, known)
     scale = 1.0 / np.median(xyz[ok, 2])
-    reasons = tuple(None if i == 0 or np.isfinite(axes[i]).all() else "the joint does not turn in any frame"
-                    for i in range(len(tree)))
-    return Result(
-        tree=tree, reference_frame=ref_frame, scale_gauge=SCALE_GAUGE,
-        joint_axis=axes, joint_point=np.where(np.isfinite(axes), points * scale, np.nan), joint_reason=reasons,
-        frames=frames[solved], base_rotation=rot[solved], base_translation=trans[solved] * scale,
-        angles=angles[solved], point_tracks=tuple(t for t, k in zip(track_ids, ok) if k),
-        point_links=track_link[ok], points=xyz[ok] * scale,
-        diagnostics={"method": name, "per_link_noise_px": noise,
-                     "failed_frames": [{"frame": int(frames[f]), "reason": "a link's motion is not known"}
-                                       for f in np.nonzero(~solved)[0]]},
-    )
+    trans, points = trans * scale, points * scale
+    poses = link_poses()
+    # links without a motion of their own, parents first, through their joints
+    xyz, ok = triangulated(poses, known)
+    outcomes = [(rot, trans, angles, axes, points, xyz, ok, reasons, "")]
+    if not known.all():
+        fits = {}  # the modes share the fits from identical parent poses
+        outcomes = [outcome for adjust in JOINT_FIT_MODES
+                    for outcome in _fit_through_joints(tree, known, reasons, rot, trans, angles, axes, points, xyz,
+                                                       solved, ref, rays, track_link, pixel_scale, noise, adjust, fits)]
+    results = []
+    for rot, trans, angles, axes, points, xyz, ok, reasons, label in outcomes:
+        if not ok.any():
+            results.append(Result.failure(tree, ref_frame, "no track could be triangulated"))
+            continue
+        rescale = 1.0 / np.median(xyz[ok, 2])
+        angles = np.nan_to_num(angles)
+        determined = np.isfinite(axes).all(axis=1)
+        results.append(Result(
+            tree=tree, reference_frame=ref_frame, scale_gauge=SCALE_GAUGE,
+            joint_axis=axes, joint_point=np.where(determined[:, None], points * rescale, np.nan),
+            joint_reason=tuple(reasons),
+            frames=frames[solved], base_rotation=rot[solved], base_translation=trans[solved] * rescale,
+            angles=angles[solved], point_tracks=tuple(t for t, k in zip(track_ids, ok) if k),
+            point_links=track_link[ok], points=xyz[ok] * rescale,
+            diagnostics={"method": name + label, "per_link_noise_px": noise,
+                         "joint_fits": [tree.names[i] for i in tree.joints if not known[i]],
+                         "failed_frames": [{"frame": int(frames[f]), "reason": "a link's motion is not known"}
+                                           for f in np.nonzero(~solved)[0]]},
+        ))
+    return results
+
+
+def _fit_through_joints(tree, known, reasons, rot, trans, angles, axes, points, xyz, solved, ref, rays, track_link,
+                        pixel_scale, noise, adjust: bool, fits: dict) -> list[tuple]:
+    """Step 6: every link not ``known`` from its parent's poses, parents first.
+
+    The joint fits of :func:`.sparse_links.fit_sparse_link` hold the parent's poses fixed,
+    and those carry the errors of a reconstruction of the parent alone (degrees, on a small
+    base), which can favour a wrong axis. So each of the fit's best few candidates is adjusted
+    with everything fitted so far (a short robust articulated adjustment, the parent's poses
+    free), and the ``JOINT_BEAM`` partial solutions of lowest cost are carried on to the next
+    link (a beam search): the tracks of the links below, and in the end the full adjustment's
+    ranking of its starts, decide among them.
+    returns: the outcomes, lowest cost first, each (rot, trans, angles, axes, points, xyz, ok,
+    reasons, label)
+    """
+    n_frames, n_links = len(rot), len(tree)
+    noise = float(noise) if np.isfinite(noise) and noise > 0 else 1.0
+    state = State(np.where(solved[:, None, None], rot, np.eye(3)), np.where(solved[:, None], trans, 0.0),
+                  np.nan_to_num(angles), np.where(np.isfinite(axes), axes, [0.0, 0.0, 1.0]),
+                  np.where(np.isfinite(points), points, 0.0), np.where(np.isfinite(xyz), xyz, 0.0))
+    f_obs, t_obs = np.nonzero(np.isfinite(rays[..., 0]) & solved[:, None] & (track_link >= 0)[None])
+    observed_all = Observed(f_obs, t_obs, track_link[t_obs], rays[f_obs, t_obs, :2],
+                            np.broadcast_to(pixel_scale * np.eye(2), (len(f_obs), 2, 2)))
+    free_joints = np.isfinite(axes).all(axis=1)
+    free_joints[0] = False
+    # a partial solution: state, has_point, free_joints, reasons, cost, label
+    beam = [(state, np.isfinite(xyz).all(axis=1), free_joints, list(reasons), 0.0, "" if adjust else ", parents fixed")]
+    fitted = known.copy()
+    for i in tree.joints:
+        if known[i]:
+            continue
+        p = tree.parents[i]
+        if not fitted[p]:
+            beam = [(st, hp, fj, rs[:i] + [f"its parent '{tree.names[p]}' could not be initialized"] + rs[i + 1:], c, lb)
+                    for st, hp, fj, rs, c, lb in beam]
+            continue
+        fitted[i] = True
+        on_link = np.nonzero(track_link == i)[0]
+        grown = []
+        for st, hp, fj, rs, base_cost, label in beam:
+            parent_poses = st.cam_from_ref_link(tree)[:, p]
+            parent_poses[~solved] = np.nan
+            key = (i, parent_poses.tobytes())
+            if key not in fits:
+                fits[key] = fit_sparse_link(parent_poses, rays[:, on_link], ref, pixel_scale, noise)
+            fit = fits[key]
+            rs = rs[:i] + [fit.reason] + rs[i + 1:]
+            if fit.reason is not None:  # held rigid to its parent: angle 0, axis NaN
+                got = np.isfinite(fit.xyz).all(axis=1)
+                hp = hp.copy()
+                hp[on_link[got]] = True
+                st = replace(st, xyz=_with_rows(st.xyz, on_link[got], fit.xyz[got]),
+                             angles=_with_column(st.angles, i, np.zeros(n_frames)))
+                if adjust:
+                    adjusted, cost = _adjust_fitted(tree, st, fitted, fj, hp, solved, ref, observed_all, noise)
+                else:
+                    adjusted, cost = st, base_cost + fit.cost
+                grown.append((adjusted, hp, fj, rs, cost, label))
+                continue
+            fj = fj.copy()
+            fj[i] = True
+            if adjust:
+                # the parent's poses were fixed in the fit's test of the turn: the link held
+                # rigid is adjusted as well, and the turn must beat it with the parent free
+                got = np.isfinite(fit.rigid_xyz).all(axis=1)
+                rigid_points = hp.copy()
+                rigid_points[on_link[got]] = True
+                rigid_joints = fj.copy()
+                rigid_joints[i] = False
+                rigid = replace(st, xyz=_with_rows(st.xyz, on_link[got], fit.rigid_xyz[got]),
+                                angles=_with_column(st.angles, i, np.zeros(n_frames)))
+                rigid_state, rigid_cost = _adjust_fitted(tree, rigid, fitted, rigid_joints, rigid_points, solved, ref,
+                                                         observed_all, noise)
+                n_angles = int(np.sum(np.isfinite(fit.angles))) - 1
+                threshold = turn_threshold(n_angles, noise)
+            for k, candidate in enumerate(_distinct((fit,) + fit.alternatives)[:MAX_JOINT_CANDIDATES]):
+                got = np.isfinite(candidate.xyz).all(axis=1)
+                with_points = hp.copy()
+                with_points[on_link[got]] = True
+                trial = replace(st, xyz=_with_rows(st.xyz, on_link[got], candidate.xyz[got]),
+                                angles=_with_column(st.angles, i, _fill_nearest(candidate.angles)),
+                                axes=_with_row(st.axes, i, candidate.axis),
+                                points_on_axis=_with_row(st.points_on_axis, i, candidate.point))
+                if adjust:
+                    adjusted, cost = _adjust_fitted(tree, trial, fitted, fj, with_points, solved, ref, observed_all, noise)
+                else:
+                    adjusted, cost = trial, base_cost + candidate.cost
+                grown.append((adjusted, with_points, fj, rs, cost, label + (f", {tree.names[i]} joint fit {k + 1}" if k else "")))
+            if adjust and 2.0 * (rigid_cost - min(entry[4] for entry in grown[-k - 1:])) < threshold:
+                # (Problem.cost is half the sum of the losses)
+                del grown[-k - 1:]
+                reason = (f"the joint does not turn as far as its tracks can tell: held rigid to its parent the link "
+                          f"fits them within the noise (a turn needs to lower the cost by {threshold:.1f} px^2)")
+                grown.append((rigid_state, rigid_points, rigid_joints, rs[:i] + [reason] + rs[i + 1:], rigid_cost, label))
+        beam = sorted(grown, key=lambda entry: entry[4])[:JOINT_BEAM]
+    outcomes = []
+    for st, hp, fj, rs, _, label in beam:
+        axes_out = np.where(fj[:, None], st.axes, np.nan)
+        points_out = np.where(fj[:, None], st.points_on_axis, np.nan)
+        angles_out = np.where(fj[None, :] | (np.arange(n_links) == 0)[None, :], st.angles, 0.0)
+        ok = hp & fitted[np.maximum(track_link, 0)] & (track_link >= 0)
+        outcomes.append((st.rot, st.trans, angles_out, axes_out, points_out, np.where(hp[:, None], st.xyz, np.nan),
+                         ok, rs, label))
+    return outcomes
+
+
+def _with_rows(a, rows, values):
+    out = a.copy()
+    out[rows] = values
+    return out
+
+
+# Candidate joint fits of a link adjusted with the rest (step 6), and the adjustment's length.
+MAX_JOINT_CANDIDATES = 3
+JOINT_FIT_ITERATIONS = 15
+JOINT_BEAM = 3
+JOINT_FIT_MODES = (True, False)
+
+
+def _distinct(fits, min_deg: float = 3.0) -> list:
+    """The fits whose axes differ from every earlier one's by more than ``min_deg`` (up to sign)."""
+    out = []
+    for fit in fits:
+        if all(abs(fit.axis @ other.axis) < np.cos(np.radians(min_deg)) for other in out):
+            out.append(fit)
+    return out
+
+
+def _with_column(a, i, values):
+    out = a.copy()
+    out[:, i] = values
+    return out
+
+
+def _with_row(a, i, values):
+    out = a.copy()
+    out[i] = values
+    return out
+
+
+def _adjust_fitted(tree, state, fitted, free_joints, has_point, solved, ref, observed_all, noise):
+    """Short robust articulated adjustment over the links ``fitted`` so far: the state and its
+    robust cost (the observations of the other links left out)."""
+    on = fitted[observed_all.link] & has_point[observed_all.track]
+    observed = observed_all.subset(on)
+    points = has_point.copy()
+    free_frames = solved.copy()
+    free_frames[ref] = False
+    layout = Layout(tree, free_frames, free_joints & fitted, points & np.isin(np.arange(len(points)), observed.track))
+    z = state.xyz[layout.free_points, 2]
+    depth = float(np.exp(np.mean(np.log(z[z > 0])))) if np.any(z > 0) else 1.0
+    problem = Problem(layout, observed, noise, depth)
+    sol = levenberg_marquardt(problem, state, JOINT_FIT_ITERATIONS)
+    return sol.state, sol.cost
+
+
+def _fill_nearest(values) -> np.ndarray:
+    """(F,) NaN entries replaced by the nearest finite one (all NaN: zeros)."""
+    good = np.nonzero(np.isfinite(values))[0]
+    if len(good) == 0:
+        return np.zeros_like(values)
+    nearest = good[np.argmin(np.abs(np.arange(len(values))[:, None] - good[None, :]), axis=1)]
+    return values[nearest]

@@ -1,0 +1,363 @@
+"""A link with few tracks (even one) initialized through its joint from its parent's motion.
+
+Two-view geometry needs 5 tracks on a link and a rigid factorization 4, but once the parent's
+pose is known in every frame a revolute joint leaves the child only 4 numbers for the whole
+sequence (its axis and a point on it) and one angle per frame (the paper's Sec. 5.2: six points
+on the base and one or two on every other link can be enough). Seen in the parent's reference
+coordinates, every point of the child turns on a circle about the joint axis; the camera ray
+of its observation in frame t is a line there, which must meet the circle.
+
+For a fixed axis direction n that condition is polynomial in the circle: the ray meets the
+plane ``n.Z = s_j`` (the point's height along the axis) at ``Z = c + d (s_j - n.c) / (n.d)``,
+and there it must lie at the distance ``rho_j`` from the axis. Multiplied out by ``(n.d)^2`` it is
+linear in the lifted unknowns (the axis' point p across n; per track s_j, s_j^2, s_j p and
+``|p|^2 - rho_j^2``), so one small least-squares problem per axis gives the whole circle of every
+point, hence the points and the angle of every frame. Axis directions are sampled on the half
+sphere ((n, theta) and (-n, -theta) are one motion), each one scored by the reprojection error
+of the model it gives, and the best few refined by a robust Levenberg-Marquardt over the
+axis, the point, the angles and the 3D points with the parent held fixed.
+
+A joint whose fit does not explain the tracks significantly better than the link held rigid
+to its parent (a chi-square test at the noise level) does not turn as far as the data can tell:
+it is reported undetermined, with the reason, rather than given an axis fitted to the noise.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.stats import chi2
+
+from ..geometry import so3
+from . import robust
+from .bundle_model import across_basis
+
+# Axis directions sampled on the half sphere (about 6 degrees apart).
+N_AXES = 500
+# Candidate axes refined in full, at least this far apart.
+N_REFINED = 5
+MIN_SEPARATION_DEG = 10.0
+# Significance of the turn against the link held rigid to its parent.
+TURN_SIGNIFICANCE = 0.999
+MAX_ITERATIONS = 30
+SHORT_ITERATIONS = 5
+POLISH_ITERATIONS = 200
+# Refined fits whose axes are closer than this are one.
+DISTINCT_DEG = 3.0
+
+
+@dataclass(frozen=True)
+class SparseLinkFit:
+    """The child's joint and motion relative to a fixed parent.
+
+    axis (3,) unit, point (3,) on the axis across it (reference coordinates); NaN where the
+    joint is undetermined; angles (F,) per frame (0 at the reference, NaN where unknown);
+    xyz (K,) points of the child's tracks, reference coordinates (NaN where undetermined);
+    cost: robust reprojection cost (pixels^2); rigid_cost: the same with the link rigid to its
+    parent; reason: why the joint is undetermined, else None
+    """
+
+    axis: np.ndarray
+    point: np.ndarray
+    angles: np.ndarray
+    xyz: np.ndarray
+    cost: float
+    rigid_cost: float
+    reason: str | None
+    alternatives: tuple = ()
+    rigid_xyz: np.ndarray | None = None
+
+
+def half_sphere(n: int) -> np.ndarray:
+    """(n, 3) nearly uniform unit vectors with z >= 0 (Fibonacci lattice)."""
+    k = np.arange(n) + 0.5
+    z = 1.0 - k / n
+    phi = np.pi * (3.0 - np.sqrt(5.0)) * k
+    r = np.sqrt(1.0 - z * z)
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=-1)
+
+
+def _rodrigues(axis, angle):
+    """(..., 3, 3) rotation by angle (...) about unit axis (..., 3)."""
+    return so3.exp(axis * angle[..., None])
+
+
+def _residuals(parent_rot, parent_trans, rays, seen, axis, point, angles, xyz, pixel_scale):
+    """Pixel residuals (F, K, 2) (0 where unseen) and camera points (F, K, 3)."""
+    rot = _rodrigues(axis, angles)  # (F, 3, 3)
+    v = xyz[None] - point  # (1, K, 3)
+    rv = np.einsum("fij,fkj->fki", rot, np.broadcast_to(v, (len(angles),) + xyz.shape))
+    y = np.einsum("fij,fkj->fki", parent_rot, rv + point) + parent_trans[:, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = y[..., :2] / y[..., 2:3]
+    r = np.where(seen[..., None], (x - rays[..., :2]) * pixel_scale, 0.0)
+    return r, y, rv
+
+
+def _cost(r, y, seen, scale):
+    """Robust cost; an observation behind the camera costs as much as a 1000 px residual."""
+    s = np.sum(r**2, axis=-1)
+    ok = seen & (y[..., 2] > 0) & np.isfinite(s)
+    rho = robust.cauchy(np.where(ok, s, 0.0), scale)[0]
+    far = robust.cauchy(np.array([1e6]), scale)[0][0]
+    return float(np.sum(np.where(ok, rho, 0.0)) + far * np.sum(seen & ~ok))
+
+
+def _grid_costs(parent_rot, parent_trans, rays, seen, axes, points, angles, xyz, pixel_scale, scale):
+    """(N,) robust cost of the model of every axis: axes, points (N, 3), angles (N, F), xyz (N, K, 3)."""
+    rot = so3.exp(axes[:, None] * angles[..., None])  # (N, F, 3, 3)
+    rv = np.einsum("nfij,nkj->nfki", rot, xyz - points[:, None])
+    y = np.einsum("fij,nfkj->nfki", parent_rot, rv + points[:, None, None]) + parent_trans[None, :, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.where(seen[..., None], (y[..., :2] / y[..., 2:3] - np.nan_to_num(rays[..., :2])) * pixel_scale, 0.0)
+    sq = np.sum(r**2, axis=-1)
+    ok = seen & (y[..., 2] > 0) & np.isfinite(sq)
+    rho = robust.cauchy(np.where(ok, sq, 0.0).ravel(), scale)[0].reshape(sq.shape)
+    far = robust.cauchy(np.array([1e6]), scale)[0][0]
+    return np.sum(np.where(ok, rho, 0.0), axis=(1, 2)) + far * np.sum(seen & ~ok, axis=(1, 2))
+
+
+def _lifted_circles(c, d, seen, axes):
+    """For every axis (N, 3): the circle of every track from the lifted linear system.
+
+    c: (F, 3) camera centres, d: (F, K, 3) unit ray directions, parent reference coordinates
+    returns: p (N, 2) the axis' point in the across basis, s (N, K) heights, rho (N, K) radii
+    """
+    n_axes, (n_frames, n_tracks) = len(axes), seen.shape
+    basis = across_basis(axes)  # (N, 3, 2)
+    w = np.einsum("fkj,nj->nfk", d, axes)  # (N, F, K)
+    e = np.einsum("fj,nj->nf", c, axes)  # (N, F)
+    bc = np.einsum("fj,njm->nfm", c, basis)  # (N, F, 2)
+    bd = np.einsum("fkj,njm->nfkm", d, basis)  # (N, F, K, 2)
+    alpha = w[..., None] * bc[:, :, None] - bd * e[:, :, None, None]  # (N, F, K, 2)
+    beta = bd
+    # w^2 (|u - p|^2 - rho^2) = |alpha + s beta - w p|^2 - w^2 rho^2 = 0; divided by |w| (the
+    # residual's sensitivity to the ray) so that each observation weighs about the same
+    weight = np.where(seen[None], 1.0 / np.maximum(np.abs(w), 0.05), 0.0)
+    m = 2 + 5 * n_tracks
+    a = np.zeros((n_axes, n_frames, n_tracks, m))
+    a[..., 0:2] = -2.0 * w[..., None] * alpha
+    cols = 2 + 5 * np.arange(n_tracks)
+    k = np.arange(n_tracks)
+    a[:, :, k, cols] = 2.0 * np.sum(alpha * beta, axis=-1)[:, :, k]
+    a[:, :, k, cols + 1] = np.sum(beta * beta, axis=-1)[:, :, k]
+    a[:, :, k, cols + 2] = (-2.0 * w[..., None] * beta)[:, :, k, 0]
+    a[:, :, k, cols + 3] = (-2.0 * w[..., None] * beta)[:, :, k, 1]
+    a[:, :, k, cols + 4] = (w**2)[:, :, k]
+    b = -np.sum(alpha * alpha, axis=-1)
+    a = (a * weight[..., None]).reshape(n_axes, -1, m)
+    b = (b * weight).reshape(n_axes, -1)
+    normal = np.einsum("nri,nrj->nij", a, a)
+    rhs = np.einsum("nri,nr->ni", a, b)
+    normal += 1e-12 * np.trace(normal, axis1=1, axis2=2)[:, None, None] * np.eye(m)
+    z = np.linalg.solve(normal, rhs[..., None])[..., 0]
+    p = z[:, 0:2]
+    s = z[:, cols]
+    rho2 = np.sum(p * p, axis=1)[:, None] - z[:, cols + 4]
+    return p, s, np.sqrt(np.maximum(rho2, 0.0)), basis
+
+
+def _models_from_circles(c, d, seen, ref, axes, p, s, basis):
+    """Angles (N, F) and points (N, K, 3) of the circle models of every axis."""
+    w = np.einsum("fkj,nj->nfk", d, axes)
+    e = np.einsum("fj,nj->nf", c, axes)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam = (s[:, None, :] - e[:, :, None]) / w  # (N, F, K)
+        z = c[None, :, None] + lam[..., None] * d[None]  # (N, F, K, 3)
+    q = np.einsum("nim,nm->ni", basis, p)  # (N, 3)
+    u = np.einsum("nfki,nim->nfkm", z - q[:, None, None], basis)  # (N, F, K, 2)
+    phi = np.arctan2(u[..., 1], u[..., 0])
+    ok = seen[None] & np.isfinite(phi) & (lam > 0)
+    turn = np.exp(1j * (phi - phi[:, ref:ref + 1]))
+    weight = (ok & ok[:, ref:ref + 1]).astype(float)
+    angles = np.angle(np.sum(np.where(weight > 0, turn, 0.0) * weight, axis=2))
+    angles[:, ref] = 0.0
+    xyz = z[:, ref]  # on the reference ray at the height of the circle
+    return angles, np.where(np.isfinite(xyz), xyz, 0.0), q
+
+
+def _jacobian(parent_rot, rays, seen, axis, point, angles, xyz, y, rv, pixel_scale, basis, free_angles):
+    """Dense Jacobian (2 F K, 4 + n_free_angles + 3 K) of the residuals of :func:`_residuals`."""
+    n_frames, n_tracks = seen.shape
+    z = np.where(seen, y[..., 2], 1.0)
+    x = y[..., :2] / z[..., None]
+    j_y = np.zeros((n_frames, n_tracks, 2, 3))
+    j_y[..., 0, 0] = j_y[..., 1, 1] = pixel_scale / z
+    j_y[..., :, 2] = -x * (pixel_scale / z)[..., None]
+    j_y *= seen[..., None, None]
+    jp = j_y @ parent_rot[:, None]  # (F, K, 2, 3): by the point in parent coordinates
+    rot = _rodrigues(axis, angles)
+    cols = []
+    # axis n <- exp(B a) n: d(R v) = (J_l theta dn) x R v with dn = -[n]x B a
+    jl = so3.left_jacobian(axis * angles[:, None])  # (F, 3, 3)
+    m_axis = (jl @ (so3.skew(axis) @ basis)) * angles[:, None, None]  # (F, 3, 2): -dn / da
+    d_axis = -so3.skew(rv) @ (-m_axis[:, None])  # (F, K, 3, 2): (J theta dn) x rv = -[rv]x (J theta dn)
+    cols.append(jp @ d_axis)
+    # point q <- q + B b: (I - R) B
+    cols.append(jp @ ((np.eye(3) - rot) @ basis)[:, None])
+    # angles: n x R v
+    d_theta = np.cross(axis, rv)  # (F, K, 3)
+    j_theta = np.einsum("fkij,fkj->fki", jp, d_theta)  # (F, K, 2)
+    frame_cols = np.zeros((n_frames, n_tracks, 2, n_frames))
+    frame_cols[np.arange(n_frames), :, :, np.arange(n_frames)] = j_theta
+    cols.append(frame_cols[..., free_angles])
+    # points
+    j_x = jp @ rot[:, None]  # (F, K, 2, 3)
+    point_cols = np.zeros((n_frames, n_tracks, 2, n_tracks, 3))
+    point_cols[:, np.arange(n_tracks), :, np.arange(n_tracks), :] = np.swapaxes(j_x, 0, 1)
+    cols.append(point_cols.reshape(n_frames, n_tracks, 2, 3 * n_tracks))
+    return np.concatenate(cols, axis=-1).reshape(2 * n_frames * n_tracks, -1)
+
+
+def _refine(parent_rot, parent_trans, rays, seen, ref, axis, point, angles, xyz, pixel_scale, scale,
+            joint_free: bool = True, iterations: int = MAX_ITERATIONS, tolerance: float = 1e-6):
+    """Robust Levenberg-Marquardt (Cauchy, iteratively reweighted) from one model.
+
+    joint_free: False holds the axis, point and angles (the link rigid to its parent when the
+    angles are 0): only the points move. returns axis, point, angles, xyz, cost
+    """
+    n_frames, n_tracks = seen.shape
+    free_angles = np.zeros(n_frames, bool)
+    if joint_free:
+        free_angles = seen.any(axis=1)
+        free_angles[ref] = False
+    mask = np.concatenate([np.full(4, joint_free), free_angles[free_angles], np.ones(3 * n_tracks, bool)])
+    state = (axis, point, angles, xyz)
+
+    def evaluate(st):
+        r, y, rv = _residuals(parent_rot, parent_trans, rays, seen, *st, pixel_scale)
+        return r, y, rv, _cost(r, y, seen, scale)
+
+    r, y, rv, cost = evaluate(state)
+    damping = 1e-3
+    c2 = (robust.CAUCHY_C * max(scale, robust.MIN_SCALE_PX)) ** 2
+    for _ in range(iterations):
+        ax, pt, an, pts = state
+        basis = across_basis(ax[None])[0]
+        jac = _jacobian(parent_rot, rays, seen, ax, pt, an, pts, y, rv, pixel_scale, basis, free_angles)[:, mask]
+        s = np.sum(r**2, axis=-1)
+        wt = np.repeat((seen / (1.0 + s / c2)).ravel(), 2)
+        g = jac.T @ (wt * r.ravel())
+        h = jac.T @ (jac * wt[:, None])
+        improved = False
+        for _ in range(10):
+            step = -np.linalg.solve(h + damping * (np.diag(np.diag(h)) + 1e-9 * np.eye(len(h))), g)
+            delta = np.zeros(len(mask))
+            delta[mask] = step
+            new_axis = so3.exp(basis @ delta[0:2]) @ ax
+            new_point = pt + basis @ delta[2:4]
+            new_point = new_point - new_axis * (new_point @ new_axis)
+            new_angles = an.copy()
+            new_angles[free_angles] += delta[4:4 + free_angles.sum()]
+            new_xyz = pts + delta[4 + free_angles.sum():].reshape(n_tracks, 3)
+            trial = (new_axis, new_point, new_angles, new_xyz)
+            r_t, y_t, rv_t, cost_t = evaluate(trial)
+            if cost_t < cost:
+                done = cost - cost_t < tolerance * max(cost, 1e-3)
+                state, r, y, rv, cost = trial, r_t, y_t, rv_t, cost_t
+                damping = max(damping / 3.0, 1e-9)
+                improved = True
+                break
+            damping *= 10.0
+        if not improved or done:
+            break
+    return (*state, cost)
+
+
+def turn_threshold(n_angles: int, noise_px: float) -> float:
+    """Least drop of the cost (pixels^2, sum of squares) that shows a joint turning: the
+    ``TURN_SIGNIFICANCE`` quantile of chi-square with the joint's 4 + ``n_angles`` parameters."""
+    return float(chi2.ppf(TURN_SIGNIFICANCE, 4 + n_angles)) * noise_px**2
+
+
+def fit_sparse_link(parent_poses, rays, ref: int, pixel_scale: float, noise_px: float,
+                    n_axes: int = N_AXES, n_refined: int = N_REFINED) -> SparseLinkFit:
+    """The joint, angles and points of a child link from its parent's poses (module docstring).
+
+    parent_poses: (F, 4, 4) cam_from_ref of the parent (NaN rows where unknown; identity at
+    ``ref``); rays: (F, K, 3) normalized rays of the child's tracks, NaN where unobserved;
+    pixel_scale: pixels per normalized unit; noise_px: per-coordinate image noise (the loss
+    scale and the significance test of the turn)
+    """
+    n_frames, n_tracks = rays.shape[:2]
+    nan3 = np.full(3, np.nan)
+    known = np.isfinite(parent_poses).all(axis=(1, 2))
+    seen = np.isfinite(rays).all(axis=-1) & known[:, None]
+    noise_px = float(noise_px) if np.isfinite(noise_px) and noise_px > 0 else 1.0
+
+    def undetermined(reason, angles=None, xyz=None, cost=np.nan, rigid=np.nan):
+        return SparseLinkFit(nan3, nan3.copy(), np.full(n_frames, np.nan) if angles is None else angles,
+                             np.full((n_tracks, 3), np.nan) if xyz is None else xyz, cost, rigid, reason)
+
+    frames_seen = seen.sum(axis=0)
+    if not seen[ref].any() or n_tracks == 0:
+        return undetermined("none of its tracks is seen in the reference frame")
+    usable = seen[ref] & (frames_seen >= 2)
+    if not usable.any():
+        return undetermined("none of its tracks is seen in another frame with the parent's pose known")
+    seen = seen & usable[None]
+    rays_in = np.where(seen[..., None], rays, np.nan)
+    n_obs = int(seen.sum())
+    n_params = 4 + int(seen.any(axis=1).sum()) - 1 + 3 * int(usable.sum())
+    if 2 * n_obs < n_params:
+        return undetermined(f"its tracks give {2 * n_obs} coordinates for {n_params} unknowns of its joint, "
+                            "angles and points")
+
+    safe = np.where(known[:, None, None], parent_poses, np.eye(4))
+    prot, ptrans = safe[:, :3, :3], safe[:, :3, 3]
+    # the rays in the parent's reference coordinates
+    c = -np.einsum("fji,fj->fi", prot, ptrans)
+    d = np.einsum("fji,fkj->fki", prot, np.nan_to_num(rays_in))
+    d /= np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-300)
+
+    axes = half_sphere(n_axes)
+    p, s, _, basis = _lifted_circles(c, d, seen, axes)
+    angles, xyz, q = _models_from_circles(c, d, seen, ref, axes, p, s, basis)
+    scores = _grid_costs(prot, ptrans, rays_in, seen, axes, q, angles, xyz, pixel_scale, noise_px)
+    order = np.argsort(scores)
+    picked = []
+    cos_min = np.cos(np.radians(MIN_SEPARATION_DEG))
+    for k in order:
+        if all(abs(axes[k] @ axes[j]) < cos_min for j in picked):
+            picked.append(k)
+        if len(picked) == n_refined:
+            break
+
+    # the link rigid to its parent: the baseline a turning joint must beat
+    rigid_xyz = xyz[order[0]]
+    *_, rigid_xyz, rigid_cost = _refine(prot, ptrans, rays_in, seen, ref, axes[0], np.zeros(3), np.zeros(n_frames),
+                                        rigid_xyz, pixel_scale, noise_px, joint_free=False)
+    # a short run from every candidate, then the distinct ones (many fall into one basin) in full
+    short = sorted((_refine(prot, ptrans, rays_in, seen, ref, axes[k], q[k], angles[k], xyz[k], pixel_scale, noise_px,
+                            iterations=SHORT_ITERATIONS) for k in picked), key=lambda fit: fit[-1])
+    distinct = []
+    for fit in short:
+        if all(abs(fit[0] @ other[0]) < np.cos(np.radians(DISTINCT_DEG)) for other in distinct):
+            distinct.append(fit)
+    fits = sorted((_refine(prot, ptrans, rays_in, seen, ref, *fit[:4], pixel_scale, noise_px) for fit in distinct),
+                  key=lambda fit: fit[-1])
+    # the best polished to convergence (a link with one track has a long, flat valley)
+    fits[0] = _refine(prot, ptrans, rays_in, seen, ref, *fits[0][:4], pixel_scale, noise_px,
+                      iterations=POLISH_ITERATIONS, tolerance=1e-10)
+    axis, point, angles, points, cost = fits[0]
+
+    # (rigid - joint) / sigma^2 is chi-square with the joint's extra parameters under no turn
+    threshold = turn_threshold(int(seen.any(axis=1).sum()) - 1, noise_px)
+    rigid_points = np.where(usable[:, None], rigid_xyz, np.nan)
+    if not np.isfinite(cost) or rigid_cost - cost < threshold:
+        return undetermined(
+            f"the joint does not turn as far as its tracks can tell: held rigid to its parent the link fits them "
+            f"within the noise ({max(rigid_cost - cost, 0.0):.1f} px^2 more than turning; a turn shows above "
+            f"{threshold:.1f})",
+            angles=np.where(seen.any(axis=1) | (np.arange(n_frames) == ref), 0.0, np.nan),
+            xyz=rigid_points, cost=cost, rigid=rigid_cost)
+    if axis[np.argmax(np.abs(axis))] < 0:  # one sign of the (n, theta) ambiguity
+        axis, angles = -axis, -angles
+    observed = seen.any(axis=1)
+    observed[ref] = True
+    alternatives = tuple(
+        SparseLinkFit(a, q_, np.where(observed, an, np.nan), np.where(usable[:, None], x, np.nan), c_, rigid_cost, None)
+        for a, q_, an, x, c_ in fits[1:])
+    return SparseLinkFit(axis, point, np.where(observed, angles, np.nan), np.where(usable[:, None], points, np.nan),
+                         cost, rigid_cost, None, alternatives, rigid_points)

@@ -1,0 +1,139 @@
+"""Links with fewer than 5 tracks, initialized through their joint from the parent
+(estimate/sparse_links.py, step 6 of estimate/initialize.py) and adjusted by the bundle adjustment."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from artsfm.estimate.bundle import reconstruct_ba
+from artsfm.estimate.crb import cramer_rao
+from artsfm.estimate.initialize import initialize
+from artsfm.estimate.sparse_links import fit_sparse_link, half_sphere
+from artsfm.geometry import se3
+from artsfm.observations import Observations
+from artsfm.simulate import SceneConfig, simulate_scene
+
+SPARSE3 = SceneConfig(n_links=3, noise_px=1.0, points_per_link=(12, 3, 3))
+
+
+def rays_and_links(scene):
+    frames, uv = scene.observations.dense()
+    return scene.camera.rays_from_pixels(uv), scene.tree.link_indices(scene.observations.track_links)
+
+
+def axis_error_deg(a, b) -> float:
+    return float(np.degrees(np.arccos(min(1.0, abs(float(a @ b))))))
+
+
+def aligned_angles(axis, angles, true_axis):
+    """The angles in the sign of the true axis ((n, theta) and (-n, -theta) are one motion)."""
+    return angles * np.sign(axis @ true_axis)
+
+
+def reprojected(scene, truth, rng, noise_px):
+    """Observations of ``truth`` at the rows of the scene's observations, with Gaussian noise."""
+    obs = scene.observations
+    poses = truth.link_poses()[obs.frame, truth.point_links[obs.track]]
+    uv = scene.camera.project(se3.apply(poses, truth.points[obs.track]))
+    uv = uv + rng.normal(scale=noise_px, size=uv.shape)
+    return Observations(frame=obs.frame, track=obs.track, uv=uv, track_ids=obs.track_ids, track_links=obs.track_links)
+
+
+def test_half_sphere_is_unit_and_upper():
+    axes = half_sphere(200)
+    assert np.allclose(np.linalg.norm(axes, axis=1), 1.0) and np.all(axes[:, 2] >= 0.0)
+    # every direction of the sphere is within 12 degrees of a sample, up to sign
+    probe = np.random.default_rng(0).normal(size=(500, 3))
+    probe /= np.linalg.norm(probe, axis=1, keepdims=True)
+    assert np.degrees(np.arccos(np.max(np.abs(probe @ axes.T), axis=1))).max() < 12.0
+
+
+@pytest.mark.parametrize("tracks", [3, 1])
+def test_noise_free_fit_from_the_true_parent_is_exact(tracks):
+    scene = simulate_scene(replace(SPARSE3, noise_px=0.0, points_per_link=(12, tracks, tracks)), seed=1)
+    rays, link = rays_and_links(scene)
+    truth = scene.truth
+    poses = truth.link_poses()
+    for child in (1, 2):
+        fit = fit_sparse_link(poses[:, scene.tree.parents[child]], rays[:, link == child], 0,
+                              scene.camera.pixel_scale, 1.0)
+        assert fit.reason is None
+        assert axis_error_deg(fit.axis, truth.joint_axis[child]) < 1e-4
+        angles = aligned_angles(fit.axis, fit.angles, truth.joint_axis[child])
+        assert np.max(np.abs(angles - truth.angles[:, child])) < 1e-6
+        assert np.allclose(fit.xyz, truth.points[truth.point_links == child], atol=1e-6)
+
+
+def test_noisy_fit_from_the_true_parent_is_close():
+    scene = simulate_scene(SPARSE3, seed=0)
+    rays, link = rays_and_links(scene)
+    poses = scene.truth.link_poses()
+    for child in (1, 2):
+        fit = fit_sparse_link(poses[:, scene.tree.parents[child]], rays[:, link == child], 0,
+                              scene.camera.pixel_scale, 1.0)
+        assert fit.reason is None
+        assert axis_error_deg(fit.axis, scene.truth.joint_axis[child]) < 8.0
+        angles = aligned_angles(fit.axis, fit.angles, scene.truth.joint_axis[child])
+        assert np.degrees(np.sqrt(np.mean((angles - scene.truth.angles[:, child]) ** 2))) < 4.0
+
+
+def test_joint_that_never_turns_is_undetermined_with_its_reason():
+    rng = np.random.default_rng(7)
+    scene = simulate_scene(SPARSE3, seed=2)
+    angles = scene.truth.angles.copy()
+    angles[:, 2] = 0.0
+    still = replace(scene.truth, angles=angles)
+    obs = reprojected(scene, still, rng, 1.0)
+    rays = scene.camera.rays_from_pixels(obs.dense()[1])
+    link = scene.tree.link_indices(obs.track_links)
+    fit = fit_sparse_link(still.link_poses()[:, 1], rays[:, link == 2], 0, scene.camera.pixel_scale, 1.0)
+    assert fit.reason is not None and "does not turn" in fit.reason
+    assert np.isnan(fit.axis).all() and np.isnan(fit.point).all()
+    assert np.allclose(fit.angles, 0.0)
+    # held rigid to its parent, the points are still reconstructed
+    assert np.isfinite(fit.xyz).all()
+    assert np.linalg.norm(fit.xyz - still.points[still.point_links == 2], axis=1).max() < 0.05 * still.points[:, 2].mean()
+
+    # through the initialization: with a well-tracked parent (link1 has its own motion)
+    scene = simulate_scene(replace(SPARSE3, points_per_link=(12, 12, 3)), seed=2)
+    angles = scene.truth.angles.copy()
+    angles[:, 2] = 0.0
+    obs = reprojected(scene, replace(scene.truth, angles=angles), rng, 1.0)
+    init = initialize(obs, scene.camera, scene.tree)
+    assert init.ok
+    assert np.isnan(init.joint_axis[2]).all() and "does not turn" in init.joint_reason[2]
+    assert np.isfinite(init.joint_axis[1]).all() and init.joint_reason[1] is None
+
+
+def test_too_few_observations_is_a_reason_not_an_axis():
+    scene = simulate_scene(replace(SPARSE3, n_frames=4, points_per_link=(12, 1, 1)), seed=0)
+    rays, link = rays_and_links(scene)
+    fit = fit_sparse_link(scene.truth.link_poses()[:, 0], rays[:, link == 1], 0, scene.camera.pixel_scale, 1.0)
+    # 4 frames of 1 track: 8 coordinates for 4 + 3 + 3 unknowns
+    assert fit.reason == "its tracks give 8 coordinates for 10 unknowns of its joint, angles and points"
+    assert np.isnan(fit.axis).all()
+
+
+def test_noise_free_sparse_scene_by_bundle_adjustment():
+    scene = simulate_scene(replace(SPARSE3, noise_px=0.0, n_frames=12, points_per_link=(12, 2, 1)), seed=0)
+    result = reconstruct_ba(scene.observations, scene.camera, scene.tree)
+    assert result.ok, result.message
+    for child in (1, 2):
+        assert axis_error_deg(result.joint_axis[child], scene.truth.joint_axis[child]) < 1e-5
+        angles = aligned_angles(result.joint_axis[child], result.angles[:, child], scene.truth.joint_axis[child])
+        assert np.max(np.abs(angles - scene.truth.angles[:, child])) < 1e-6
+
+
+def test_sparse3_by_bundle_adjustment_is_near_the_bound():
+    scene = simulate_scene(SPARSE3, seed=0)
+    result = reconstruct_ba(scene.observations, scene.camera, scene.tree)
+    assert result.ok, result.message
+    assert result.diagnostics["converged"]
+    bound = cramer_rao(scene.truth, scene.observations, scene.camera, scene.tree, 1.0)
+    errors = [aligned_angles(result.joint_axis[i], result.angles[1:, i], scene.truth.joint_axis[i])
+              - scene.truth.angles[1:, i] for i in (1, 2)]
+    rmse = np.degrees(np.sqrt(np.mean(np.concatenate(errors) ** 2)))
+    assert rmse < 1.5 * bound.angle_rmse_deg  # 0.84 x the bound on this seed
