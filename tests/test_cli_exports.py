@@ -332,6 +332,22 @@ def test_validate_npz_with_integer_labels_and_colmap(scene, tmp_path):
     assert result.exit_code == 2 and len(stderr_lines(result)) == 1 and "link '0'" in result.stderr
 
 
+def test_validate_accepts_sparse_links_with_a_model_for_ba_only(tmp_path):
+    """3 tracks on the non-base links: ba initializes them through their joints, paper and
+    opencv cannot; without a model the topology needs every link's own motion."""
+    from artsfm.simulate import SceneConfig, simulate_scene
+
+    write_scene(simulate_scene(SceneConfig(n_links=3, points_per_link=(12, 3, 3), n_frames=8), 0), tmp_path)
+    args = ("validate", tmp_path / "observations.csv", "--camera", tmp_path / "camera.json")
+    result = run(*args, "--model", tmp_path / "model.json")
+    assert result.exit_code == 0, result.stderr
+    summary = summarize(io.read_observations(tmp_path / "observations.csv"), io.read_model(tmp_path / "model.json"))
+    assert summary["ok"] and [i["methods"] for i in summary["too_few"]] == ["paper, opencv"]
+    result = run(*args)
+    assert result.exit_code == 2 and len(stderr_lines(result)) == 1
+    assert "link 'link1': has 3 tracks; needs at least 5" in result.stderr
+
+
 def test_validate_bad_file_exits_2_with_one_line(scene, tmp_path):
     bad = tmp_path / "observations.csv"
     lines = (scene / "observations.csv").read_text(encoding="utf-8").splitlines()
@@ -345,20 +361,33 @@ def test_validate_bad_file_exits_2_with_one_line(scene, tmp_path):
     assert result.exit_code == 2 and len(stderr_lines(result)) == 1 and "missing.npz" in result.stderr
 
 
-def test_validate_too_few_tracks_prints_the_summary_and_exits_2(scene, tmp_path):
-    obs = io.read_observations(scene / "observations.csv")
-    keep = [i for i, (t, l) in enumerate(zip(obs.track_ids, obs.track_links)) if l != "link2" or int(t) < 34]
-    keep_rows = np.isin(obs.track, keep)
+def _keep_tracks(obs, keep):
+    rows = np.isin(obs.track, keep)
     remap = {old: new for new, old in enumerate(keep)}
-    few = Observations(obs.frame[keep_rows], np.array([remap[t] for t in obs.track[keep_rows]]), obs.uv[keep_rows],
-                       tuple(obs.track_ids[i] for i in keep), tuple(obs.track_links[i] for i in keep))
-    assert len(few.tracks_on("link2")) == 4
-    io.write_observations(tmp_path / "few.csv", few)
-    result = run("validate", tmp_path / "few.csv", "--camera", scene / "camera.json", "--model", scene / "model.json")
-    assert result.exit_code == 2
-    lines = stderr_lines(result)
-    assert len(lines) == 1 and "link 'link2'" in lines[0] and "4 tracks" in lines[0], lines
-    assert "Too few" in result.stdout and "tracks per link" in result.stdout
+    return Observations(obs.frame[rows], np.array([remap[t] for t in obs.track[rows]]), obs.uv[rows],
+                        tuple(obs.track_ids[i] for i in keep), tuple(obs.track_links[i] for i in keep))
+
+
+def test_validate_too_few_tracks_prints_the_summary_and_exits_2(scene, tmp_path):
+    """4 tracks on link2 are enough for ba (through the joint) but not for paper and opencv;
+    4 on the base are too few for every method."""
+    obs = io.read_observations(scene / "observations.csv")
+    args = ("--camera", scene / "camera.json", "--model", scene / "model.json")
+    for link, exit_code in (("link2", 0), ("base", 2)):
+        on = [i for i, l in enumerate(obs.track_links) if l == link]
+        few = _keep_tracks(obs, [i for i in range(len(obs.track_ids)) if i not in on[4:]])
+        assert len(few.tracks_on(link)) == 4
+        io.write_observations(tmp_path / "few.csv", few)
+        result = run("validate", tmp_path / "few.csv", *args)
+        assert result.exit_code == exit_code, result.stderr
+        assert "Too few" in result.stdout and "tracks per link" in result.stdout
+        if exit_code:
+            lines = stderr_lines(result)
+            assert len(lines) == 1 and f"link '{link}'" in lines[0] and "4 tracks" in lines[0], lines
+        summary = summarize(few, io.read_model(scene / "model.json"))
+        item = next(i for i in summary["too_few"] if i["check"] == "tracks per link")
+        assert item["fatal"] == bool(exit_code)
+        assert item["methods"] == ("all" if exit_code else "paper, opencv")
 
 
 def test_summarize_counts_and_shortages(scene):

@@ -112,11 +112,23 @@ def summarize(observations: Observations, tree: KinematicTree | None = None, *, 
             "need": "at least 2 links (an articulated object)",
             "effect": f"{len(names)} labelled: no reconstruction", "fatal": True})
     short = [name for name, k in zip(names, tracks_per_link) if k < MIN_TRACKS_PER_LINK]
-    if short:
+    # With a model, ba initializes a link through its joint from its parent (pipeline.check_inputs
+    # says whether it has enough observations for that); only the base needs its own motion.
+    through_joints = tree is not None and bool(names) and tracks_per_link[0] >= MIN_TRACKS_PER_LINK
+    if short and not through_joints:
         too_few.append({
             "check": "tracks per link", "methods": "all", "links": short,
-            "need": f"at least {MIN_TRACKS_PER_LINK} tracks on every link",
+            "need": (f"at least {MIN_TRACKS_PER_LINK} tracks on every link" +
+                     ("" if tree is not None else " without a model")),
             "effect": "no reconstruction", "fatal": True})
+    elif short:
+        too_few.append({
+            "check": "tracks per link", "methods": "paper, opencv", "links": short,
+            "need": f"at least {MIN_TRACKS_PER_LINK} tracks on every link (its own two-view motion)",
+            "effect": "paper and opencv refuse these inputs; ba initializes such links through their joints",
+            "fatal": False})
+    own_motion = np.array([k >= MIN_TRACKS_PER_LINK for k in tracks_per_link]) if through_joints \
+        else np.ones(len(names), bool)
     for i, name in enumerate(names):
         if links[i]["frames_without"] and tracks_per_link[i] >= MIN_TRACKS_PER_LINK:
             too_few.append({
@@ -128,7 +140,7 @@ def summarize(observations: Observations, tree: KinematicTree | None = None, *, 
                 "fatal": False})
     if shared_link is not None and n_frames >= 2 and names:
         others = np.arange(n_frames) != ref_row
-        weak = others & np.any(shared_link < MIN_POINTS, axis=1)
+        weak = others & np.any(shared_link[:, own_motion] < MIN_POINTS, axis=1)
         if np.any(weak):
             fatal = not np.any(others & ~weak)
             too_few.append({
