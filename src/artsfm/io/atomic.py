@@ -7,7 +7,7 @@ import secrets
 from collections.abc import Iterator
 from contextlib import contextmanager, suppress
 from pathlib import Path
-from typing import TextIO
+from typing import IO, TextIO
 
 
 @contextmanager
@@ -20,13 +20,20 @@ def atomic_open(path) -> Iterator[TextIO]:
     one file system, which is atomic); it is flushed to disk and then renamed over ``path``. If the
     block raises, the temporary file is removed and an existing ``path`` is left untouched.
     """
+    with _beside(path, "w", encoding="utf-8", newline="") as f:
+        yield f
+
+
+@contextmanager
+def _beside(path, mode: str, **open_args) -> Iterator[IO]:
+    """A temporary file next to ``path``, renamed over it once the block succeeds (see above)."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.{secrets.token_hex(6)}.tmp")
     # os.open with mode 0o666 lets the umask decide the permissions, as for a plain open();
     # tempfile.mkstemp would leave the result readable by its owner only.
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
     try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
+        with os.fdopen(fd, mode, **open_args) as f:
             yield f
             f.flush()
             os.fsync(f.fileno())
@@ -44,17 +51,6 @@ def write_text_atomic(path, text: str) -> None:
 
 
 def write_bytes_atomic(path, data: bytes) -> None:
-    """Write ``data`` to ``path`` so that it appears whole or not at all (temporary file in the
-    same directory, then a rename; an existing ``path`` survives a failed write)."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{secrets.token_hex(6)}.tmp")
-    try:
-        with open(tmp, "xb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
+    """Write ``data`` to ``path`` so that it appears whole or not at all (as :func:`atomic_open`)."""
+    with _beside(path, "wb") as f:
+        f.write(data)
