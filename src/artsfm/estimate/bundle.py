@@ -138,7 +138,9 @@ def _dof_factor(layout: Layout, n_observations: int) -> float:
 
 def _usable_start(name, init, observations, camera, tree, attempts):
     """(name, _Start) of an initial Result, or None with the reason appended to ``attempts``."""
-    if not init.ok or not np.isfinite(init.joint_point[1:]).all() or len(init.point_tracks) == 0:
+    # a joint the start reports undetermined (with its reason) stays so; one without is a hole
+    holes = [i for i in tree.joints if not np.isfinite(init.joint_point[i]).all() and init.joint_reason[i] is None]
+    if not init.ok or holes or len(init.point_tracks) == 0:
         attempts.append((name, None, init.message or "no joint points or 3D points to start from"))
         return None
     return name, _prepare(init, observations, camera, tree)
@@ -224,9 +226,12 @@ def _prepare(init: Result, observations: Observations, camera: Camera, tree: Kin
 
     angle_range = np.ptp(state.angles[initialized], axis=0)
     free_joints = np.arange(len(tree)) > 0
-    reasons = [None] * len(tree)
+    reasons = list(init.joint_reason)
     for i in tree.joints:
-        if angle_range[i] < MIN_JOINT_RANGE:
+        if reasons[i] is not None:
+            free_joints[i] = False
+            state.angles[:, i] = 0.0
+        elif angle_range[i] < MIN_JOINT_RANGE:
             free_joints[i] = False
             reasons[i] = f"the joint turns by {np.degrees(angle_range[i]):.2f} deg over the sequence; its axis is not determined"
             state.angles[:, i] = 0.0

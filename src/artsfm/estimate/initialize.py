@@ -213,8 +213,11 @@ def initializations(observations: Observations, camera: Camera, tree: KinematicT
         name = f"closed-form, rigid links (mirror images {k + 1} of {len(choices)})"
         hypotheses.append((name, replace(two_view, rotation=rotation, ok=ok)))
     hypotheses.append(("closed-form, two-view motions", two_view))
+    # The linear steps are least squares: they get only what the links' rigid fits hold (gross
+    # outliers and wrongly labelled tracks would put every start far from the basin).
+    fit_rays = rays if candidates.inlier is None else np.where(candidates.inlier[..., None], rays, np.nan)
     return [result for name, motions in hypotheses
-            for result in _closed_form(name, motions, tree, frames, ref, rays, track_link, observations.track_ids,
+            for result in _closed_form(name, motions, tree, frames, ref, fit_rays, track_link, observations.track_ids,
                                        noise, camera.pixel_scale)]
 
 
