@@ -298,7 +298,6 @@ def true_motions(scene) -> LinkMotions:
         rotation=poses[..., :3, :3], translation=np.divide(t, norm, out=np.zeros_like(t), where=norm > 0),
         ok=np.ones((n_frames, n_links), bool), common=np.full((n_frames, n_links), 10),
         reason=np.full((n_frames, n_links), "", dtype=object), noise=np.zeros((n_frames, n_links)),
-        inlier=np.ones((n_frames, len(scene.observations.track_ids)), bool),
     )
 
 

@@ -21,8 +21,6 @@ class LinkMotions:
     ok: (F, L) bool; common: (F, L) number of tracks seen in both frames
     reason: (F, L) why a motion failed ("" where ok)
     noise: (F, L) image noise estimated from the fit, normalized units (NaN where unknown)
-    inlier: (F, P) bool, the observation fits its link's motion from the reference frame (in
-        the reference frame: the track fits in at least half of the motions that use it)
     """
 
     rotation: np.ndarray
@@ -31,7 +29,6 @@ class LinkMotions:
     common: np.ndarray
     reason: np.ndarray
     noise: np.ndarray
-    inlier: np.ndarray
 
 
 def per_link_motions(rays, track_link, n_links: int, ref: int, threshold: float) -> LinkMotions:
@@ -48,7 +45,6 @@ def per_link_motions(rays, track_link, n_links: int, ref: int, threshold: float)
     reason = np.full((n_frames, n_links), "", dtype=object)
     noise = np.full((n_frames, n_links), np.nan)
     seen = np.all(np.isfinite(rays), axis=-1)
-    inlier = np.zeros(seen.shape, bool)
     rotation[ref] = np.eye(3)
     ok[ref] = True
     for f in range(n_frames):
@@ -61,15 +57,10 @@ def per_link_motions(rays, track_link, n_links: int, ref: int, threshold: float)
             ok[f, link] = motion.ok
             reason[f, link] = motion.reason
             noise[f, link] = motion.noise
-            # a failed fit judges nothing: its observations stay usable
-            inlier[f, np.nonzero(both)[0]] = motion.inliers if motion.ok else True
             if motion.ok:
                 rotation[f, link] = motion.rotation
                 translation[f, link] = motion.translation
-    tried = np.where(seen[ref], seen.sum(axis=0) - 1, 0)
-    inlier[ref] = seen[ref] & (inlier.sum(axis=0) >= 0.5 * np.maximum(tried, 1))
-    inlier |= seen & ~seen[ref]  # tracks the reference frame does not see were never judged
-    return LinkMotions(rotation, translation, ok, common, reason, noise, inlier)
+    return LinkMotions(rotation, translation, ok, common, reason, noise)
 
 
 def mean_rotation_axis(rotations) -> np.ndarray | None:
