@@ -1,12 +1,14 @@
 """Articulated bundle adjustment: maximum likelihood over all frames at once (``--method ba``).
 
-1. Initial values in closed form over all frames (:mod:`.initialize`): both mirror images of
-   the links' rigid reconstructions are adjusted and the lower cost wins; the two-view start
-   and the paper's method (:mod:`.paper`) are tried where neither lands near the tracks.
+1. Initial values in closed form over all frames (:mod:`.initialize`): the mirror-image
+   hypotheses of the links' rigid reconstructions and the two-view start each get a short
+   robust adjustment, the best two a full one; the paper's method (:mod:`.paper`) is the start
+   tried where none of them lands near the tracks. The lowest robust cost wins.
 2. Robust refinement: Levenberg-Marquardt on the reprojection error in pixels with a Cauchy loss
-   whose scale is the noise estimated from the residuals (median absolute deviation).
-3. Outliers: observations beyond the 99% quantile of the noise, and tracks with most of their
-   observations outliers (a track labelled with the wrong link), are reported and left out.
+   whose scale, the noise of the inliers (:func:`.robust.inlier_scale`), shrinks round by round;
+   after each round every track is scored on every link (:mod:`.track_labels`): wrong labels
+   are moved to the link that explains them, tracks no link explains are left out.
+3. Outliers: observations beyond the 99.9% quantile of the noise are reported and left out.
 4. Maximum likelihood: plain least squares on the inliers, which for Gaussian noise is efficient.
 5. Uncertainty: the covariance of the solution, sigma^2 (J^T J)^-1 with sigma estimated from the
    residuals, in the gauge of the reference frame (identity) and the mean point depth.
