@@ -152,3 +152,19 @@ def test_a_joint_that_never_moves_is_reported_undetermined():
     assert np.isnan(result.joint_axis[2]).all()
     assert "not determined" in result.joint_reason[2]
     assert np.isfinite(result.joint_axis[1]).all()
+
+
+def test_an_angle_no_inlier_observation_holds_is_nan_and_listed():
+    """Frames where no track of link2 is seen: its joint's angle there is NaN, never a guess,
+    and diagnostics.angles_not_observed says which frames."""
+    sc = simulate_scene(SceneConfig(n_links=3, points_per_link=8, n_frames=10, noise_px=0.5), 4)
+    obs = sc.observations
+    link2 = np.array([obs.track_links[t] == "link2" for t in obs.track])
+    keep = ~(link2 & np.isin(obs.frame, [5, 6, 7]))
+    from artsfm.observations import Observations
+    cut = Observations(obs.frame[keep], obs.track[keep], obs.uv[keep], obs.track_ids, obs.track_links)
+    result, _ = bundle.adjust(sc.truth, cut, sc.camera, sc.tree)
+    j = result.tree.index("link2")
+    rows = np.isin(result.frames, [5, 6, 7])
+    assert np.isnan(result.angles[rows, j]).all() and np.isfinite(result.angles[~rows, j]).all()
+    assert result.diagnostics["angles_not_observed"] == {"link2": [5, 6, 7]}

@@ -324,6 +324,7 @@ def _adjust(start: _Start, observations: Observations, options: BundleOptions):
                             "to": tree.names[track_link[t]]}
                            for t in np.nonzero(track_link != start.track_link)[0]],
         inlier_observations=int(inlier.sum()),
+        angles_not_observed=_angles_not_observed(observable, solved, layout.free_joints, frames, tree),
         per_link_noise_px=init.diagnostics.get("per_link_noise_px", np.nan),
         iterations=iterations, converged=bool(sol.converged),
     )
@@ -396,6 +397,13 @@ def _observation_ids(observations: Observations, rows) -> list:
     rows = np.asarray(rows, dtype=np.int64)
     rows = rows[np.lexsort((observations.track[rows], observations.frame[rows]))]
     return [[int(observations.frame[k]), observations.track_ids[observations.track[k]]] for k in rows]
+
+
+def _angles_not_observed(observable, solved, free_joints, frames, tree) -> dict:
+    """{joint (child link name): [frames]} where a determined joint's angle is left NaN: no
+    inlier observation of a link it moves in that frame (missing, or all rejected as outliers)."""
+    missing = solved[:, None] & ~observable & free_joints[None, :]
+    return {tree.names[i]: [int(f) for f in frames[missing[:, i]]] for i in tree.joints if missing[:, i].any()}
 
 
 def _receding(state: State, candidates, factor: float = 20.0) -> np.ndarray:
