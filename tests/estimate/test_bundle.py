@@ -161,7 +161,6 @@ def test_an_angle_no_inlier_observation_holds_is_nan_and_listed():
     obs = sc.observations
     link2 = np.array([obs.track_links[t] == "link2" for t in obs.track])
     keep = ~(link2 & np.isin(obs.frame, [5, 6, 7]))
-    from artsfm.observations import Observations
     cut = Observations(obs.frame[keep], obs.track[keep], obs.uv[keep], obs.track_ids, obs.track_links)
     result, _ = bundle.adjust(sc.truth, cut, sc.camera, sc.tree)
     j = result.tree.index("link2")
