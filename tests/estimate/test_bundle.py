@@ -11,6 +11,7 @@ from artsfm.estimate.paper import reconstruct_paper
 from artsfm.evaluate import evaluate
 from artsfm.geometry import so3
 from artsfm.model import KinematicTree
+from artsfm.observations import Observations
 from artsfm.simulate import SceneConfig, simulate_paper, simulate_scene
 
 
