@@ -135,7 +135,6 @@ def test_a_joint_that_never_moves_is_reported_undetermined():
     frozen = truth.angles.copy()
     frozen[:, 2] = 0.0
     # re-render the observations with the last joint frozen
-    from artsfm.observations import Observations
 
     still = replace(truth, angles=frozen)
     poses = still.link_poses()
