@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from artsfm import io
 from artsfm.camera import Camera
 from artsfm.cli import main
 from artsfm.errors import InputError
@@ -375,6 +376,10 @@ def test_demo_shows_overlays_on_synthetic_frames(tmp_path):
     assert len(list(overlays.glob("frame_*.png"))) == 10 and (overlays / "overlays.gif").is_file()
     assert "Overlays on the video frames" in (tmp_path / "demo" / "figures" / "index.html").read_text("utf-8")
     assert "overlays: 10 frames drawn" in done.stderr
+    # ba is shown (the default) and, with --compare (the default), all three methods side by side
+    assert io.read_result(tmp_path / "demo" / "result.json").diagnostics["method"] == "ba"
+    table = done.stdout[done.stdout.index("All methods on the same tracks"):]
+    assert all(f"│ {name} " in table for name in ("paper", "ba", "opencv"))
 
 
 def test_marker_frames_are_dots_at_the_positions(tmp_path):
