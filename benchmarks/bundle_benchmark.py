@@ -36,7 +36,6 @@ import argparse
 import datetime
 import multiprocessing
 import platform
-import re
 import shlex
 import subprocess
 import sys
@@ -44,6 +43,9 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_common import commit, fmt, stat, write_section  # noqa: E402
 
 SECTION = "## Bundle adjustment: Monte Carlo against the Cramer-Rao bound, the paper method and the per-link OpenCV baseline"
 SECTION_PREFIX = "## Bundle adjustment"
@@ -199,18 +201,8 @@ def run_trial(job: tuple) -> dict:
 # Summaries
 
 
-def _stat(values, how) -> float:
-    values = np.asarray(values, dtype=np.float64)
-    values = values[np.isfinite(values)]
-    return float(how(values)) if len(values) else np.nan
-
-
 def _rms(values) -> float:
-    return _stat(values, lambda v: np.sqrt(np.mean(v**2)))
-
-
-def _fmt(x, digits=2) -> str:
-    return "n/a" if x is None or not np.isfinite(x) else f"{x:.{digits}f}"
+    return stat(values, lambda v: np.sqrt(np.mean(v**2)))
 
 
 def summarize(rows: list[dict], scenarios) -> dict:
@@ -246,15 +238,15 @@ def summarize(rows: list[dict], scenarios) -> dict:
                 "simulated": sum(1 for r in mine if r["cause"] != "scene not simulated"),
                 "with_angles": int(np.sum(np.isfinite(rmse))), "gross": gross,
                 "causes": causes, "messages": messages, "notes": notes,
-                "rmse_median": _stat(rmse, np.median), "rmse_mean": _stat(rmse, np.mean),
-                "axis_median": _stat(col["axis_error_deg"], np.median),
-                "crb_median": _stat(crb, np.median), "crb_axis_median": _stat(col["crb_axis_deg"], np.median),
+                "rmse_median": stat(rmse, np.median), "rmse_mean": stat(rmse, np.mean),
+                "axis_median": stat(col["axis_error_deg"], np.median),
+                "crb_median": stat(crb, np.median), "crb_axis_median": stat(col["crb_axis_deg"], np.median),
                 "ratio_rms": _rms(rmse[has]) / _rms(crb[has]) if has.any() else np.nan,
                 "ratio_rms_good": (_rms(rmse[has & (rmse <= GROSS_FACTOR * crb)])
                                    / _rms(crb[has & (rmse <= GROSS_FACTOR * crb)])) if (has & (rmse <= GROSS_FACTOR * crb)).any() else np.nan,
-                "ratio_median": _stat(rmse[has] / crb[has], np.median),
-                "time_median": _stat(col["time_s"], np.median), "cpu_median": _stat(col["cpu_s"], np.median),
-                "iter_median": _stat(col["iterations"], np.median),
+                "ratio_median": stat(rmse[has] / crb[has], np.median),
+                "time_median": stat(col["time_s"], np.median), "cpu_median": stat(col["cpu_s"], np.median),
+                "iter_median": stat(col["iterations"], np.median),
                 "inside": inside / n_sigma if n_sigma else np.nan, "n_sigma": n_sigma,
                 "inside_good": inside_good / n_sigma_good if n_sigma_good else np.nan,
                 "n_sigma_good": n_sigma_good,
@@ -272,10 +264,10 @@ def main_table(summary: dict) -> str:
     for (name, method), s in summary.items():
         lines.append(
             f"| {name} | {method} | {s['success']}/{s['trials']} ({100.0 * s['success'] / max(s['trials'], 1):.1f}%) "
-            f"| {s['gross']}/{s['with_angles']} | {_fmt(s['rmse_median'], 3)} / {_fmt(s['rmse_mean'], 3)} "
-            f"| {_fmt(s['axis_median'], 3)} | {_fmt(s['crb_median'], 3)} | {_fmt(s['crb_axis_median'], 3)} "
-            f"| {_fmt(s['ratio_rms'], 3)} / {_fmt(s['ratio_rms_good'], 3)} | {_fmt(s['ratio_median'], 3)} "
-            f"| {_fmt(s['time_median'], 3)} / {_fmt(s['cpu_median'], 3)} | {_fmt(s['iter_median'], 0)} |")
+            f"| {s['gross']}/{s['with_angles']} | {fmt(s['rmse_median'], 3)} / {fmt(s['rmse_mean'], 3)} "
+            f"| {fmt(s['axis_median'], 3)} | {fmt(s['crb_median'], 3)} | {fmt(s['crb_axis_median'], 3)} "
+            f"| {fmt(s['ratio_rms'], 3)} / {fmt(s['ratio_rms_good'], 3)} | {fmt(s['ratio_median'], 3)} "
+            f"| {fmt(s['time_median'], 3)} / {fmt(s['cpu_median'], 3)} | {fmt(s['iter_median'], 0)} |")
     return "\n".join(lines)
 
 
@@ -297,7 +289,7 @@ def target_table(summary: dict, scenarios) -> str:
             continue
         ba = summary[name, "ba"]
         target = SCENARIOS[name][2]
-        cells = [name, _fmt(ba["ratio_rms"], 3), f"<= {target:g}",
+        cells = [name, fmt(ba["ratio_rms"], 3), f"<= {target:g}",
                  "yes" if ba["ratio_rms"] <= target else "no",
                  f"{100.0 * ba['success'] / max(ba['trials'], 1):.1f}%"]
         for other in ("paper", "opencv"):
@@ -308,9 +300,9 @@ def target_table(summary: dict, scenarios) -> str:
             x, y = _paired(ba, summary[name, other])
             if other == "paper":
                 cells.append(f"{int(np.sum(x <= y))}/{len(x)}" if len(x) else "n/a (paper has no angles)")
-            cells.append(f"{_fmt(float(np.median(y / x)), 2)} ({len(x)} trials)" if len(x) else "n/a")
-        cells.append(f"{_fmt(100.0 * ba['inside'], 1)}% of {ba['n_sigma']} / "
-                     f"{_fmt(100.0 * ba['inside_good'], 1)}% of {ba['n_sigma_good']}")
+            cells.append(f"{fmt(float(np.median(y / x)), 2)} ({len(x)} trials)" if len(x) else "n/a")
+        cells.append(f"{fmt(100.0 * ba['inside'], 1)}% of {ba['n_sigma']} / "
+                     f"{fmt(100.0 * ba['inside_good'], 1)}% of {ba['n_sigma_good']}")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -343,15 +335,15 @@ def speed_table(rows: list[dict]):
         if not mine:
             continue
         ok = [r for r in mine if r["cause"] is None]
-        wall = _stat([r["time_s"] for r in mine], np.median)
-        cpu = _stat([r["cpu_s"] for r in mine], np.median)
-        init = _stat([r["init_cpu_s"] for r in mine], np.median)
+        wall = stat([r["time_s"] for r in mine], np.median)
+        cpu = stat([r["cpu_s"] for r in mine], np.median)
+        init = stat([r["init_cpu_s"] for r in mine], np.median)
         inits = sorted({str(r.get("initialization")) for r in mine if r.get("initialization")})
-        per_iter = _stat([(r["cpu_s"] - r["init_cpu_s"]) / r["iterations"] for r in mine
+        per_iter = stat([(r["cpu_s"] - r["init_cpu_s"]) / r["iterations"] for r in mine
                           if r["iterations"] and np.isfinite(r["iterations"])], np.median)
         lines.append(f"| {label} | {int(np.median([r['n_obs'] for r in mine]))} | {len(mine)} | {len(ok)} "
-                     f"| {_fmt(wall, 3)} | {_fmt(cpu, 3)} | {_fmt(init, 3)} "
-                     f"| {_fmt(_stat([r['iterations'] for r in mine], np.median), 0)} | {_fmt(per_iter, 4)} "
+                     f"| {fmt(wall, 3)} | {fmt(cpu, 3)} | {fmt(init, 3)} "
+                     f"| {fmt(stat([r['iterations'] for r in mine], np.median), 0)} | {fmt(per_iter, 4)} "
                      f"| {', '.join(inits) or 'n/a'} |")
         if key != "small":
             points.append((frames, wall, cpu, init))
@@ -390,17 +382,6 @@ def plot_scaling(points, path: Path) -> str:
 # RESULTS.md
 
 
-def _commit() -> str:
-    try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                             cwd=Path(__file__).resolve().parent, check=True)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "src"], capture_output=True,
-                               text=True, cwd=Path(__file__).resolve().parent, check=True).stdout.strip()
-        return out.stdout.strip() + (" (with uncommitted changes under src/)" if dirty else "")
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
 def _code_note(start: str, end: str) -> str:
     """The commit the run measured; the workers import the package once, at their first trial, so
     the code is that of the start even when commits land during the run."""
@@ -416,15 +397,6 @@ def _code_note(start: str, end: str) -> str:
         return f"{start} (commits during the run changed nothing under src/)"
     return (f"{start} (the workers' code; commits during the run, up to {end}, changed "
             f"{', '.join(changed)}, which the workers had already imported)")
-
-
-def write_section(path: Path, text: str) -> None:
-    """Replace this benchmark's section (the one whose heading starts with SECTION_PREFIX)."""
-    old = path.read_text() if path.exists() else "# artsfm benchmark results\n"
-    pattern = re.compile(rf"^{re.escape(SECTION_PREFIX)}[^\n]*\n.*?(?=^## |\Z)", re.S | re.M)
-    new = (pattern.sub(lambda _: text, old, count=1) if pattern.search(old)
-           else old.rstrip("\n") + "\n\n" + text)
-    path.write_text(new)
 
 
 def section(args, scenarios, tables: dict, elapsed_s: float, load, code: str) -> str:
@@ -542,14 +514,14 @@ def main(argv=None) -> int:
                 jobs.append(("mc", name, method, args.seed + i))
     start = time.perf_counter()
     rows = []
-    commit_start = _commit()
+    commit_start = commit()
     with multiprocessing.Pool(args.workers) as pool:
         for k, row in enumerate(pool.imap_unordered(run_trial, jobs, chunksize=1), 1):
             rows.append(row)
             if k % 50 == 0 or k == len(jobs):
                 print(f"  {k}/{len(jobs)} reconstructions, {time.perf_counter() - start:.0f} s", file=sys.stderr, flush=True)
     elapsed = time.perf_counter() - start
-    code = _code_note(commit_start, _commit())
+    code = _code_note(commit_start, commit())
     if args.json:
         import json
 
@@ -562,7 +534,7 @@ def main(argv=None) -> int:
               "failures": failure_lines(summary), "speed": speed, "slope": slope}
     print(tables["main"], tables["targets"], tables["failures"], tables["speed"], tables["slope"], sep="\n\n")
     if str(args.out) != "-":
-        write_section(args.out, section(args, scenarios, tables, elapsed, os.getloadavg(), code))
+        write_section(args.out, SECTION_PREFIX, section(args, scenarios, tables, elapsed, os.getloadavg(), code))
     return 0
 
 

@@ -30,14 +30,15 @@ import argparse
 import datetime
 import multiprocessing
 import platform
-import re
 import shlex
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_common import commit, fmt, stat, write_section  # noqa: E402
 
 SECTION = "## Paper protocol (Sec. 6.1): paper method, bundle adjustment and the per-link OpenCV baseline"
 FAILURE_RMSE_DEG = 10.0
@@ -106,16 +107,6 @@ def run_trial(job: tuple[str, str, int]) -> dict:
     return row
 
 
-def _stat(values, how) -> float:
-    values = np.asarray(values, dtype=np.float64)
-    values = values[np.isfinite(values)]
-    return float(how(values)) if len(values) else np.nan
-
-
-def _fmt(x, digits=2) -> str:
-    return "n/a" if not np.isfinite(x) else f"{x:.{digits}f}"
-
-
 def summarize(rows: list[dict]) -> dict:
     """Per (scenario, method): counts, failure causes and error statistics."""
     out = {}
@@ -133,14 +124,14 @@ def summarize(rows: list[dict]) -> dict:
                 "failures": sum(causes.values()),
                 "causes": causes,
                 "with_angles": int(np.sum(np.isfinite(col["angle_rmse_deg"]))),
-                "rmse_median": _stat(col["angle_rmse_deg"], np.median),
-                "rmse_mean": _stat(col["angle_rmse_deg"], np.mean),
-                "axis_median": _stat(col["axis_error_deg"], np.median),
-                "line_median": _stat(col["line_distance"], np.median),
+                "rmse_median": stat(col["angle_rmse_deg"], np.median),
+                "rmse_mean": stat(col["angle_rmse_deg"], np.mean),
+                "axis_median": stat(col["axis_error_deg"], np.median),
+                "line_median": stat(col["line_distance"], np.median),
                 "line_count": int(np.sum(np.isfinite(col["line_distance"]))),
-                "base_rot_median": _stat(col["base_rotation_deg"], np.median),
-                "time_median": _stat(col["time_s"], np.median),
-                "cpu_median": _stat(col["cpu_s"], np.median),
+                "base_rot_median": stat(col["base_rotation_deg"], np.median),
+                "time_median": stat(col["time_s"], np.median),
+                "cpu_median": stat(col["cpu_s"], np.median),
             }
     return out
 
@@ -152,13 +143,13 @@ def markdown_table(summary: dict) -> str:
     lines = [head, "|" + "---|" * 9]
     for (scenario, method), s in summary.items():
         causes = ", ".join(f"{k}: {v}" for k, v in sorted(s["causes"].items())) or "none"
-        line = _fmt(s["line_median"], 3)
+        line = fmt(s["line_median"], 3)
         if s["line_count"] and s["line_count"] < s["with_angles"]:
             line += f" ({s['line_count']} of {s['with_angles']} trials)"
         lines.append(
             f"| {scenario} | {method} | {s['failures']}/{s['trials']} ({100.0 * s['failures'] / max(s['trials'], 1):.0f}%) "
-            f"| {_fmt(s['rmse_median'])} / {_fmt(s['rmse_mean'])} | {_fmt(s['axis_median'])} | {line} "
-            f"| {_fmt(s['base_rot_median'])} | {_fmt(s['time_median'], 3)} / {_fmt(s['cpu_median'], 3)} | {causes} |"
+            f"| {fmt(s['rmse_median'])} / {fmt(s['rmse_mean'])} | {fmt(s['axis_median'])} | {line} "
+            f"| {fmt(s['base_rot_median'])} | {fmt(s['time_median'], 3)} / {fmt(s['cpu_median'], 3)} | {causes} |"
         )
     lines += ["", "| scen. | paper / baseline angle RMSE, median (mean) | ba / baseline, median (mean) "
               "| ba / paper, median (mean) |", "|---|---|---|---|"]
@@ -166,19 +157,10 @@ def markdown_table(summary: dict) -> str:
         p, a, b = (summary[scenario, m] for m in ("paper", "ba", "opencv-per-link"))
 
         def ratio(x, y):
-            return f"{_fmt(x['rmse_median'] / y['rmse_median'], 3)} ({_fmt(x['rmse_mean'] / y['rmse_mean'], 3)})"
+            return f"{fmt(x['rmse_median'] / y['rmse_median'], 3)} ({fmt(x['rmse_mean'] / y['rmse_mean'], 3)})"
 
         lines.append(f"| {scenario} | {ratio(p, b)} | {ratio(a, b)} | {ratio(a, p)} |")
     return "\n".join(lines)
-
-
-def _commit() -> str:
-    try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                             cwd=Path(__file__).resolve().parent, check=True)
-        return out.stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def section(table: str, args, elapsed_s: float, load: tuple[float, float, float]) -> str:
@@ -189,7 +171,7 @@ def section(table: str, args, elapsed_s: float, load: tuple[float, float, float]
     return f"""{SECTION}
 
 Command: `{command}`
-Date: {datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")}; commit {_commit()}
+Date: {datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")}; commit {commit()}
 Machine: {platform.machine()}, {os.cpu_count()} cores, {args.workers} worker processes, Python
 {platform.python_version()}, NumPy {np.__version__}, OpenCV {cv2.__version__}; wall time {elapsed_s:.0f} s;
 load average {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} (1 / 5 / 15 min) at the end. Wall times grow when
@@ -212,14 +194,6 @@ depth, after the one least-squares scale), times are those of one reconstruction
 """
 
 
-def write_section(path: Path, text: str) -> None:
-    """Replace this benchmark's section of the results file (create the file if needed)."""
-    old = path.read_text() if path.exists() else "# artsfm benchmark results\n"
-    pattern = re.compile(rf"^{re.escape(SECTION)}\n.*?(?=^## |\Z)", re.S | re.M)
-    new = pattern.sub(lambda _: text, old) if pattern.search(old) else old.rstrip("\n") + "\n\n" + text
-    path.write_text(new)
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--trials", type=int, default=100, help="seeded trials per scenario")
@@ -236,7 +210,7 @@ def main(argv=None) -> int:
     elapsed = time.perf_counter() - start
     table = markdown_table(summarize(rows))
     print(table)
-    write_section(args.out, section(table, args, elapsed, os.getloadavg()))
+    write_section(args.out, SECTION, section(table, args, elapsed, os.getloadavg()))
     return 0
 
 

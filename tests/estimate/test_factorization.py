@@ -53,7 +53,7 @@ def test_missing_observations_are_filled_by_the_rank_four_fit():
     truth = rot @ rot[0].T
     best = min(np.max(np.linalg.norm(so3.log(np.swapaxes(truth, -1, -2) @ _relative(m.cam_from_object)), axis=-1))
                for m in pair)
-    assert best < 2e-3  # the filled entries converge linearly; exact up to that
+    assert best < 1e-4
 
 
 def test_too_little_data_gives_none():
