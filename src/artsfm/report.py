@@ -342,16 +342,19 @@ def _format_number(x, unit: str = "") -> str:
 
 def write_figures(result: Result, observations: Observations, camera: Camera, out_dir,
                   truth: Result | None = None, *,
-                  progress: Callable[[str, float | None], None] | None = None) -> list[Path]:
+                  progress: Callable[[str, float | None], None] | None = None,
+                  residuals: Residuals | None = None) -> list[Path]:
     """Write structure.png, angles.png and residuals.png into ``out_dir`` (created if needed).
 
     truth: a truth result (same schema) to draw beside / over the estimate.
+    residuals: the result's reprojection residuals, if the caller has them already.
     progress: called as ``progress("figures", fraction done)`` after each figure.
     Returns the paths written, in that order.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    residuals = reprojection_residuals(result, observations, camera)
+    if residuals is None:
+        residuals = reprojection_residuals(result, observations, camera)
     # Drawn one at a time (not all built first), so that progress follows the work.
     figures = {
         "structure.png": lambda: structure_figure(result, truth),

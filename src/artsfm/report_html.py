@@ -87,7 +87,8 @@ def write_html_report(result: Result, observations: Observations, camera: Camera
     residuals = figures = None
     if result.ok:
         residuals = reprojection_residuals(result, observations, camera)
-        figures = write_figures(result, observations, camera, out_dir, truth=truth, progress=progress)
+        figures = write_figures(result, observations, camera, out_dir, truth=truth, progress=progress,
+                                residuals=residuals)
     if progress is not None:
         progress("page", None)
     page = render_html(result, residuals, figures or [], truth=truth, overlays=overlays, page_dir=out_dir)

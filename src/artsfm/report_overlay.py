@@ -204,7 +204,7 @@ class _Marks:
         solved = np.isin(observations.frame, result.frames)
         self.obs_frame = observations.frame[solved].astype(np.int64)
         self.observed = np.asarray(observations.uv, np.float64)[solved]
-        self.link = self._links(observations)[observations.track[solved]]
+        self.link = result.tree.link_indices(observations.track_links)[observations.track[solved]]
         # reprojection_residuals keeps the explained rows in observation order: place them back.
         point = _point_index_of_tracks(result.point_tracks, observations.track_ids)[observations.track]
         explained = np.flatnonzero((point >= 0) & solved)
@@ -221,11 +221,6 @@ class _Marks:
         self.rmse = dict(zip(residuals.frames.tolist(), residuals.rmse_per_frame().tolist()))
         self.poses = result.link_poses()
         self._skeleton_points()
-
-    def _links(self, observations: Observations) -> np.ndarray:
-        """(T,) link index of each track's label in the result's tree, -1 if none."""
-        index = {name: i for i, name in enumerate(self.names)}
-        return np.array([index.get(name, -1) for name in observations.track_links], dtype=np.int64)
 
     def _skeleton_points(self) -> None:
         """Skeleton nodes, leaf ends and axis ends in reference coordinates, (L, 3) each."""

@@ -364,7 +364,7 @@ def _robust_rounds(start: _Start, state: State, layout: Layout, observed: Observ
         scale *= _dof_factor(problem.layout, n_inliers)
         changed = False
         if round_ < options.robust_rounds - 1:
-            scores = track_labels.link_scores(state.cam_from_ref_link(tree), state.xyz, given, observed.frame,
+            scores = track_labels.link_scores(state.cam_from_ref_link(tree), state.xyz, observed.frame,
                                               observed.track, observed.x, observed.whiten, n_tracks, scale)
             new_link, new_bad, new_held = track_labels.decide(scores, given)
             new_bad &= layout.free_points

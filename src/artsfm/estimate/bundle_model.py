@@ -168,13 +168,6 @@ def projection_jacobian(state: State, tree, obs, whiten):
     return r, j_y, y, g
 
 
-def _cross(a, b) -> np.ndarray:
-    """cross(a, b) over broadcast leading axes (..., 3); np.cross is slower on small last axes."""
-    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
-    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
-
-
 def _joint_lines(state: State, tree, g):
     """(F, N, 3) axis and (F, N, 3) point of every joint's line in every frame's camera."""
     joints = np.arange(1, len(tree))
@@ -210,11 +203,11 @@ def _joint_twists(state: State, tree, g, joints) -> np.ndarray:
     twists = np.zeros((n_frames, n_joints + 4 * k, 6))
     # a turn about the line (axis n, point q): dY = n x (Y - q) = n x Y + q x n
     twists[:, :n_joints, :3] = axis_now
-    twists[:, :n_joints, 3:] = _cross(point_now, axis_now)
+    twists[:, :n_joints, 3:] = so3.cross(point_now, axis_now)
     line = twists[:, n_joints:].reshape(n_frames, k, 4, 6)
     q = point_now[:, joints - 1, None, :]  # (F, K, 1, 3)
     line[:, :, :2, :3] = m_axis
-    line[:, :, :2, 3:] = _cross(q, m_axis)
+    line[:, :, :2, 3:] = so3.cross(q, m_axis)
     line[:, :, 2:, 3:] = m_point
     return np.swapaxes(twists, 1, 2)
 
@@ -242,12 +235,12 @@ def parameter_jacobians(state: State, layout: Layout, frame, link, j_y, y, g, jo
         out = np.empty((n, 2, fs + nj + 3))
     j_frame, j_joint, j_point = out[:, :, :fs], out[:, :, fs:fs + nj], out[:, :, -3:]
     # R <- exp(omega) R about the pivot c: dY = omega x (Y - c), and u.(omega x l) = omega.(l x u)
-    j_frame[:, :, 0:3] = _cross((y - frame_pivots(state, layout)[frame])[:, None, :], j_y)
+    j_frame[:, :, 0:3] = so3.cross((y - frame_pivots(state, layout)[frame])[:, None, :], j_y)
     j_frame[:, :, 3:6] = j_y
     # Each joint parameter moves every point of a frame by one twist, dY = omega x Y + v, so
     # its column is u.(omega x Y + v) = (Y x u).omega + u.v with u a row of dr/dY: one
     # (2 n_f, 6) x (6, columns) product per frame instead of per-observation cross products.
-    wu = np.concatenate([_cross(y[:, None, :], j_y), j_y], axis=2).reshape(2 * n, 6)
+    wu = np.concatenate([so3.cross(y[:, None, :], j_y), j_y], axis=2).reshape(2 * n, 6)
     twists = _joint_twists(state, tree, g, joints)
     rows = out.reshape(2 * n, -1)
     bounds = 2 * np.searchsorted(frame, np.arange(len(g) + 1))

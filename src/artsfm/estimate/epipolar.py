@@ -4,12 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-
-def _cross(x, y):
-    """Row-wise cross product of (m, 3) arrays (np.cross costs more than the products here)."""
-    return np.column_stack([x[:, 1] * y[:, 2] - x[:, 2] * y[:, 1],
-                            x[:, 2] * y[:, 0] - x[:, 0] * y[:, 2],
-                            x[:, 0] * y[:, 1] - x[:, 1] * y[:, 0]])
+from ..geometry import so3
 
 
 def sampson(rot, trans, rays_a, rays_b):
@@ -25,8 +20,8 @@ def sampson(rot, trans, rays_a, rays_b):
     one_motion = np.ndim(rot) == 2
     trans = np.broadcast_to(trans, (len(rays_a), 3))
     a = rays_a @ rot.T if one_motion else np.einsum("mij,mj->mi", rot, rays_a)
-    u = _cross(trans, a)  # E P
-    b = _cross(rays_b, trans)
+    u = so3.cross(trans, a)  # E P
+    b = so3.cross(rays_b, trans)
     w = b @ rot if one_motion else np.einsum("mji,mj->mi", rot, b)  # E^T P'
     r = np.einsum("mi,mi->m", rays_b, u)
     s = np.sqrt(u[:, 0] ** 2 + u[:, 1] ** 2 + w[:, 0] ** 2 + w[:, 1] ** 2)
@@ -34,13 +29,13 @@ def sampson(rot, trans, rays_a, rays_b):
     ta = np.einsum("mi,mi->m", trans, a)
     pa = np.einsum("mi,mi->m", rays_b, a)
     dr_omega = ta[:, None] * rays_b - pa[:, None] * trans
-    dr_trans = _cross(a, rays_b)
+    dr_trans = so3.cross(a, rays_b)
     # du/domega = (T.a) I - a T^T ; du/dT = -[a]x ; dw/domega = R^T [b]x ; dw/dT = R^T [P']x
     u2, w2 = u.copy(), w.copy()
     u2[:, 2] = 0.0
     w2[:, 2] = 0.0
     rw = w2 @ rot.T if one_motion else np.einsum("mij,mj->mi", rot, w2)  # w2 . R^T(x) = (R w2) . x
-    ds_omega = (ta[:, None] * u2 - np.einsum("mi,mi->m", u2, a)[:, None] * trans + _cross(rw, b)) / s[:, None]
-    ds_trans = (_cross(a, u2) + _cross(rw, rays_b)) / s[:, None]
+    ds_omega = (ta[:, None] * u2 - np.einsum("mi,mi->m", u2, a)[:, None] * trans + so3.cross(rw, b)) / s[:, None]
+    ds_trans = (so3.cross(a, u2) + so3.cross(rw, rays_b)) / s[:, None]
     res = r / s
     return res, (dr_omega - res[:, None] * ds_omega) / s[:, None], (dr_trans - res[:, None] * ds_trans) / s[:, None]

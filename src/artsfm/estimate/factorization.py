@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry import se3
+from .robust import RAYLEIGH_MEDIAN
 
 MIN_FRAMES = 3
 MIN_TRACKS = 4
@@ -119,7 +120,7 @@ def _robust_factors(xy, seen, rounds: int = 40):
         m, s = _affine_form(*_low_rank_fill(w, np.concatenate([inlier, inlier], axis=0)))
         fit = m @ s - w
         error = np.where(inlier, np.hypot(fit[:len(xy)], fit[len(xy):]), 0.0)  # (F, P)
-        sigma = np.median(error[inlier]) / np.sqrt(np.log(4.0))  # from the median of a Rayleigh law
+        sigma = np.median(error[inlier]) / RAYLEIGH_MEDIAN
         beyond = error > OUTLIER_SIGMAS * max(sigma, MIN_SIGMA)
         if not beyond.any():
             break

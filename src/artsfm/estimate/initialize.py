@@ -403,8 +403,8 @@ def _fit_through_joints(tree, known, reasons, rot, trans, angles, axes, points, 
                 with_points[on_link[got]] = True
                 trial = replace(st, xyz=_with_rows(st.xyz, on_link[got], candidate.xyz[got]),
                                 angles=_with_column(st.angles, i, _fill_nearest(candidate.angles)),
-                                axes=_with_row(st.axes, i, candidate.axis),
-                                points_on_axis=_with_row(st.points_on_axis, i, candidate.point))
+                                axes=_with_rows(st.axes, i, candidate.axis),
+                                points_on_axis=_with_rows(st.points_on_axis, i, candidate.point))
                 if adjust:
                     adjusted, cost = _adjust_fitted(tree, trial, fitted, fj, with_points, solved, ref, observed_all, noise)
                 else:
@@ -453,12 +453,6 @@ def _distinct(fits, min_deg: float = 3.0) -> list:
 def _with_column(a, i, values):
     out = a.copy()
     out[:, i] = values
-    return out
-
-
-def _with_row(a, i, values):
-    out = a.copy()
-    out[i] = values
     return out
 
 

@@ -7,6 +7,8 @@ import numpy as np
 # 99.9% quantile of the chi distribution with 2 degrees of freedom, sqrt(13.82): with clean
 # Gaussian noise one observation in a thousand is wrongly rejected
 CHI_2DOF_999 = 3.717
+# Median of the length of a 2D Gaussian residual, in units of its per-coordinate sigma (Rayleigh).
+RAYLEIGH_MEDIAN = float(np.sqrt(2.0 * np.log(2.0)))
 # Below this (pixels) a noise estimate is rounding, not noise
 MIN_SCALE_PX = 1e-3
 # Cauchy scale for 95% efficiency at the Gaussian
@@ -59,7 +61,7 @@ def inlier_scale(residuals, iterations: int = 10) -> float:
     norm = norm[np.isfinite(norm)]
     if not norm.size:
         return float("nan")
-    sigma = max(float(np.median(norm)) / np.sqrt(2.0 * np.log(2.0)), MIN_SCALE_PX)
+    sigma = max(float(np.median(norm)) / RAYLEIGH_MEDIAN, MIN_SCALE_PX)
     for _ in range(iterations):
         inside = norm[norm <= CHI_2DOF_999 * sigma]
         if not inside.size:

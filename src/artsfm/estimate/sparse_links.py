@@ -78,14 +78,9 @@ def half_sphere(n: int) -> np.ndarray:
     return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=-1)
 
 
-def _rodrigues(axis, angle):
-    """(..., 3, 3) rotation by angle (...) about unit axis (..., 3)."""
-    return so3.exp(axis * angle[..., None])
-
-
 def _residuals(parent_rot, parent_trans, rays, seen, axis, point, angles, xyz, pixel_scale):
     """Pixel residuals (F, K, 2) (0 where unseen) and camera points (F, K, 3)."""
-    rot = _rodrigues(axis, angles)  # (F, 3, 3)
+    rot = so3.exp(axis * angles[:, None])  # (F, 3, 3)
     v = xyz[None] - point  # (1, K, 3)
     rv = np.einsum("fij,fkj->fki", rot, np.broadcast_to(v, (len(angles),) + xyz.shape))
     y = np.einsum("fij,fkj->fki", parent_rot, rv + point) + parent_trans[:, None]
@@ -177,7 +172,7 @@ def _models_from_circles(c, d, seen, ref, axes, p, s, basis):
     return angles, np.where(np.isfinite(xyz), xyz, 0.0), q
 
 
-def _jacobian(parent_rot, rays, seen, axis, point, angles, xyz, y, rv, pixel_scale, basis, free_angles):
+def _jacobian(parent_rot, seen, axis, angles, y, rv, pixel_scale, basis, free_angles):
     """Dense Jacobian (2 F K, 4 + n_free_angles + 3 K) of the residuals of :func:`_residuals`."""
     n_frames, n_tracks = seen.shape
     z = np.where(seen, y[..., 2], 1.0)
@@ -187,7 +182,7 @@ def _jacobian(parent_rot, rays, seen, axis, point, angles, xyz, y, rv, pixel_sca
     j_y[..., :, 2] = -x * (pixel_scale / z)[..., None]
     j_y *= seen[..., None, None]
     jp = j_y @ parent_rot[:, None]  # (F, K, 2, 3): by the point in parent coordinates
-    rot = _rodrigues(axis, angles)
+    rot = so3.exp(axis * angles[:, None])
     cols = []
     # axis n <- exp(B a) n: d(R v) = (J_l theta dn) x R v with dn = -[n]x B a
     jl = so3.left_jacobian(axis * angles[:, None])  # (F, 3, 3)
@@ -235,7 +230,7 @@ def _refine(parent_rot, parent_trans, rays, seen, ref, axis, point, angles, xyz,
     for _ in range(iterations):
         ax, pt, an, pts = state
         basis = across_basis(ax[None])[0]
-        jac = _jacobian(parent_rot, rays, seen, ax, pt, an, pts, y, rv, pixel_scale, basis, free_angles)[:, mask]
+        jac = _jacobian(parent_rot, seen, ax, an, y, rv, pixel_scale, basis, free_angles)[:, mask]
         s = np.sum(r**2, axis=-1)
         wt = np.repeat((seen / (1.0 + s / c2)).ravel(), 2)
         g = jac.T @ (wt * r.ravel())

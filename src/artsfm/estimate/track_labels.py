@@ -77,10 +77,10 @@ def robust_points(poses, xyz, x, whiten, scale: float, steps: int = _GAUSS_NEWTO
         sq = np.einsum("fpi,fpi->fp", r, r)
         ok = np.isfinite(sq)
         norm = np.sqrt(np.where(ok, sq, np.nan))
-        median = np.full(norm.shape[1], scale * np.sqrt(2.0 * np.log(2.0)))
+        median = np.full(norm.shape[1], scale * robust.RAYLEIGH_MEDIAN)
         some = ok.any(axis=0)
         median[some] = np.nanmedian(norm[:, some], axis=0)
-        track_scale = np.fmax(median / np.sqrt(2.0 * np.log(2.0)), scale)
+        track_scale = np.fmax(median / robust.RAYLEIGH_MEDIAN, scale)
         w = np.where(ok, 1.0 / (1.0 + np.where(ok, sq, 0.0) / (robust.CAUCHY_C * track_scale) ** 2), 0.0)
         jac = np.where(ok[..., None, None], jac, 0.0)
         r = np.where(ok[..., None], r, 0.0)
@@ -112,11 +112,11 @@ def _truncated(poses, xyz, x, whiten, scale):
     return cost, inside.sum(axis=0)
 
 
-def link_scores(cam_from_ref_link, xyz, own, frame, track, x, whiten, n_tracks: int, scale: float) -> LinkScores:
+def link_scores(cam_from_ref_link, xyz, frame, track, x, whiten, n_tracks: int, scale: float) -> LinkScores:
     """Every track's truncated cost on every link (module docstring).
 
     cam_from_ref_link: (F, L, 4, 4); xyz: (P, 3) the adjusted points (on their own links, NaN
-    where none); own: (P,) each track's link; frame, track: (n,) rows of the observations;
+    where none); frame, track: (n,) rows of the observations;
     x: (n, 2) normalized; whiten: (n, 2, 2); scale: noise sigma, px.
     """
     n_frames, n_links = cam_from_ref_link.shape[:2]

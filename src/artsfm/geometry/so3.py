@@ -137,3 +137,11 @@ def project_to_rotation(m) -> np.ndarray:
     u = u.copy()
     u[..., :, 2] *= d[..., None]
     return u @ vt
+
+
+def cross(a, b) -> np.ndarray:
+    """cross(a, b) over broadcast leading axes (..., 3); np.cross costs more than the products
+    on small arrays, which the solvers' inner loops are."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
