@@ -147,12 +147,11 @@ def _reselect(fits, every, seen, pixel_scale, noise_px, inlier_px, previous):
     n_frames, n_tracks = seen.shape
     solved = np.isfinite(poses[:, 0, 0])
     safe = np.where(solved[:, None, None], poses, np.eye(4))
-    carried = np.broadcast_to(safe[:, None], (n_frames, n_tracks, 4, 4))
     x = np.where((seen & solved[:, None])[..., None], every[..., :2], np.nan)
     whiten = np.broadcast_to(pixel_scale * np.eye(2), (n_frames, n_tracks, 2, 2))
     linear, _ = triangulate_tracks(every, np.zeros(n_tracks, np.int64), safe[:, None])
-    xyz = robust_points(carried, np.nan_to_num(linear), x, whiten, noise_px)
-    r, _ = _project(carried, xyz, x, whiten)
+    xyz = robust_points(safe, np.nan_to_num(linear), x, whiten, noise_px)
+    r, _ = _project(safe, xyz, x, whiten)
     error = np.linalg.norm(r, axis=-1)
     finite = error[np.isfinite(error)]
     if not finite.size:

@@ -46,47 +46,63 @@ def _dense(frame, track, values, shape, fill=np.nan):
     return out
 
 
-def _project(poses, xyz, x, whiten):
-    """Pixel residuals (F, P, 2) of points xyz (P, 3) under poses (F, P, 4, 4) and their
-    Jacobians (F, P, 2, 3) by the point; NaN where unobserved or behind the camera."""
-    y = np.einsum("fpij,pj->fpi", poses[..., :3, :3], xyz) + poses[..., :3, 3]
+def _project(cam_from_link, xyz, x, whiten):
+    """Pixel residuals (F, P, 2) of points xyz (P, 3) of one link, carried by its poses
+    cam_from_link (F, 4, 4), and their Jacobians (F, P, 2, 3) by the point; NaN where unobserved
+    or behind the camera. x: (F, P, 2) normalized observations; whiten: (F, P, 2, 2)."""
+    rot = cam_from_link[:, :3, :3]
+    y = xyz[None] @ np.swapaxes(rot, 1, 2) + cam_from_link[:, None, :3, 3]
     z = y[..., 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         inv = np.where(z > 0, 1.0 / z, np.nan)
         proj = y[..., :2] * inv[..., None]
-        d_proj = np.zeros(y.shape[:2] + (2, 3))
-        d_proj[..., 0, 0] = d_proj[..., 1, 1] = inv
-        d_proj[..., :, 2] = -proj * inv[..., None]
-    r = np.einsum("fpij,fpj->fpi", whiten, proj - x)
-    jac = whiten @ d_proj @ poses[..., :3, :3]
+        # d proj / d xyz = (R[:2] - proj R[2]) / z, row by row
+        d_proj = (rot[:, None, :2, :] - proj[..., :, None] * rot[:, None, 2:3, :]) * inv[..., None, None]
+    e = proj - x
+    r = whiten[..., 0] * e[..., 0, None] + whiten[..., 1] * e[..., 1, None]
+    jac = whiten[..., :, 0, None] * d_proj[..., 0, None, :] + whiten[..., :, 1, None] * d_proj[..., 1, None, :]
     return r, jac
 
 
-def robust_points(poses, xyz, x, whiten, scale: float, steps: int = _GAUSS_NEWTON_STEPS):
-    """Points (P, 3) minimizing a Cauchy loss of their reprojection errors, from ``xyz``.
+def _median_over_frames(values, ok):
+    """(P,) median over the frames of values (F, P) where ok (F, P), NaN where none: a sort
+    with the missing last, which np.nanmedian does several times slower."""
+    n = ok.sum(axis=0)
+    ordered = np.sort(np.where(ok, values, np.inf), axis=0)
+    cols = np.arange(values.shape[1])
+    lo = ordered[np.maximum(n - 1, 0) // 2, cols]
+    hi = ordered[n // 2 - (n == 0), cols]
+    return np.where(n > 0, 0.5 * (lo + hi), np.nan)
 
-    poses: (F, P, 4, 4) the pose each track's point is carried by in each frame; x: (F, P, 2)
-    normalized observations (NaN where unobserved); whiten: (F, P, 2, 2) pixels per normalized
-    unit; scale: noise sigma, px. The loss scale of a track starts at its median residual (a
-    start off by tens of pixels would otherwise give every observation the weight of an
-    outlier) and never goes below ``scale``.
+
+def robust_points(cam_from_link, xyz, x, whiten, scale: float, steps: int = _GAUSS_NEWTON_STEPS):
+    """Points (P, 3) of one link minimizing a Cauchy loss of their reprojection errors, from
+    ``xyz``.
+
+    cam_from_link: (F, 4, 4) the link's pose in each frame; x: (F, P, 2) normalized
+    observations (NaN where unobserved); whiten: (F, P, 2, 2) pixels per normalized unit;
+    scale: noise sigma, px. The loss scale of a track starts at its median residual (a start
+    off by tens of pixels would otherwise give every observation the weight of an outlier) and
+    never goes below ``scale``.
     """
     xyz = xyz.copy()
+    n_frames, n_tracks = x.shape[:2]
     for _ in range(steps):
-        r, jac = _project(poses, xyz, x, whiten)
+        r, jac = _project(cam_from_link, xyz, x, whiten)
         sq = np.einsum("fpi,fpi->fp", r, r)
         ok = np.isfinite(sq)
-        norm = np.sqrt(np.where(ok, sq, np.nan))
-        median = np.full(norm.shape[1], scale * robust.RAYLEIGH_MEDIAN)
-        some = ok.any(axis=0)
-        median[some] = np.nanmedian(norm[:, some], axis=0)
+        median = _median_over_frames(np.sqrt(np.where(ok, sq, 0.0)), ok)
+        median = np.where(np.isfinite(median), median, scale * robust.RAYLEIGH_MEDIAN)
         track_scale = np.fmax(median / robust.RAYLEIGH_MEDIAN, scale)
-        w = np.where(ok, 1.0 / (1.0 + np.where(ok, sq, 0.0) / (robust.CAUCHY_C * track_scale) ** 2), 0.0)
-        jac = np.where(ok[..., None, None], jac, 0.0)
-        r = np.where(ok[..., None], r, 0.0)
+        sw = np.where(ok, 1.0 / np.sqrt(1.0 + np.where(ok, sq, 0.0) / (robust.CAUCHY_C * track_scale) ** 2), 0.0)
+        # each track's weighted rows (2 F, 3) and residuals (2 F): batched BLAS products
+        jw = np.where(ok[..., None, None], jac * sw[..., None, None], 0.0)
+        jw = np.ascontiguousarray(np.swapaxes(jw, 0, 1)).reshape(n_tracks, 2 * n_frames, 3)
+        rw = np.where(ok[..., None], r * sw[..., None], 0.0)
+        rw = np.ascontiguousarray(np.swapaxes(rw, 0, 1)).reshape(n_tracks, 2 * n_frames, 1)
         with np.errstate(all="ignore"):
-            h = np.einsum("fp,fpki,fpkj->pij", w, jac, jac)
-            g = np.einsum("fp,fpki,fpk->pi", w, jac, r)
+            h = np.swapaxes(jw, 1, 2) @ jw
+            g = (np.swapaxes(jw, 1, 2) @ rw)[..., 0]
         # a point at the camera (huge Jacobian) or without observations takes no step; the
         # ridge relative to the trace keeps every system positive definite
         usable = np.isfinite(h).all(axis=(1, 2)) & np.isfinite(g).all(axis=1)
@@ -99,10 +115,10 @@ def robust_points(poses, xyz, x, whiten, scale: float, steps: int = _GAUSS_NEWTO
     return xyz
 
 
-def _truncated(poses, xyz, x, whiten, scale):
-    """Truncated cost (P,) and inlier count (P,) of points xyz (P, 3); inf where a point has
-    no image in a frame that observes it (behind the camera)."""
-    r, _ = _project(poses, xyz, x, whiten)
+def _truncated(cam_from_link, xyz, x, whiten, scale):
+    """Truncated cost (P,) and inlier count (P,) of points xyz (P, 3) of one link with poses
+    (F, 4, 4); inf where a point has no image in a frame that observes it (behind the camera)."""
+    r, _ = _project(cam_from_link, xyz, x, whiten)
     observed = np.isfinite(x[..., 0])
     sq = np.einsum("fpi,fpi->fp", r, r) / max(scale, robust.MIN_SCALE_PX) ** 2
     limit = robust.CHI_2DOF_999**2
@@ -131,7 +147,7 @@ def link_scores(cam_from_ref_link, xyz, frame, track, x, whiten, n_tracks: int, 
     # adjusted point is a start on every link; the linear triangulation is the other
     adjusted = np.where(np.isfinite(xyz), xyz, 0.0)
     for link in range(n_links):
-        poses = np.broadcast_to(cam_from_ref_link[:, link, None], (n_frames, n_tracks, 4, 4))
+        poses = cam_from_ref_link[:, link]
         linear, _ = triangulate_tracks(rays, np.full(n_tracks, link), cam_from_ref_link)
         for start in (adjusted, np.where(np.isfinite(linear), linear, adjusted)):
             p = robust_points(poses, start, xd, wd, scale)
