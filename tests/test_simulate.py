@@ -297,3 +297,44 @@ def test_write_scene(tmp_path):
     truth = io.read_result(paths["truth.json"])
     np.testing.assert_allclose(truth.joint_point[1:], scene.truth.joint_point[1:], rtol=1e-12)
     assert truth.diagnostics["outlier_tracks"] == scene.truth.diagnostics["outlier_tracks"]
+
+
+@pytest.mark.parametrize("lifetime", [0.3, 0.5])
+def test_scene_tracks_start_and_end_mid_sequence(lifetime):
+    config = SceneConfig(n_frames=30, points_per_link=10, track_lifetime=lifetime)
+    scene = simulate_scene(config, 6)
+    full = simulate_scene(SceneConfig(n_frames=30, points_per_link=10), 6)
+    obs = scene.observations
+    seen = np.zeros((30, len(obs.track_ids)), bool)
+    seen[obs.frame, obs.track] = True
+    length = round(lifetime * 30)
+    for p in range(seen.shape[1]):
+        frames = np.nonzero(seen[:, p])[0]
+        # one contiguous run of at most the lifetime, at least 2 frames, cut only at the ends
+        assert 2 <= len(frames) <= length
+        np.testing.assert_array_equal(frames, np.arange(frames[0], frames[-1] + 1))
+        assert len(frames) == length or frames[0] == 0 or frames[-1] == 29
+    starts = np.argmax(seen, axis=0)
+    assert len(np.unique(starts)) > 5, "tracks should start at many frames"
+    # the object and its motion are those of the scene without the knob
+    np.testing.assert_array_equal(scene.truth.angles, full.truth.angles)
+
+
+def test_scene_joints_hold_still_for_part_of_the_sequence():
+    n_frames = 40
+    truth = simulate_scene(SceneConfig(n_links=4, n_frames=n_frames, hold_fraction=0.5), 3).truth
+    for j in range(1, 4):
+        steps = np.abs(np.diff(truth.angles[:, j]))
+        still = steps == 0.0
+        # one run of 19 zero steps (20 frames at one angle), the rest moving
+        assert still.sum() == 19
+        first = np.argmax(still)
+        assert still[first:first + 19].all()
+    assert truth.angles[0, 1:].tolist() == [0.0, 0.0, 0.0]
+
+
+@pytest.mark.parametrize("knob, value", [("track_lifetime", 0.0), ("track_lifetime", 1.5),
+                                         ("hold_fraction", -0.1)])
+def test_scene_rejects_bad_fractions(knob, value):
+    with pytest.raises(ValueError, match=knob):
+        simulate_scene(SceneConfig(**{knob: value}), 0)

@@ -61,6 +61,11 @@ class SceneConfig:
     outlier_fraction: fraction of the observations replaced by uniform random pixels in the image
     mislabel_fraction: fraction of the tracks whose link label is swapped to another link
     missing_fraction: fraction of the observations outside the reference frame dropped at random
+    track_lifetime: fraction of the frames each track is followed for, one contiguous run at a
+        random place (runs are cut at the ends of the sequence, each keeps at least 2 frames), as
+        a tracker's tracks start and end mid-sequence; 1: every track over the whole sequence
+    hold_fraction: fraction of the frames over which each joint holds its angle, one contiguous
+        run at a random place: a link at rest on its parent for part of the sequence
     fx, width, height, distortion: the camera (fy = fx, principal point at the image centre)
     depth: distance of the object's centroid from the camera, simulation units
     link_length: length of each link, simulation units
@@ -78,6 +83,8 @@ class SceneConfig:
     outlier_fraction: float = 0.0
     mislabel_fraction: float = 0.0
     missing_fraction: float = 0.0
+    track_lifetime: float = 1.0
+    hold_fraction: float = 0.0
     fx: float = 800.0
     width: int = 1280
     height: int = 960
@@ -383,6 +390,32 @@ def _choose(rng, n: int, fraction: float, name: str) -> np.ndarray:
     return np.sort(rng.choice(n, size=int(round(fraction * n)), replace=False))
 
 
+def _hold(rng, angles, fraction: float) -> None:
+    """Each joint's angle held still over a random run of ``fraction`` of the frames, in place.
+    angles: (F, L), column 0 the base's (untouched)"""
+    if not 0.0 <= fraction <= 1.0:
+        raise ValueError(f"hold_fraction must be in [0, 1], got {fraction}")
+    n_frames = len(angles)
+    length = int(round(fraction * n_frames))
+    if length < 2:
+        return
+    for j in range(1, angles.shape[1]):
+        start = int(rng.integers(0, n_frames - length + 1))
+        angles[start:start + length, j] = angles[start, j]
+
+
+def _track_runs(rng, n_frames: int, n_tracks: int, lifetime: float) -> np.ndarray:
+    """(F, P) bool: the frames each track is followed in, one run of ``lifetime`` of the frames."""
+    if not 0.0 < lifetime <= 1.0:
+        raise ValueError(f"track_lifetime must be in (0, 1], got {lifetime}")
+    length = max(2, int(round(lifetime * n_frames)))
+    if length >= n_frames:
+        return np.ones((n_frames, n_tracks), bool)
+    start = rng.integers(-(length - 2), n_frames - 1, size=n_tracks)
+    t = np.arange(n_frames)[:, None]
+    return (t >= start) & (t < start + length)
+
+
 def simulate_scene(config: SceneConfig, seed: int) -> SimulatedScene:
     """A general simulated scene; see :class:`SceneConfig` for the knobs.
 
@@ -432,6 +465,9 @@ def simulate_scene(config: SceneConfig, seed: int) -> SimulatedScene:
     angles = np.zeros((n_frames, config.n_links))
     angles[:, 1:] = _smooth_channels(rng, n_frames, np.radians(config.joint_amplitude_deg),
                                      config.n_links - 1)
+    # the knobs added later draw from their own stream, so the scenes without them are unchanged
+    extra = np.random.default_rng((seed, 1))
+    _hold(extra, angles, config.hold_fraction)
     if config.static_base:
         rotvec = np.zeros((n_frames, 3))
         shift = np.zeros((n_frames, 3))
@@ -445,6 +481,7 @@ def simulate_scene(config: SceneConfig, seed: int) -> SimulatedScene:
     points_cam = _camera_points(truth)
     uv_clean = camera.project(points_cam)
     visible = (points_cam[..., 2] > 0.0) & _in_image(camera, uv_clean)
+    visible &= _track_runs(extra, n_frames, len(link_points), config.track_lifetime)
     fi, ti = np.nonzero(visible)
 
     outside_reference = np.nonzero(fi != 0)[0]
