@@ -68,6 +68,12 @@ SCENARIOS = {
     "missing40": ("3-link chain, 1 px, 40% of the observations missing",
                   dict(n_links=3, noise_px=1.0, missing_fraction=0.4), 1.15),
     "static-base": ("3-link chain, 1 px, static base", dict(n_links=3, noise_px=1.0, static_base=True), 1.15),
+    # beyond the list: what a tracker gives and an arm does
+    "tracks-mid": ("3-link chain, 1 px, 24 tracks per link, each followed over a run of half the frames "
+                   "(about a third of them seen in any frame)",
+                   dict(n_links=3, points_per_link=24, track_lifetime=0.5, noise_px=1.0), 1.15),
+    "held-joint": ("3-link chain, 1 px, each joint at rest over a run of half the frames",
+                   dict(n_links=3, hold_fraction=0.5, noise_px=1.0), 1.15),
 }
 SPEED_FRAMES = (50, 100, 200, 400)
 SPEED_SMALL = ("3 links x 15 tracks/link x 20 frames", dict(n_links=3, points_per_link=15, n_frames=20, noise_px=1.0))

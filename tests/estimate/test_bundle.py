@@ -167,3 +167,32 @@ def test_an_angle_no_inlier_observation_holds_is_nan_and_listed():
     rows = np.isin(result.frames, [5, 6, 7])
     assert np.isnan(result.angles[rows, j]).all() and np.isfinite(result.angles[~rows, j]).all()
     assert result.diagnostics["angles_not_observed"] == {"link2": [5, 6, 7]}
+
+
+def test_a_start_far_above_the_best_is_left_after_its_first_robust_run():
+    sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, n_frames=10), 4)
+    start = bundle._prepare(_perturbed_truth(sc, 0), sc.observations, sc.camera, sc.tree)
+    attempts = []
+    bundle._run("first", start, sc.observations, BundleOptions(), attempts)
+    (_, result, cost), = attempts
+    assert result is not None
+    # a later start is compared with the best finished one: far above it, it is left
+    bundle._run("later", start, sc.observations, BundleOptions(), attempts, best_cost=cost / 10.0)
+    name, left, why = attempts[-1]
+    assert name == "later" and left is None
+    assert why.startswith("left after its first robust run") and "1.5 times the best start's" in why
+    # within the ratio it runs to the end, and without a ratio always
+    for options, best in ((BundleOptions(), cost), (BundleOptions(abandon_ratio=None), cost / 10.0)):
+        bundle._run("again", start, sc.observations, options, attempts, best_cost=best)
+        assert attempts[-1][1] is not None
+
+
+def test_the_starts_left_out_are_listed_with_why():
+    sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, n_frames=10), 4)
+    result = reconstruct_ba(sc.observations, sc.camera, sc.tree, options=BundleOptions(adjusted_starts=1))
+    d = result.diagnostics
+    assert d["initializations_tried"] == [d["initialization"]]
+    left = d["initializations_left"]
+    assert left, "the scene has several closed-form starts"
+    assert all(item["why"].startswith("left out: a higher cost") for item in left)
+    assert d["initialization"] not in [item["initialization"] for item in left]

@@ -40,13 +40,17 @@ class BundleOptions:
     outliers (off: plain least squares on every observation); robust_rounds: at most this many
     robust runs, each with the noise scale re-estimated from the last; screen_iterations: the
     short robust adjustment that ranks the closed-form starts; adjusted_starts: how many of
-    the best ranked are adjusted in full."""
+    the best ranked are adjusted in full; abandon_ratio: a later start whose robust cost after
+    its first robust run is above this many times the best finished start's is left there (a
+    wrong basin costs most of the time, and the later runs only relabel and re-weight; None:
+    every start runs to the end)."""
 
     max_iterations: int = 50
     robust: bool = True
     robust_rounds: int = 4
     screen_iterations: int = 10
     adjusted_starts: int = 2
+    abandon_ratio: float | None = 1.5
 
 
 def whitening(camera: Camera, x) -> np.ndarray:
@@ -103,14 +107,14 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
     for rank, (_, k) in enumerate(screened):
         name, start = starts[k]
         if rank < options.adjusted_starts:
-            _run(name, start, observations, options, attempts)
+            _run(name, start, observations, options, attempts, _best_cost(attempts))
         else:
             attempts.append((name, None, "left out: a higher cost after a short adjustment than the starts adjusted"))
     if not any(result is not None and _consistent(result) for _, result, _ in attempts):
         paper = reconstruct_paper(observations, camera, tree, reference_frame)
         start = _usable_start("paper", paper, observations, camera, tree, attempts)
         if start is not None:
-            _run(*start, observations, options, attempts)
+            _run(*start, observations, options, attempts, _best_cost(attempts))
     done = [(cost, name, result) for name, result, cost in attempts if result is not None]
     if not done:
         why = "; ".join(f"{name}: {why}" for name, _, why in attempts)
@@ -119,6 +123,8 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
     cost, name, result = min(done, key=lambda d: d[0])
     result.diagnostics["initialization"] = name
     result.diagnostics["initializations_tried"] = [n for n, r, _ in attempts if r is not None]
+    result.diagnostics["initializations_left"] = [{"initialization": n, "why": why}
+                                                  for n, r, why in attempts if r is None]
     result.diagnostics["runtime_s"] = time.perf_counter() - clock
     return result
 
@@ -148,16 +154,36 @@ def _usable_start(name, init, observations, camera, tree, attempts):
     return name, _prepare(init, observations, camera, tree)
 
 
-def _run(name, start, observations, options, attempts) -> None:
-    """Adjust one start in full; its Result and cost, or why it broke down, go to ``attempts``."""
+def _best_cost(attempts) -> float | None:
+    """The lowest robust cost of the starts adjusted so far, None before the first."""
+    costs = [cost for _, result, cost in attempts if result is not None]
+    return min(costs) if costs else None
+
+
+def _run(name, start, observations, options, attempts, best_cost: float | None = None) -> None:
+    """Adjust one start in full; its Result and cost, or why it broke down or was left, go to
+    ``attempts``."""
+    abandon_above = None if best_cost is None or options.abandon_ratio is None else options.abandon_ratio * best_cost
     try:
-        result, cost = _adjust(start, observations, options)
+        result, cost = _adjust(start, observations, options, abandon_above)
     except (ValueError, np.linalg.LinAlgError) as exc:
         # e.g. outlier rejection left a free frame without observations: a failed start,
         # reported as such rather than raised
         attempts.append((name, None, f"the adjustment broke down ({exc})"))
         return
+    except _Abandoned as left:
+        attempts.append((name, None, f"left after its first robust run: robust cost {left.cost:.4g}, above "
+                                     f"{options.abandon_ratio} times the best start's {best_cost:.4g}"))
+        return
     attempts.append((name, result, cost))
+
+
+class _Abandoned(Exception):
+    """A start left after its first robust run, its cost far above the best start's."""
+
+    def __init__(self, cost: float):
+        super().__init__(cost)
+        self.cost = cost
 
 
 def _consistent(result: Result) -> bool:
@@ -262,10 +288,12 @@ def _screen(start: _Start, iterations: int) -> float:
     return _robust_cost(start, sol.state, start.observed)
 
 
-def _adjust(start: _Start, observations: Observations, options: BundleOptions):
+def _adjust(start: _Start, observations: Observations, options: BundleOptions, abandon_above: float | None = None):
     """Robust adjustment, outlier rejection and the final least squares from one start.
 
+    abandon_above: stop after the first robust run if the robust cost is above this
     returns: the Result and the robust cost of its residuals (to compare initializations)
+    raises: _Abandoned
     """
     init, state, layout, observed, solved = start.init, start.state, start.layout, start.observed, start.solved.copy()
     failed, reasons, depth, ref, track_link, behind = dict(start.failed), start.reasons, start.depth, start.ref, start.track_link, start.behind
@@ -277,7 +305,7 @@ def _adjust(start: _Start, observations: Observations, options: BundleOptions):
     iterations = 0
     if options.robust:
         state, observed, track_link, bad_tracks, scale, iterations = _robust_rounds(
-            start, state, layout, observed, options)
+            start, state, layout, observed, options, abandon_above)
         layout = replace(layout, free_points=layout.free_points & ~bad_tracks)
         kept = ~bad_tracks[observed.track]
         r = residuals(state, tree, observed.tuple, observed.whiten)
@@ -335,7 +363,8 @@ def _adjust(start: _Start, observations: Observations, options: BundleOptions):
     return result, robust_cost
 
 
-def _robust_rounds(start: _Start, state: State, layout: Layout, observed: Observed, options: BundleOptions):
+def _robust_rounds(start: _Start, state: State, layout: Layout, observed: Observed, options: BundleOptions,
+                   abandon_above: float | None = None):
     """Cauchy adjustments with an annealed noise scale, the tracks' links checked after each.
 
     The scale starts at what the initial values leave and shrinks as the solution improves, so
@@ -346,6 +375,7 @@ def _robust_rounds(start: _Start, state: State, layout: Layout, observed: Observ
     scale is not final.
     returns: state, observed (with the links decided), track_link (P,), bad_tracks (P,), the
     noise scale (px) of the last adjustment's inliers and the iterations
+    raises: _Abandoned where the robust cost is above ``abandon_above`` after the first run
     """
     tree, n_tracks = layout.tree, len(start.track_link)
     given = start.track_link
@@ -358,6 +388,10 @@ def _robust_rounds(start: _Start, state: State, layout: Layout, observed: Observ
         problem = Problem(replace(layout, free_points=layout.free_points & ~out), use, scale, start.depth)
         sol = levenberg_marquardt(problem, state, options.max_iterations)
         state, iterations = sol.state, iterations + sol.iterations
+        if round_ == 0 and abandon_above is not None:
+            cost = _robust_cost(start, state, observed)
+            if cost > abandon_above:
+                raise _Abandoned(cost)
         r = residuals(state, tree, use.tuple, use.whiten)
         previous, scale = scale, robust.inlier_scale(r)
         n_inliers = int(np.sum(~robust.outlier_observations(r, scale)))
