@@ -3,7 +3,8 @@
 1. Initial values in closed form over all frames (:mod:`.initialize`): the mirror-image
    hypotheses of the links' rigid reconstructions and the two-view start each get a short
    robust adjustment, the best two a full one; the paper's method (:mod:`.paper`) is the start
-   tried where none of them lands near the tracks. The lowest robust cost wins.
+   tried where none of them lands near the tracks. The lowest robust cost wins. A later start
+   whose first robust run leaves it far above the best one is left there.
 2. Robust refinement: Levenberg-Marquardt on the reprojection error in pixels with a Cauchy loss
    whose scale, the noise of the inliers (:func:`.robust.inlier_scale`), shrinks round by round;
    after each round every track is scored on every link (:mod:`.track_labels`): wrong labels
@@ -12,6 +13,8 @@
 4. Maximum likelihood: plain least squares on the inliers, which for Gaussian noise is efficient.
 5. Uncertainty: the covariance of the solution, sigma^2 (J^T J)^-1 with sigma estimated from the
    residuals, in the gauge of the reference frame (identity) and the mean point depth.
+6. Growth (:mod:`.grow`): tracks the start left out that two solved frames see are triangulated
+   and the whole adjusted again, with the frames they reach, while it gains frames or tracks.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ from ..result import SCALE_GAUGE, Result
 from . import robust, track_labels
 from .bundle_model import Layout, State, depths, residuals
 from .bundle_solver import Observed, Problem, levenberg_marquardt
+from .grow import with_new_tracks
 from .initialize import initializations
 from .paper import reconstruct_paper
 
@@ -121,6 +125,7 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
         ref_frame = observations.frames[0] if reference_frame is None else reference_frame
         return Result.failure(tree, ref_frame, f"no initialization: {why}", {"method": "ba"})
     cost, name, result = min(done, key=lambda d: d[0])
+    result = _grow(result, observations, camera, tree, options)
     result.diagnostics["initialization"] = name
     result.diagnostics["initializations_tried"] = [n for n, r, _ in attempts if r is not None]
     result.diagnostics["initializations_left"] = [{"initialization": n, "why": why}
@@ -134,6 +139,31 @@ def adjust(init: Result, observations: Observations, camera: Camera, tree: Kinem
     """Bundle adjustment from one given initial Result (a previous result, a hand-made guess)
     instead of the automatic starts: the Result and its robust cost at the start's noise scale."""
     return _adjust(_prepare(init, observations, camera, tree), observations, options)
+
+
+def _grow(result: Result, observations: Observations, camera: Camera, tree: KinematicTree,
+          options: BundleOptions, max_rounds: int = 50) -> Result:
+    """The adjustment repeated with the tracks two solved frames see and the start left out, and
+    so with the frames they reach (:mod:`.grow`), while it gains frames or tracks.
+    diagnostics["growth_rounds"]: how many adjustments it took (0: the start held everything)"""
+    result.diagnostics["growth_rounds"] = 0
+    for round_ in range(1, max_rounds + 1):
+        d = result.diagnostics
+        exclude = set(d["outlier_tracks"]) | set(d["depth_not_observable"])
+        grown, added = with_new_tracks(result, observations, camera, tree, d["noise_px"], exclude)
+        if not added:
+            break
+        try:
+            candidate, _ = adjust(grown, observations, camera, tree, options)
+        except (ValueError, np.linalg.LinAlgError):
+            break
+        if not candidate.ok or (len(candidate.frames) <= len(result.frames)
+                                and len(candidate.point_tracks) <= len(result.point_tracks)):
+            break
+        candidate.diagnostics["growth_rounds"] = round_
+        candidate.diagnostics["iterations"] += d["iterations"]
+        result = candidate
+    return result
 
 
 def _dof_factor(layout: Layout, n_observations: int) -> float:

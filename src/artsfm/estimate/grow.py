@@ -1,0 +1,80 @@
+"""Growing a solution over the tracks and frames its start left out.
+
+A tracker's tracks start and end mid-sequence, so the closed-form starts hold only the frames
+that enough of the tracks they reconstruct reach, and the adjustment only the tracks seen there.
+The solution is grown as incremental structure from motion grows one: every track seen in two
+solved frames is triangulated robustly on its link's motion (:func:`with_new_tracks`), the frames
+that then see enough reconstructed tracks enter the next adjustment from their nearest solved
+neighbour (:func:`.bundle._prepare`), and the whole is adjusted again, until neither grows.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from ..camera import Camera
+from ..model import KinematicTree
+from ..observations import Observations
+from ..result import Result
+from .track_labels import _project, robust_points
+from .triangulate import triangulate_tracks
+
+
+def with_new_tracks(result: Result, observations: Observations, camera: Camera, tree: KinematicTree,
+                    noise_px: float, exclude=()) -> tuple[Result, int]:
+    """The result with a point for every track it lacks that two of its frames see (robust
+    triangulation on the track's labelled link), and how many were added.
+
+    exclude: track ids not to add (those the adjustment left out on purpose). A point is added
+    where at least two of its observations in solved frames fit within 3 noise sigmas (a
+    triangulation from outliers does not) and it is in front of the camera in all of them.
+    """
+    have = set(result.point_tracks) | set(exclude)
+    new = np.array([t not in have for t in observations.track_ids])
+    in_result = np.isin(observations.frame, result.frames)
+    counts = np.bincount(observations.track[in_result], minlength=len(new))
+    candidates = new & (counts >= 2)
+    links = tree.link_indices(observations.track_links)
+    candidates &= links >= 0
+    if not candidates.any():
+        return result, 0
+    tracks = np.nonzero(candidates)[0]
+    rows = in_result & candidates[observations.track]
+    frame_row = np.searchsorted(result.frames, observations.frame[rows])
+    column = np.searchsorted(tracks, observations.track[rows])
+    x = np.full((len(result.frames), len(tracks), 2), np.nan)
+    x[frame_row, column] = camera.normalized_from_pixels(observations.uv[rows])
+    whiten = np.zeros(x.shape[:2] + (2, 2))
+    from .bundle import whitening  # noqa: PLC0415 (bundle imports this module)
+
+    whiten[frame_row, column] = whitening(camera, x[frame_row, column])
+    rays = np.concatenate([x, np.ones(x.shape[:2] + (1,))], axis=-1)
+    cam_from_ref_link = result.link_poses()
+    points = np.full((len(tracks), 3), np.nan)
+    fits = np.zeros(len(tracks), bool)
+    for link in np.unique(links[tracks]):
+        on = links[tracks] == link
+        poses = cam_from_ref_link[:, link]
+        linear, _ = triangulate_tracks(rays[:, on], np.zeros(on.sum(), np.int64), poses[:, None])
+        start = np.where(np.isfinite(linear), linear, 0.0)
+        xyz = robust_points(poses, start, x[:, on], whiten[:, on], noise_px)
+        r, _ = _project(poses, xyz, x[:, on], whiten[:, on])
+        seen = np.isfinite(x[:, on, 0])
+        error = np.linalg.norm(r, axis=-1)
+        behind = seen & ~np.isfinite(error)
+        inside = seen & (np.nan_to_num(error, nan=np.inf) < 3.0 * noise_px)
+        fits[on] = (inside.sum(axis=0) >= 2) & ~behind.any(axis=0) & np.isfinite(xyz).all(axis=1)
+        points[on] = xyz
+    added = tracks[fits]
+    if not len(added):
+        return result, 0
+    grown = replace(
+        result,
+        point_tracks=tuple(result.point_tracks) + tuple(observations.track_ids[t] for t in added),
+        point_links=np.concatenate([np.asarray(result.point_links, np.int64), links[added]]),
+        points=np.concatenate([np.asarray(result.points).reshape(-1, 3), points[fits]]),
+    )
+    return grown, len(added)
+

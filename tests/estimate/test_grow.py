@@ -1,0 +1,69 @@
+"""Growing a solution over the tracks and frames its start left out."""
+
+from dataclasses import replace
+
+import numpy as np
+
+from artsfm.estimate.grow import with_new_tracks
+from artsfm.simulate import SceneConfig, simulate_scene
+
+
+def _without_tracks(result, drop):
+    keep = np.array([t not in drop for t in result.point_tracks])
+    return replace(result, point_tracks=tuple(np.array(result.point_tracks)[keep]),
+                   point_links=result.point_links[keep], points=result.points[keep])
+
+
+def test_tracks_two_solved_frames_see_are_triangulated_on_their_link():
+    sc = simulate_scene(SceneConfig(n_links=3, noise_px=0.5, n_frames=8), 2)
+    truth = sc.truth
+    drop = set(truth.point_tracks[::5])
+    grown, added = with_new_tracks(_without_tracks(truth, drop), sc.observations, sc.camera, sc.tree, 0.5)
+    assert added == len(drop)
+    index = {t: k for k, t in enumerate(truth.point_tracks)}
+    for k, t in enumerate(grown.point_tracks):
+        assert grown.point_links[k] == truth.point_links[index[t]]
+    new = [k for k, t in enumerate(grown.point_tracks) if t in drop]
+    err = grown.points[new] - truth.points[[index[grown.point_tracks[k]] for k in new]]
+    # 0.5 px over 8 views at depth 5 and f = 800: millimetres, well below 1% of the depth
+    assert np.abs(err).max() < 0.05
+
+
+def test_excluded_tracks_one_frame_tracks_and_outliers_are_not_added():
+    sc = simulate_scene(SceneConfig(n_links=3, noise_px=0.5, n_frames=8), 2)
+    truth = sc.truth
+    drop = list(truth.point_tracks[:6])
+    obs = sc.observations
+    uv = obs.uv.copy()
+    track_index = {t: k for k, t in enumerate(obs.track_ids)}
+    # track 2: seen by one solved frame only; track 3: every observation hundreds of px off
+    only_one = (obs.track == track_index[drop[2]]) & (obs.frame != 0)
+    gross = obs.track == track_index[drop[3]]
+    uv[gross] += np.random.default_rng(0).uniform(-300.0, 300.0, size=(int(gross.sum()), 2))
+    obs = replace(obs, uv=uv)
+    obs = replace(obs, frame=obs.frame[~only_one], track=obs.track[~only_one], uv=obs.uv[~only_one])
+    grown, added = with_new_tracks(_without_tracks(truth, set(drop)), obs, sc.camera, sc.tree, 0.5,
+                                   exclude={drop[0]})
+    assert set(grown.point_tracks) - set(truth.point_tracks[6:]) == {drop[1], drop[4], drop[5]}
+    assert added == 3
+    # nothing to add: the result unchanged
+    again, none = with_new_tracks(grown, obs, sc.camera, sc.tree, 0.5, exclude={drop[0]})
+    assert none == 0 and again is grown
+
+
+def test_tracks_that_end_mid_sequence_are_followed_to_its_end():
+    """Each track over a run of half the frames: the start holds only the frames near the
+    reference that its tracks reach; growing adds the rest (seed 2: 10 of 20 frames before)."""
+    from artsfm.estimate.bundle import reconstruct_ba
+    from artsfm.estimate.crb import cramer_rao
+    from artsfm.evaluate import evaluate
+
+    sc = simulate_scene(SceneConfig(n_links=3, points_per_link=24, track_lifetime=0.5), 2)
+    result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
+    assert result.ok, result.message
+    assert result.diagnostics["growth_rounds"] >= 1
+    ev = evaluate(result, sc.truth)
+    assert not ev.missing_frames
+    bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, 1.0)
+    # an efficient estimator scatters by ~+-30% about the bound per seed
+    assert ev.angle_rmse_deg < 1.6 * bound.angle_rmse_deg
