@@ -41,31 +41,95 @@ class AffineMotion:
     residual: float
 
 
-def _low_rank_fill(w, seen, rank: int = 4, iterations: int = 5000, tol: float = 1e-12):
-    """Rank-``rank`` fit of w (m, n) observed where ``seen`` (m, n): (M (m, rank), S (rank, n)).
+def _fit_rows(w, seen, s):
+    """Least-squares rows M (c, m, 4) of w (c, m, n) ~ M S observed where ``seen`` (m, n) (the
+    c coordinates of a frame share its mask), for the shape S (4, n) fixed: every row is its
+    own 4x4 system. Also returns the systems' inverses (m, 4, 4) for the step over the shape."""
+    n = s.shape[1]
+    a = (seen @ (s[:, None, :] * s[None, :, :]).reshape(16, n).T).reshape(-1, 4, 4)  # (m, 4, 4)
+    # a ridge far below the data's scale: a frame of exactly coplanar tracks stays solvable
+    a += (1e-12 * np.trace(a, axis1=1, axis2=2) + 1e-300)[:, None, None] * np.eye(4)
+    inverse = np.linalg.inv(a)
+    rows = np.einsum("iab,cib->cia", inverse, w @ s.T)  # w is zero where unseen
+    return rows, inverse
 
-    Missing entries are filled by the last fit and the fit repeated (hard impute) until the
-    filled values move by less than ``tol`` relative to the data.
+
+def _orthonormal_shape(shape3):
+    """The same affine shape (3, n) as rows of zero mean and orthonormal: the fit does not
+    change (the rows absorb any affine map of the shape) and the next step is well scaled."""
+    centred = shape3 - shape3.mean(axis=1, keepdims=True)
+    return np.linalg.qr(centred.T)[0].T
+
+
+def _affine_fit(w, seen, shape3=None, iterations: int = 200, tolerance: float = 1e-8):
+    """Affine factors of w (c, m, n) observed where ``seen`` (m, n) (c coordinates, e.g. x and
+    y, of m frames sharing each frame's mask): M (c, m, 4), S (4, n) with the last row of S all
+    ones, minimizing the squared error over the observed entries.
+
+    Complete data: the centroid of each row and a rank-3 SVD (Tomasi-Kanade), exact. With
+    missing entries, variable projection: the rows are eliminated exactly for the current
+    shape (each its own 4x4 system), and Levenberg-Marquardt steps the shape with the
+    reduced normal equations (the Schur complement of the rows: "damped Wiberg", which unlike
+    alternation or iterated imputation converges quadratically, and from the SVD start finds
+    the global fit with much of the data missing). ``shape3`` (3, n) warm-starts it (the
+    previous fit, when only a few observations have left it). Stops when a step lowers the
+    squared error by less than ``tolerance`` times its mean per entry (the factors then sit
+    within ~sqrt(tolerance) standard deviations of the minimum), or after ``iterations``.
     """
-    filled = np.where(seen, w, 0.0)
-    filled = np.where(seen, w, np.sum(filled, axis=1, keepdims=True) / np.maximum(seen.sum(axis=1, keepdims=True), 1))
-    size = float(np.sum(w[seen] ** 2)) + 1e-300
+    c, m, n = w.shape
+    seen_f = seen.astype(np.float64)
+    w = np.where(seen, w, 0.0)
+    if seen.all():
+        flat = w.reshape(c * m, n)
+        centre = flat.mean(axis=1, keepdims=True)
+        u, sv, vt = np.linalg.svd(flat - centre, full_matrices=False)
+        return np.column_stack([u[:, :3] * sv[:3], centre]).reshape(c, m, 4), np.vstack([vt[:3], np.ones(n)])
+    if shape3 is None:  # SVD of the data filled by each row's mean
+        centre = np.sum(w, axis=2, keepdims=True) / np.maximum(seen.sum(axis=1), 1)[:, None]
+        filled = np.where(seen, w, centre) - centre
+        shape3 = np.linalg.svd(filled.reshape(c * m, n), full_matrices=False)[2][:3]
+    size = float(np.sum(w ** 2)) + 1e-300
+
+    def evaluate(shape3):
+        s = np.vstack([_orthonormal_shape(shape3), np.ones(n)])
+        rows, inverse = _fit_rows(w, seen_f, s)
+        error = seen_f * (rows @ s - w)  # (c, m, n)
+        return s, rows, inverse, error, float(np.sum(error ** 2))
+
+    s, rows, inverse, error, cost = evaluate(shape3)
+    n_observed = c * max(int(seen.sum()), 1)
+    damping = 1e-4
+    eye = np.eye(3 * n)
+    diagonal = np.arange(n)
     for _ in range(iterations):
-        u, s, vt = np.linalg.svd(filled, full_matrices=False)
-        approx = (u[:, :rank] * s[:rank]) @ vt[:rank]
-        change = float(np.sum((approx - filled)[~seen] ** 2))
-        filled = np.where(seen, w, approx)
-        if change <= tol * size:
+        if cost <= 1e-28 * size:
             break
-    return u[:, :rank] * s[:rank], vt[:rank]
-
-
-def _affine_form(m, s):
-    """Rewrite the factors so that the last row of the shape is all ones (translation column)."""
-    c = np.linalg.lstsq(s.T, np.ones(s.shape[1]), rcond=None)[0]  # c @ s ~ 1
-    basis = np.linalg.svd(c[None, :])[2][1:]  # (3, 4) rows across c
-    h = np.vstack([basis, c])
-    return m @ np.linalg.inv(h), h @ s
+        # reduced Gauss-Newton matrix over the shape's first three rows (3n): the shape's own
+        # block minus what the eliminated rows explain, J_S^T J_M (J_M^T J_M)^-1 J_M^T J_S
+        m3 = rows[..., :3]
+        mm = np.einsum("kic,kid->icd", m3, m3).reshape(m, 9)
+        masked = s * seen_f[:, None, :]  # (m, 4, n)
+        q = np.swapaxes(masked, 1, 2) @ (inverse @ masked)  # (m, n, n)
+        h = -(q.reshape(m, n * n).T @ mm).reshape(n, n, 3, 3).transpose(0, 2, 1, 3).reshape(3 * n, 3 * n)
+        h.reshape(n, 3, n, 3)[diagonal, :, diagonal, :] += (seen_f.T @ mm).reshape(n, 3, 3)
+        g = np.einsum("kij,kic->jc", error, m3).ravel()  # the rows' own gradient is zero
+        scale = np.trace(h) / (3 * n) + 1e-300
+        while True:
+            try:
+                trial = evaluate(s[:3] + np.linalg.solve(h + damping * scale * eye, -g).reshape(n, 3).T)
+            except np.linalg.LinAlgError:
+                trial = None
+            if trial is not None and trial[4] < cost:
+                break
+            damping *= 4.0
+            if damping > 1e8:  # no step lowers the error: converged to rounding
+                return rows, s
+        decrease = cost - trial[4]
+        s, rows, inverse, error, cost = trial
+        damping = max(damping / 3.0, 1e-12)
+        if decrease <= tolerance * cost / n_observed:
+            break
+    return rows, s
 
 
 def _metric_upgrade(rows_x, rows_y, ref: int):
@@ -113,13 +177,15 @@ def _robust_factors(xy, seen, rounds: int = 40):
     too, so each round leaves out only the worst REMOVE_FRACTION of the observations beyond
     the limit and refits, until none is beyond it.
     """
-    w = np.nan_to_num(np.concatenate([xy[..., 0], xy[..., 1]], axis=0))  # (2F, P)
+    w = np.nan_to_num(np.moveaxis(xy, -1, 0))  # (2, F, P)
     inlier = seen.copy()
     step = max(1, int(np.ceil(REMOVE_FRACTION * seen.sum())))
+    shape3 = None
     for _ in range(rounds):
-        m, s = _affine_form(*_low_rank_fill(w, np.concatenate([inlier, inlier], axis=0)))
+        m, s = _affine_fit(w, inlier, shape3)
+        shape3 = s[:3]  # a few observations fewer: the last fit is next to the new one
         fit = m @ s - w
-        error = np.where(inlier, np.hypot(fit[:len(xy)], fit[len(xy):]), 0.0)  # (F, P)
+        error = np.where(inlier, np.hypot(fit[0], fit[1]), 0.0)  # (F, P)
         sigma = np.median(error[inlier]) / RAYLEIGH_MEDIAN
         beyond = error > OUTLIER_SIGMAS * max(sigma, MIN_SIGMA)
         if not beyond.any():
@@ -130,7 +196,7 @@ def _robust_factors(xy, seen, rounds: int = 40):
         if (keep.sum(axis=0) < MIN_FRAMES).any() or (keep.sum(axis=1) < MIN_TRACKS).any():
             break
         inlier = keep
-    return m, s, inlier
+    return m.reshape(-1, 4), s, inlier
 
 
 def consensus_inliers(xy, seen, threshold: float, n_pairs: int = 30, n_subsets: int = 40, seed: int = 0):
@@ -144,14 +210,23 @@ def consensus_inliers(xy, seen, threshold: float, n_pairs: int = 30, n_subsets: 
     random minimal sets of its tracks, and the pair whose combinations explain the most
     observations within ``threshold`` (normalized units) wins. An observation of the pair's own
     frames counts as an inlier where its track is an inlier in most other frames.
+
+    First a cheap test: where the least-squares affine fit of all observations leaves at most
+    CLEAN_FRACTION of them beyond both ``threshold`` and OUTLIER_SIGMAS of the noise the
+    others show, there is nothing gross for the sampling to find (gross outliers, hundreds of
+    pixels off, and a wrongly labelled track stay far from any fit they pull), and the fit's
+    judgement is returned.
     """
+    clean = _clean_fit(xy, seen, threshold)
+    if clean is not None:
+        return clean
     n_frames, n_tracks = seen.shape
     rng = np.random.default_rng(seed)
-    pairs = [(a, b) for a in range(n_frames) for b in range(a + 1, n_frames)
-             if np.sum(seen[a] & seen[b]) >= 2 * PAIR_BASIS]
-    if not pairs:
+    shared = seen.astype(np.float64) @ seen.T.astype(np.float64)  # (F, F) tracks two frames share
+    pairs = np.argwhere(np.triu(shared >= 2 * PAIR_BASIS, 1))  # (a, b), a < b, row by row
+    if not len(pairs):
         return seen.copy()
-    pairs = [pairs[k] for k in rng.choice(len(pairs), min(n_pairs, len(pairs)), replace=False)]
+    pairs = pairs[rng.choice(len(pairs), min(n_pairs, len(pairs)), replace=False)]
     best, best_count = seen.copy(), -1
     for a, b in pairs:
         inlier = _pair_inliers(xy, seen, a, b, threshold, n_subsets, rng)
@@ -162,43 +237,110 @@ def consensus_inliers(xy, seen, threshold: float, n_pairs: int = 30, n_subsets: 
 
 
 PAIR_BASIS = 5  # (1, x_a, y_a, x_b, y_b): a minimal set has five tracks
+# At most this fraction of a link's observations far from its affine fit: no gross outliers.
+CLEAN_FRACTION = 0.005
+
+
+def _clean_fit(xy, seen, threshold):
+    """(F, P) the observations within the limits of :func:`consensus_inliers`' cheap test, or
+    None where the test fails (or the fit lacks data: frames and tracks too sparse for
+    :func:`affine_motions` are never judged by it)."""
+    use_tracks = seen.sum(axis=0) >= MIN_FRAMES
+    use_frames = seen[:, use_tracks].sum(axis=1) >= MIN_TRACKS
+    judged = seen & use_frames[:, None] & use_tracks[None, :]
+    if use_frames.sum() < MIN_FRAMES or use_tracks.sum() < MIN_TRACKS or judged.sum() < 0.5 * seen.sum():
+        return None
+    sub = np.ix_(use_frames, use_tracks)
+    w = np.nan_to_num(np.moveaxis(xy[sub], -1, 0))  # (2, F', P')
+    m, s = _affine_fit(w, seen[sub])
+    fit = m @ s - w
+    error = np.where(seen[sub], np.hypot(fit[0], fit[1]), 0.0)
+    sigma = np.median(error[seen[sub]]) / RAYLEIGH_MEDIAN
+    far = error > max(threshold, OUTLIER_SIGMAS * max(sigma, MIN_SIGMA))
+    if far.sum() > CLEAN_FRACTION * seen[sub].sum():
+        return None
+    out = seen.copy()
+    out[sub] &= ~far
+    return out
 
 
 def _pair_inliers(xy, seen, a, b, threshold, n_subsets, rng):
-    """(F, P) inliers of the hypothesis that frames a, b span the row space (see above)."""
+    """(F, P) inliers of the hypothesis that frames a, b span the row space (see above).
+
+    All frames at once: each draws ``n_subsets`` minimal sets of five of the tracks it shares
+    with the pair (random keys, the five smallest), solves them as one (F, K, 5, 5) batch and
+    keeps the combination of least median error over those tracks.
+    """
     n_frames, n_tracks = seen.shape
     common = seen[a] & seen[b]
-    basis = np.column_stack([np.ones(n_tracks), xy[a], xy[b]])  # (P, 5)
+    basis = np.nan_to_num(np.column_stack([np.ones(n_tracks), xy[a], xy[b]]))  # (P, 5)
+    target = np.nan_to_num(xy)  # (F, P, 2)
+    usable = common[None, :] & seen
+    usable[[a, b]] = False
+    count = usable.sum(axis=1)
+    usable &= (count >= PAIR_BASIS + 2)[:, None]
+    frames = np.nonzero(usable.any(axis=1))[0]
     inlier = np.zeros((n_frames, n_tracks), bool)
-    for f in range(n_frames):
-        if f in (a, b):
-            continue
-        use = np.nonzero(common & seen[f])[0]
-        if len(use) < PAIR_BASIS + 2:
-            continue
-        subsets = np.array([rng.choice(use, PAIR_BASIS, replace=False) for _ in range(n_subsets)])  # (K, 5)
-        lhs = basis[subsets]  # (K, 5, 5)
-        rhs = xy[f, subsets]  # (K, 5, 2)
+    if len(frames):
+        use, count = usable[frames], count[frames]  # (G, P), (G,)
+        keys = np.where(use[:, None, :], rng.random((len(frames), n_subsets, n_tracks)), 2.0)
+        subsets = np.argpartition(keys, PAIR_BASIS - 1, axis=-1)[..., :PAIR_BASIS]  # (G, K, 5)
+        lhs = basis[subsets] + 1e-12 * np.eye(PAIR_BASIS)  # (G, K, 5, 5)
+        rhs = target[frames[:, None, None], subsets]  # (G, K, 5, 2)
         with np.errstate(all="ignore"):
-            try:
-                c = np.linalg.solve(lhs + 1e-12 * np.eye(PAIR_BASIS), rhs)  # (K, 5, 2)
-            except np.linalg.LinAlgError:
-                continue
-            error = np.linalg.norm(np.einsum("pi,kij->kpj", basis[use], c) - xy[f, use][None], axis=-1)  # (K, n)
-        median = np.where(np.isfinite(error).all(axis=1), np.median(error, axis=1), np.inf)
-        k = int(np.argmin(median))
-        good = error[k] < threshold
-        if good.sum() >= PAIR_BASIS + 2:  # refit on the consensus, then judge again
-            c = np.linalg.lstsq(basis[use[good]], xy[f, use[good]], rcond=None)[0]
-            good = np.linalg.norm(basis[use] @ c - xy[f, use], axis=-1) < threshold
-        inlier[f, use[good]] = True
+            c, solved = _batched_solve(lhs, rhs)
+            error = np.linalg.norm(basis @ c - target[frames, None], axis=-1)  # (G, K, P)
+        finite = np.where(use[:, None, :], np.isfinite(error), True).all(axis=-1)
+        ordered = np.sort(np.where(use[:, None, :], error, np.inf), axis=-1)
+        lo = np.take_along_axis(ordered, np.broadcast_to(((count - 1) // 2)[:, None, None], ordered.shape[:2] + (1,)), -1)
+        hi = np.take_along_axis(ordered, np.broadcast_to((count // 2)[:, None, None], ordered.shape[:2] + (1,)), -1)
+        median = np.where(finite, 0.5 * (lo + hi)[..., 0], np.inf)
+        best = np.argmin(median, axis=1)
+        good = use & (error[np.arange(len(frames)), best] < threshold)  # (G, P)
+        # refit on the consensus, then judge again
+        refit = good.sum(axis=1) >= PAIR_BASIS + 2
+        if refit.any():
+            g = good[refit]
+            c = _batched_lstsq(np.where(g[..., None], basis, 0.0), np.where(g[..., None], target[frames[refit]], 0.0))
+            again = np.linalg.norm(basis @ c - target[frames[refit]], axis=-1) < threshold  # (G', P)
+            good[refit] = use[refit] & again
+        good &= solved[:, None]
+        inlier[frames] = good
     others = np.sum(seen, axis=0) - seen[a] - seen[b]
     votes = inlier.sum(axis=0)
-    track_ok = votes > 0.5 * np.maximum(others, 1)
+    # a track no other frame sees has no vote either way: like those the pair does not see,
+    # it is not judged (leaving it out would drop good two-frame tracks whenever the pair is
+    # their two frames)
+    track_ok = (votes > 0.5 * others) | (others == 0)
     inlier[a] = seen[a] & track_ok
     inlier[b] = seen[b] & track_ok
     inlier |= seen & ~common[None, :]  # tracks the pair does not see are not judged
     return inlier
+
+
+def _batched_solve(lhs, rhs):
+    """Solutions of the systems lhs (G, K, n, n) x = rhs (G, K, n, k) and (G,) whether all of a
+    frame's K were solvable (a frame with a singular one is left out, as by its own solve)."""
+    try:
+        return np.linalg.solve(lhs, rhs), np.ones(len(lhs), bool)
+    except np.linalg.LinAlgError:
+        out = np.full(rhs.shape, np.nan)
+        ok = np.zeros(len(lhs), bool)
+        for g in range(len(lhs)):  # rare: find the frames at fault
+            try:
+                out[g], ok[g] = np.linalg.solve(lhs[g], rhs[g]), True
+            except np.linalg.LinAlgError:
+                pass
+        return out, ok
+
+
+def _batched_lstsq(a, b):
+    """Minimum-norm least-squares solutions (G, n, k) of a (G, m, n) x = b (G, m, k), with the
+    singular value cutoff of np.linalg.lstsq."""
+    u, s, vt = np.linalg.svd(a, full_matrices=False)
+    cutoff = np.finfo(np.float64).eps * max(a.shape[1:]) * s[:, :1]
+    inverse = np.where(s > cutoff, 1.0 / np.where(s > cutoff, s, 1.0), 0.0)
+    return np.swapaxes(vt, 1, 2) @ (inverse[..., None] * (np.swapaxes(u, 1, 2) @ b))
 
 
 def affine_motions(xy, ref: int) -> tuple[AffineMotion, AffineMotion] | None:

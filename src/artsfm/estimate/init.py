@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry import so3
-from .two_view import relative_motion
+from .two_view import relative_motions
 
 # Rotation angles below this are rounding, not motion.
 ROUNDING_RAD = 1e-9
@@ -47,19 +47,18 @@ def per_link_motions(rays, track_link, n_links: int, ref: int, threshold: float)
     seen = np.all(np.isfinite(rays), axis=-1)
     rotation[ref] = np.eye(3)
     ok[ref] = True
-    for f in range(n_frames):
-        for link in range(n_links):
-            both = seen[ref] & seen[f] & (track_link == link)
-            common[f, link] = both.sum()
-            if f == ref:
-                continue
-            motion = relative_motion(rays[ref, both, :2], rays[f, both, :2], threshold, seed=f)
-            ok[f, link] = motion.ok
-            reason[f, link] = motion.reason
-            noise[f, link] = motion.noise
-            if motion.ok:
-                rotation[f, link] = motion.rotation
-                translation[f, link] = motion.translation
+    both = seen[ref][None, :, None] & seen[:, :, None] & (track_link[:, None] == np.arange(n_links))  # (F, P, L)
+    common[:] = both.sum(axis=1)
+    pairs = [(f, link) for link in range(n_links) for f in range(n_frames) if f != ref]
+    found = relative_motions([(rays[ref, both[f, :, link], :2], rays[f, both[f, :, link], :2], f) for f, link in pairs],
+                             threshold)  # one batch for every polish
+    for (f, link), motion in zip(pairs, found):
+        ok[f, link] = motion.ok
+        reason[f, link] = motion.reason
+        noise[f, link] = motion.noise
+        if motion.ok:
+            rotation[f, link] = motion.rotation
+            translation[f, link] = motion.translation
     return LinkMotions(rotation, translation, ok, common, reason, noise)
 
 

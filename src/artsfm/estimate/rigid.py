@@ -26,6 +26,10 @@ from .track_labels import _project, robust_points
 from .triangulate import triangulate_tracks
 
 MIN_OBSERVATIONS = 12
+# Stop of the rigid adjustments (:func:`.bundle_solver.levenberg_marquardt`): their poses are
+# initial values of the articulated adjustment, ~sqrt(2 tolerance) standard deviations from
+# their own minimum is as good as at it
+ADJUST_TOLERANCE = 1e-3
 _ONE_LINK = KinematicTree(("link",), (-1,))
 
 
@@ -46,14 +50,15 @@ class RigidCandidates:
 
 
 def _adjust_link(poses, xyz, rays, ref, pixel_scale, noise_px):
-    """Rigid bundle adjustment of one link: (F, 4, 4) poses (NaN where unsolved) and the robust
-    cost, or the poses unchanged and inf where there is too little to adjust."""
+    """Rigid bundle adjustment of one link: (F, 4, 4) poses (NaN where unsolved), the robust
+    cost and the (P, 3) points (NaN where unused), or the input unchanged and inf where there
+    is too little to adjust."""
     solved = np.isfinite(poses[:, 0, 0])
     has_point = np.isfinite(xyz).all(axis=1) & (np.nan_to_num(xyz[:, 2]) > 0)
     seen = np.isfinite(rays[..., 0]) & solved[:, None] & has_point[None, :]
     frame, track = np.nonzero(seen)
     if len(frame) < MIN_OBSERVATIONS:
-        return poses, np.inf
+        return poses, np.inf, xyz
     n_frames = len(poses)
     safe = np.where(solved[:, None, None], poses, np.eye(4))
     state = State(safe[:, :3, :3], safe[:, :3, 3], np.zeros((n_frames, 1)), np.array([[0.0, 0.0, 1.0]]),
@@ -64,10 +69,11 @@ def _adjust_link(poses, xyz, rays, ref, pixel_scale, noise_px):
     whiten = np.broadcast_to(pixel_scale * np.eye(2), (len(frame), 2, 2))
     observed = Observed(frame, track, np.zeros(len(frame), np.int64), rays[frame, track, :2], whiten)
     depth = float(np.exp(np.mean(np.log(xyz[has_point, 2]))))
-    sol = levenberg_marquardt(Problem(layout, observed, noise_px, depth), state, max_iterations=30)
+    sol = levenberg_marquardt(Problem(layout, observed, noise_px, depth), state, max_iterations=30,
+                              tolerance=ADJUST_TOLERANCE)
     out = poses.copy()
     out[solved] = se3.make(sol.state.rot[solved], sol.state.trans[solved])
-    return out, sol.cost
+    return out, sol.cost, np.where(has_point[:, None], sol.state.xyz, np.nan)
 
 
 def rigid_link_candidates(rays, track_link, n_links: int, ref: int, pixel_scale: float,
@@ -92,6 +98,7 @@ def rigid_link_candidates(rays, track_link, n_links: int, ref: int, pixel_scale:
         # each round's fit is judged like a sampled hypothesis, by the observations it holds
         # within inlier_px; the best is kept (a round can break a fit that was nearly right)
         best, limit = (-1, usable, fits), np.inf
+        fitted, fitted_scale = usable, noise_px  # what the current fits were fitted to
         for round_ in range(RESELECT_ROUNDS + 1 if fits is not None else 0):
             reselected, next_limit, held = _reselect(fits, every, seen, pixel_scale, noise_px, inlier_px, limit)
             if held > best[0]:
@@ -99,13 +106,24 @@ def rigid_link_candidates(rays, track_link, n_links: int, ref: int, pixel_scale:
             if round_ == RESELECT_ROUNDS:
                 break
             limit = next_limit
-            refit = _link_fits(every, reselected, ref, pixel_scale, max(noise_px, limit / 3.717))
+            scale = max(noise_px, limit / 3.717)
+            changed = int(np.sum(reselected != fitted))
+            if changed == 0 and scale == fitted_scale:
+                break  # a fixed point: every further round would repeat this one
+            if changed <= WARM_FRACTION * np.sum(fitted):
+                # the factorization of (nearly) the same observations is (nearly) the same
+                # start, from which the adjustment converged with a nearby loss scale: go on
+                # from where it ended
+                refit = [_adjust_link(poses, xyz, np.where(reselected[..., None], every, np.nan), ref, pixel_scale,
+                                      scale) for poses, _, xyz in fits]
+            else:
+                refit = _link_fits(every, reselected, ref, pixel_scale, scale)
             if refit is None:
                 break
-            fits = refit
+            fits, fitted, fitted_scale = refit, reselected, scale
         _, usable, fits = best
         if fits is not None:
-            for k, (poses, c) in enumerate(fits):
+            for k, (poses, c, _) in enumerate(fits):
                 rotation[k, :, link], cost[k, link] = poses[:, :3, :3], c
             inlier[:, track_link == link] = usable
     return RigidCandidates(rotation, cost, inlier)
@@ -113,10 +131,13 @@ def rigid_link_candidates(rays, track_link, n_links: int, ref: int, pixel_scale:
 
 # Rounds of choosing the inliers again under full perspective after the first rigid fits.
 RESELECT_ROUNDS = 3
+# A round whose inliers differ from the last fit's in at most this fraction of them refines
+# that fit instead of factorizing again.
+WARM_FRACTION = 0.02
 
 
 def _link_fits(every, usable, ref, pixel_scale, noise_px):
-    """Both mirror-image rigid fits [(poses (F, 4, 4), cost), ...] of one link on its ``usable``
+    """Both mirror-image rigid fits [(poses (F, 4, 4), cost, points (P, 3)), ...] of one link on its ``usable``
     observations (every: (F, P, 3) rays, NaN where unobserved), or None if too little data."""
     sub = np.where(usable[..., None], every, np.nan)
     pair = affine_motions(sub[..., :2], ref)
@@ -143,7 +164,7 @@ def _reselect(fits, every, seen, pixel_scale, noise_px, inlier_px, previous):
     the median residual (gross outliers are hundreds of pixels off) and shrinks, round by
     round, to ``inlier_px``.
     """
-    poses, _ = min(fits, key=lambda fit: fit[1])
+    poses = min(fits, key=lambda fit: fit[1])[0]
     n_frames, n_tracks = seen.shape
     solved = np.isfinite(poses[:, 0, 0])
     safe = np.where(solved[:, None, None], poses, np.eye(4))

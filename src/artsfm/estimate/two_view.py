@@ -9,7 +9,6 @@ import numpy as np
 
 from ..geometry import so3
 from .epipolar import sampson
-from .solve import levenberg_marquardt
 
 MIN_POINTS = 5
 
@@ -42,6 +41,42 @@ def relative_motion(xy_a, xy_b, threshold: float, seed: int = 0) -> TwoViewMotio
     xy_a, xy_b: (n, 2) undistorted normalized coordinates of the same points in two frames
     threshold: inlier distance in normalized units (pixels / focal length)
     """
+    return relative_motions([(xy_a, xy_b, seed)], threshold)[0]
+
+
+def relative_motions(pairs, threshold: float) -> list[TwoViewMotion]:
+    """:func:`relative_motion` of every (xy_a (n, 2), xy_b (n, 2), seed) in ``pairs``, the
+    polish of all of them solved as one batch."""
+    motions, found = [], []
+    for xy_a, xy_b, seed in pairs:
+        motion = _essential_motion(xy_a, xy_b, threshold, seed)
+        motions.append(motion)
+        if motion.ok:
+            found.append(len(motions) - 1)
+    if not found:
+        return motions
+    rays_a, rays_b, group = [], [], []
+    for g, k in enumerate(found):
+        xy_a, xy_b, _ = pairs[k]
+        inliers = motions[k].inliers
+        for rays, xy in ((rays_a, xy_a), (rays_b, xy_b)):
+            xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)[inliers]
+            rays.append(np.column_stack([xy, np.ones(len(xy))]))
+        group.append(np.full(int(inliers.sum()), g))
+    rot, trans, residual = polish_many(np.stack([motions[k].rotation for k in found]),
+                                       np.stack([motions[k].translation for k in found]),
+                                       np.concatenate(rays_a), np.concatenate(rays_b), np.concatenate(group))
+    group = np.concatenate(group)
+    for g, k in enumerate(found):
+        r = residual[group == g]
+        count = len(r)
+        noise = float(np.sqrt(r @ r / (count - MIN_POINTS))) if count > MIN_POINTS else np.nan
+        motions[k] = TwoViewMotion(True, rot[g], trans[g], motions[k].inliers, noise=noise)
+    return motions
+
+
+def _essential_motion(xy_a, xy_b, threshold: float, seed: int) -> TwoViewMotion:
+    """The unpolished motion of :func:`relative_motion` (its inliers the pose's)."""
     xy_a = np.ascontiguousarray(xy_a, dtype=np.float64).reshape(-1, 2)
     xy_b = np.ascontiguousarray(xy_b, dtype=np.float64).reshape(-1, 2)
     n = len(xy_a)
@@ -63,11 +98,7 @@ def relative_motion(xy_a, xy_b, threshold: float, seed: int = 0) -> TwoViewMotio
     count, r, t, mask_k = best
     if count < MIN_POINTS:
         return _failure(n, f"only {count} correspondences are consistent with one motion")
-    inliers = mask_k.ravel() > 0
-    rays = [np.column_stack([xy[inliers], np.ones(count)]) for xy in (xy_a, xy_b)]
-    r, t, residual = polish(r, t.ravel() / np.linalg.norm(t), *rays)
-    noise = float(np.sqrt(residual @ residual / (count - MIN_POINTS))) if count > MIN_POINTS else np.nan
-    return TwoViewMotion(True, r, t, inliers, noise=noise)
+    return TwoViewMotion(True, r, t / np.linalg.norm(t), mask_k.ravel() > 0)
 
 
 def polish(rotation, translation, rays_a, rays_b):
@@ -78,12 +109,67 @@ def polish(rotation, translation, rays_a, rays_b):
     rotation increment and a step across the unit translation (the distance ignores |t|).
     returns: rotation (3, 3), unit translation (3,), Sampson residuals (n,)
     """
-    across = np.linalg.svd(translation[None, :])[2][1:].T  # (3, 2)
+    rot, trans, residual = polish_many(np.asarray(rotation, np.float64)[None], np.asarray(translation, np.float64)[None],
+                                       rays_a, rays_b, np.zeros(len(rays_a), np.int64))
+    return rot[0], trans[0], residual
 
-    def fun(x):
-        res, d_omega, d_trans = sampson(so3.exp(x[:3]) @ rotation, translation + across @ x[3:], rays_a, rays_b)
-        return res, np.column_stack([d_omega @ so3.left_jacobian(x[:3]), d_trans @ across])
 
-    fit = levenberg_marquardt(fun, np.zeros(5), max_nfev=100)
-    t = translation + across @ fit.x[3:]
-    return so3.exp(fit.x[:3]) @ rotation, t / np.linalg.norm(t), fit.fun
+def polish_many(rotations, translations, rays_a, rays_b, group, max_iterations: int = 100,
+                tolerance: float = 1e-10):
+    """:func:`polish` of G motions at once, each its own Levenberg-Marquardt (5 parameters,
+    Marquardt's scaling by the diagonal) with its own damping and stop.
+
+    rotations (G, 3, 3), translations (G, 3); rays_a, rays_b (m, 3) the inliers of all motions,
+    those of each motion contiguous and ``group`` (m,) its index (every motion has some).
+    A motion stops when a step lowers its squared residuals by less than ``tolerance`` of
+    them, or no step lowers them.
+    returns: rotations (G, 3, 3), unit translations (G, 3), Sampson residuals (m,)
+    """
+    n = len(rotations)
+    translations = translations / np.linalg.norm(translations, axis=1, keepdims=True)
+    across = np.swapaxes(np.linalg.svd(translations[:, None, :])[2][:, 1:], 1, 2)  # (G, 3, 2)
+
+    def evaluate(x, rows):
+        """Residuals and Jacobian (m', 5) of the ``rows`` (m,) bool, for the motions x (G, 5),
+        and the squared residuals of each motion they cover."""
+        g = group[rows]
+        rot = so3.exp(x[:, :3]) @ rotations
+        trans = translations + np.einsum("gij,gj->gi", across, x[:, 3:])
+        res, d_omega, d_trans = sampson(rot[g], trans[g], rays_a[rows], rays_b[rows])
+        jac = np.concatenate([np.einsum("mi,mij->mj", d_omega, so3.left_jacobian(x[:, :3])[g]),
+                              np.einsum("mi,mij->mj", d_trans, across[g])], axis=1)  # (m', 5)
+        starts = np.concatenate([[0], np.nonzero(np.diff(g))[0] + 1])
+        return res, jac, np.add.reduceat(res ** 2, starts), starts
+
+    x = np.zeros((n, 5))
+    res, jac, cost, _ = evaluate(x, np.ones(len(group), bool))
+    damping = np.full(n, 1e-3)
+    active = np.ones(n, bool)
+    for _ in range(max_iterations):
+        if not active.any():
+            break
+        # only the motions still moving are evaluated: most stop within a few steps
+        rows = active[group]
+        a = np.nonzero(active)[0]
+        j, r = jac[rows], res[rows]
+        starts = np.concatenate([[0], np.nonzero(np.diff(group[rows]))[0] + 1])
+        jtj = np.add.reduceat(j[:, :, None] * j[:, None, :], starts)  # (A, 5, 5)
+        grad = np.add.reduceat(j * r[:, None], starts)
+        diag = np.einsum("gii->gi", jtj)
+        floor = 1e-12 * diag.max(axis=1, keepdims=True) + 1e-300
+        lhs = jtj + (damping[a, None] * np.maximum(diag, floor))[:, :, None] * np.eye(5)
+        trial = x.copy()
+        trial[a] -= np.linalg.solve(lhs, grad[..., None])[..., 0]
+        t_res, t_jac, t_cost, _ = evaluate(trial, rows)
+        better = t_cost < cost[a]
+        done = better & (cost[a] - t_cost <= tolerance * cost[a])
+        keep = np.repeat(better, np.diff(np.append(starts, len(r))))  # per row of the active motions
+        moved = np.nonzero(rows)[0][keep]
+        res[moved], jac[moved] = t_res[keep], t_jac[keep]
+        x[a[better]] = trial[a[better]]
+        cost[a[better]] = t_cost[better]
+        damping[a] = np.where(better, np.maximum(damping[a] / 3.0, 1e-12), damping[a] * 2.0)
+        active[a] = ~done & (damping[a] < 1e16)
+    rot = so3.exp(x[:, :3]) @ rotations
+    trans = translations + np.einsum("gij,gj->gi", across, x[:, 3:])
+    return rot, trans / np.linalg.norm(trans, axis=1, keepdims=True), res
