@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from artsfm.estimate.factorization import affine_motions
+from artsfm.estimate.factorization import _affine_fit, _pair_inliers, affine_motions, consensus_inliers
 from artsfm.geometry import so3
 
 MIRROR = np.diag([1.0, 1.0, -1.0])
@@ -84,3 +84,55 @@ def test_observations_off_the_fit_are_left_out():
                    for m in p)
     assert np.degrees(best(pair)) < 2.0 * np.degrees(best(clean)) + 0.2
     assert pair[0].residual < 2e-3
+
+
+@pytest.mark.parametrize("seed, fraction", [(11, 0.3), (11, 0.5), (18, 0.3)])
+def test_the_affine_fit_with_missing_entries_is_exact_on_exact_data(seed, fraction):
+    """Variable projection reaches the exact factors with up to half the entries missing
+    (seed 18: from the mean-filled SVD alone it stalls 0.03 off; the random start finds it)."""
+    rng = np.random.default_rng(seed)
+    xy, rot = _orthographic_tracks(rng, n_frames=20, n_points=12)
+    seen = rng.random(xy.shape[:2]) >= fraction
+    seen[0] = True
+    seen[:, :4] |= seen.sum(axis=1, keepdims=True) < 4  # as affine_motions: 4 tracks a frame
+    w = np.moveaxis(np.where(seen[..., None], xy, 0.0), -1, 0)  # (2, F, P)
+    m, s = _affine_fit(w, seen)
+    np.testing.assert_allclose(s[3], 1.0)
+    assert np.max(np.abs(np.where(seen, m @ s - w, 0.0))) < 1e-9
+    xy[~seen] = np.nan
+    truth = rot @ rot[0].T
+    best = min(np.max(np.linalg.norm(so3.log(np.swapaxes(truth, -1, -2) @ _relative(m.cam_from_object)), axis=-1))
+               for m in affine_motions(xy, 0))
+    assert best < 1e-6
+
+
+def _clean_noisy_tracks(seed):
+    rng = np.random.default_rng(seed)
+    xy, _ = _orthographic_tracks(rng, n_frames=15, n_points=12)
+    return rng, xy + rng.normal(scale=1e-3, size=xy.shape)
+
+
+def test_consensus_keeps_everything_of_a_clean_link():
+    _, xy = _clean_noisy_tracks(2)
+    seen = np.ones(xy.shape[:2], bool)
+    assert consensus_inliers(xy, seen, 5e-3).all()
+
+
+def test_consensus_leaves_out_gross_outliers():
+    rng, xy = _clean_noisy_tracks(4)
+    seen = np.ones(xy.shape[:2], bool)
+    bad = rng.random(seen.shape) < 0.1
+    xy[bad] = rng.uniform(-0.5, 0.5, size=(bad.sum(), 2))
+    inlier = consensus_inliers(xy, seen, 5e-3)
+    assert np.sum(inlier & bad) <= 0.1 * bad.sum()
+    assert np.sum(~inlier & ~bad) <= 0.1 * np.sum(~bad)
+
+
+def test_a_track_seen_only_by_the_pair_is_not_judged():
+    """The pair's own observations are judged by the votes of the other frames; a track no
+    other frame sees has none and is kept (it used to be dropped)."""
+    rng, xy = _clean_noisy_tracks(6)
+    seen = np.ones(xy.shape[:2], bool)
+    seen[2:, :3] = False  # tracks 0-2 only in frames 0 and 1
+    inlier = _pair_inliers(np.where(seen[..., None], xy, np.nan), seen, 0, 1, 5e-3, 40, rng)
+    assert inlier[:2, :3].all()

@@ -3,7 +3,8 @@
 A link seen from afar spans a narrow field of view: its two-view essential matrices are close
 to the bas-relief ambiguity and err by degrees, while under weak perspective the image tracks
 of all frames form a rank-4 matrix whose factors hold every frame's rotation at once. The
-factorization fills missing observations by iterated rank-4 projection, the metric upgrade
+factorization fits the affine factors to the observed entries only (variable projection where
+observations are missing), the metric upgrade
 finds the rotations, and they come in the two mirror-image solutions (Necker reversal) that
 weak perspective cannot tell apart; the caller decides between them under full perspective.
 """
@@ -23,7 +24,7 @@ MIN_TRACKS = 4
 OUTLIER_SIGMAS = 4.0
 REMOVE_FRACTION = 0.02
 # Noise floor, normalized units (~0.01 px at 800 px focal length): below it residuals are the
-# fill's convergence, not noise.
+# fit's convergence, not noise.
 MIN_SIGMA = 1e-5
 
 
@@ -63,31 +64,48 @@ def _orthonormal_shape(shape3):
 
 def _affine_fit(w, seen, shape3=None, iterations: int = 200, tolerance: float = 1e-8):
     """Affine factors of w (c, m, n) observed where ``seen`` (m, n) (c coordinates, e.g. x and
-    y, of m frames sharing each frame's mask): M (c, m, 4), S (4, n) with the last row of S all
-    ones, minimizing the squared error over the observed entries.
+    y, of m frames sharing each frame's mask; every frame with at least 4 tracks): M (c, m, 4),
+    S (4, n) with the last row of S all ones, minimizing the squared error over the observed
+    entries.
 
     Complete data: the centroid of each row and a rank-3 SVD (Tomasi-Kanade), exact. With
-    missing entries, variable projection: the rows are eliminated exactly for the current
-    shape (each its own 4x4 system), and Levenberg-Marquardt steps the shape with the
-    reduced normal equations (the Schur complement of the rows: "damped Wiberg", which unlike
-    alternation or iterated imputation converges quadratically, and from the SVD start finds
-    the global fit with much of the data missing). ``shape3`` (3, n) warm-starts it (the
-    previous fit, when only a few observations have left it). Stops when a step lowers the
-    squared error by less than ``tolerance`` times its mean per entry (the factors then sit
-    within ~sqrt(tolerance) standard deviations of the minimum), or after ``iterations``.
+    missing entries, variable projection (:func:`_variable_projection`) from two starts, the
+    SVD of the data filled by each row's mean and a random shape (seeded: the same data give
+    the same fit), the better kept: from the SVD start alone it stalled in a wrong basin in
+    1 of 120 exact problems with 30-50% missing, from a random one in none. ``shape3`` (3, n)
+    is the only start where given (the previous fit, when only a few observations have left
+    it).
     """
     c, m, n = w.shape
-    seen_f = seen.astype(np.float64)
     w = np.where(seen, w, 0.0)
     if seen.all():
         flat = w.reshape(c * m, n)
         centre = flat.mean(axis=1, keepdims=True)
         u, sv, vt = np.linalg.svd(flat - centre, full_matrices=False)
         return np.column_stack([u[:, :3] * sv[:3], centre]).reshape(c, m, 4), np.vstack([vt[:3], np.ones(n)])
-    if shape3 is None:  # SVD of the data filled by each row's mean
-        centre = np.sum(w, axis=2, keepdims=True) / np.maximum(seen.sum(axis=1), 1)[:, None]
-        filled = np.where(seen, w, centre) - centre
-        shape3 = np.linalg.svd(filled.reshape(c * m, n), full_matrices=False)[2][:3]
+    if shape3 is not None:
+        return _variable_projection(w, seen, shape3, iterations, tolerance)[:2]
+    centre = np.sum(w, axis=2, keepdims=True) / np.maximum(seen.sum(axis=1), 1)[:, None]
+    filled = np.where(seen, w, centre) - centre
+    starts = [np.linalg.svd(filled.reshape(c * m, n), full_matrices=False)[2][:3],
+              np.random.default_rng(0).normal(size=(3, n))]
+    fits = [_variable_projection(w, seen, start, iterations, tolerance) for start in starts]
+    return min(fits, key=lambda fit: fit[2])[:2]
+
+
+def _variable_projection(w, seen, shape3, iterations: int, tolerance: float):
+    """Affine factors (rows (c, m, 4), shape (4, n)) and their squared error, from the start
+    ``shape3`` (3, n), of w (c, m, n) (zero where unseen) observed where ``seen`` (m, n).
+
+    The rows are eliminated exactly for the current shape (each its own 4x4 system), and
+    Levenberg-Marquardt steps the shape with the reduced normal equations (the Schur
+    complement of the rows: "damped Wiberg", which unlike alternation or iterated imputation
+    converges quadratically). Stops when a step lowers the squared error by less than
+    ``tolerance`` times its mean per entry (the factors then sit within ~sqrt(tolerance)
+    standard deviations of the minimum), or after ``iterations``.
+    """
+    c, m, n = w.shape
+    seen_f = seen.astype(np.float64)
     size = float(np.sum(w ** 2)) + 1e-300
 
     def evaluate(shape3):
@@ -123,13 +141,13 @@ def _affine_fit(w, seen, shape3=None, iterations: int = 200, tolerance: float = 
                 break
             damping *= 4.0
             if damping > 1e8:  # no step lowers the error: converged to rounding
-                return rows, s
+                return rows, s, cost
         decrease = cost - trial[4]
         s, rows, inverse, error, cost = trial
         damping = max(damping / 3.0, 1e-12)
         if decrease <= tolerance * cost / n_observed:
             break
-    return rows, s
+    return rows, s, cost
 
 
 def _metric_upgrade(rows_x, rows_y, ref: int):
