@@ -126,24 +126,28 @@ def polish_many(rotations, translations, rays_a, rays_b, group, max_iterations: 
     returns: rotations (G, 3, 3), unit translations (G, 3), Sampson residuals (m,)
     """
     n = len(rotations)
+    rotations = np.array(rotations, dtype=np.float64)
     translations = translations / np.linalg.norm(translations, axis=1, keepdims=True)
-    across = np.swapaxes(np.linalg.svd(translations[:, None, :])[2][:, 1:], 1, 2)  # (G, 3, 2)
 
-    def evaluate(x, rows):
-        """Residuals and Jacobian (m', 5) of the ``rows`` (m,) bool, for the motions x (G, 5),
-        and the squared residuals of each motion they cover."""
+    def tangent(trans):  # (k, 3, 2) orthonormal across the unit translations
+        return np.swapaxes(np.linalg.svd(trans[:, None, :])[2][:, 1:], 1, 2)
+
+    def evaluate(rot, trans, rows):
+        """Residuals (m',) and derivatives (m', 3), (m', 3) by a left rotation increment and the
+        translation, of the ``rows`` (m,) bool under the motions (G, 3, 3), (G, 3); and the
+        squared residuals of each motion they cover."""
         g = group[rows]
-        rot = so3.exp(x[:, :3]) @ rotations
-        trans = translations + np.einsum("gij,gj->gi", across, x[:, 3:])
         res, d_omega, d_trans = sampson(rot[g], trans[g], rays_a[rows], rays_b[rows])
-        jac = np.concatenate([np.einsum("mi,mij->mj", d_omega, so3.left_jacobian(x[:, :3])[g]),
-                              np.einsum("mi,mij->mj", d_trans, across[g])], axis=1)  # (m', 5)
         starts = np.concatenate([[0], np.nonzero(np.diff(g))[0] + 1])
-        return res, jac, np.add.reduceat(res ** 2, starts), starts
+        return res, d_omega, d_trans, np.add.reduceat(res ** 2, starts)
 
-    x = np.zeros((n, 5))
-    res, jac, cost, _ = evaluate(x, np.ones(len(group), bool))
-    damping = np.full(n, 1e-3)
+    # every step is taken from the current motion (a rotation increment on its left, a step in
+    # the plane across its translation), which then moves: a tangent plane kept at the start
+    # would flatten as the translation turns, and slow the steps (seen: hundreds of steps from
+    # starts 20-40 deg off on exact data)
+    across = tangent(translations)
+    res, d_omega, d_trans, cost = evaluate(rotations, translations, np.ones(len(group), bool))
+    damping, nu = np.full(n, 1e-3), np.full(n, 2.0)
     active = np.ones(n, bool)
     for _ in range(max_iterations):
         if not active.any():
@@ -151,25 +155,35 @@ def polish_many(rotations, translations, rays_a, rays_b, group, max_iterations: 
         # only the motions still moving are evaluated: most stop within a few steps
         rows = active[group]
         a = np.nonzero(active)[0]
-        j, r = jac[rows], res[rows]
+        j = np.concatenate([d_omega[rows], np.einsum("mi,mij->mj", d_trans[rows], across[group[rows]])], axis=1)
+        r = res[rows]
         starts = np.concatenate([[0], np.nonzero(np.diff(group[rows]))[0] + 1])
         jtj = np.add.reduceat(j[:, :, None] * j[:, None, :], starts)  # (A, 5, 5)
         grad = np.add.reduceat(j * r[:, None], starts)
         diag = np.einsum("gii->gi", jtj)
         floor = 1e-12 * diag.max(axis=1, keepdims=True) + 1e-300
         lhs = jtj + (damping[a, None] * np.maximum(diag, floor))[:, :, None] * np.eye(5)
-        trial = x.copy()
-        trial[a] -= np.linalg.solve(lhs, grad[..., None])[..., 0]
-        t_res, t_jac, t_cost, _ = evaluate(trial, rows)
+        step = -np.linalg.solve(lhs, grad[..., None])[..., 0]  # (A, 5)
+        t_rot, t_trans = rotations.copy(), translations.copy()
+        t_rot[a] = so3.exp(step[:, :3]) @ rotations[a]
+        moved_t = translations[a] + np.einsum("gij,gj->gi", across[a], step[:, 3:])
+        t_trans[a] = moved_t / np.linalg.norm(moved_t, axis=1, keepdims=True)
+        t_res, t_omega, t_d_trans, t_cost = evaluate(t_rot, t_trans, rows)
         better = t_cost < cost[a]
         done = better & (cost[a] - t_cost <= tolerance * cost[a])
+        # the decrease the linear model predicts, -g.d + damping d.D d, for the gain ratio
+        predicted = -np.sum(grad * step, axis=1) + damping[a] * np.sum(np.maximum(diag, floor) * step ** 2, axis=1)
+        gain = np.where(predicted > 0, (cost[a] - t_cost) / np.where(predicted > 0, predicted, 1.0), 0.0)
         keep = np.repeat(better, np.diff(np.append(starts, len(r))))  # per row of the active motions
         moved = np.nonzero(rows)[0][keep]
-        res[moved], jac[moved] = t_res[keep], t_jac[keep]
-        x[a[better]] = trial[a[better]]
-        cost[a[better]] = t_cost[better]
-        damping[a] = np.where(better, np.maximum(damping[a] / 3.0, 1e-12), damping[a] * 2.0)
+        res[moved], d_omega[moved], d_trans[moved] = t_res[keep], t_omega[keep], t_d_trans[keep]
+        b = a[better]
+        rotations[b], translations[b] = t_rot[b], t_trans[b]
+        across[b] = tangent(translations[b])
+        cost[b] = t_cost[better]
+        # Nielsen's update, as in :func:`.bundle_solver.levenberg_marquardt`
+        damping[a] = np.where(better, np.maximum(damping[a] * np.maximum(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3), 1e-12),
+                              damping[a] * nu[a])
+        nu[a] = np.where(better, 2.0, 2.0 * nu[a])
         active[a] = ~done & (damping[a] < 1e16)
-    rot = so3.exp(x[:, :3]) @ rotations
-    trans = translations + np.einsum("gij,gj->gi", across, x[:, 3:])
-    return rot, trans / np.linalg.norm(trans, axis=1, keepdims=True), res
+    return rotations, translations, res
