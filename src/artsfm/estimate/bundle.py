@@ -44,10 +44,11 @@ class BundleOptions:
     outliers (off: plain least squares on every observation); robust_rounds: at most this many
     robust runs, each with the noise scale re-estimated from the last; screen_iterations: the
     short robust adjustment that ranks the closed-form starts; adjusted_starts: how many of
-    the best ranked are adjusted in full; abandon_ratio: a later start whose robust cost after
-    its first robust run is above this many times the best finished start's is left there (a
-    wrong basin costs most of the time, and the later runs only relabel and re-weight; None:
-    every start runs to the end)."""
+    the best ranked are adjusted in full; abandon_ratio: a later start whose cost after the
+    short adjustment is above this many times the best start's is not adjusted in full, and
+    one whose robust cost after its first robust run is above this many times the best
+    finished start's is left there (a wrong basin costs most of the time, and the later runs
+    only relabel and re-weight; None: every start runs to the end)."""
 
     max_iterations: int = 50
     robust: bool = True
@@ -108,12 +109,15 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
     # A wrong mirror image can fit nearly as well as the right one, so the costs decide; a
     # short adjustment of each is enough to rank them, and only the best are adjusted in full.
     screened = sorted((_screen(start, options.screen_iterations), k) for k, (_, start) in enumerate(starts))
-    for rank, (_, k) in enumerate(screened):
+    for rank, (cost, k) in enumerate(screened):
         name, start = starts[k]
-        if rank < options.adjusted_starts:
-            _run(name, start, observations, options, attempts, _best_cost(attempts))
-        else:
+        if rank >= options.adjusted_starts:
             attempts.append((name, None, "left out: a higher cost after a short adjustment than the starts adjusted"))
+        elif rank > 0 and options.abandon_ratio is not None and cost > options.abandon_ratio * screened[0][0]:
+            attempts.append((name, None, f"left out: its cost after a short adjustment is above {options.abandon_ratio} "
+                                         "times the best start's"))
+        else:
+            _run(name, start, observations, options, attempts, _best_cost(attempts))
     if not any(result is not None and _consistent(result) for _, result, _ in attempts):
         paper = reconstruct_paper(observations, camera, tree, reference_frame)
         start = _usable_start("paper", paper, observations, camera, tree, attempts)
