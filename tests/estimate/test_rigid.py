@@ -98,3 +98,27 @@ def test_rigid_fits_judge_outliers_and_wrong_labels_under_full_perspective():
     assert kept <= 0.15 * n_bad
     assert dropped <= 0.08 * n_good
     assert close >= 15
+
+
+@pytest.mark.parametrize("noise_px", [1.0, 4.0])
+def test_rigid_fits_see_the_noise(noise_px):
+    """The rigid fits' noise, with their degrees of freedom, is the image noise (over 3 links of
+    12 tracks and 20 frames, +-15%), given inlier tests wide enough for it."""
+    scene = simulate_scene(SceneConfig(n_links=3, noise_px=noise_px), 1)
+    frames, uv = scene.observations.dense()
+    rays = scene.camera.rays_from_pixels(uv)
+    track_link = scene.tree.link_indices(scene.observations.track_links)
+    candidates = rigid_link_candidates(rays, track_link, 3, 0, scene.camera.pixel_scale, noise_px,
+                                       4.0 * noise_px)
+    np.testing.assert_allclose(candidates.noise_px, noise_px, rtol=0.15)
+
+
+def test_the_links_are_fitted_again_when_their_fits_see_more_noise():
+    """At 4 px the two-view fits see about 1.4 px; the starts carry what the rigid fits see."""
+    from artsfm.estimate.initialize import initializations
+
+    scene = simulate_scene(SceneConfig(n_links=3, noise_px=4.0), 1)
+    starts = initializations(scene.observations, scene.camera, scene.tree)
+    noise = {r.diagnostics["per_link_noise_px"] for r in starts if r.ok}
+    assert len(noise) == 1
+    assert noise.pop() == pytest.approx(4.0, rel=0.15)

@@ -44,6 +44,9 @@ MAX_MIRROR_HYPOTHESES = 4
 # A link with fewer tracks has no motion of its own (two-view geometry needs 5): it is
 # initialized through its joint from its parent (:mod:`.sparse_links`).
 MIN_OWN_TRACKS = 5
+# The links are fitted again with the noise their rigid fits see where it is above this many
+# times the two-view estimate.
+NOISE_REFIT_RATIO = 1.25
 
 
 def _joint_rotations(tree, motions):
@@ -201,6 +204,13 @@ def initializations(observations: Observations, camera: Camera, tree: KinematicT
     noise = noise_px(two_view, camera)
     candidates = rigid_link_candidates(rays, track_link, len(tree), ref, camera.pixel_scale, noise,
                                        max(inlier_px, 4.0 * noise))
+    # the rigid fits over all frames see the noise better than the two-view fits; where they see
+    # clearly more, the inlier tests were too tight for it: the links are fitted again
+    if _rigid_noise(candidates) > NOISE_REFIT_RATIO * noise:
+        noise = _rigid_noise(candidates)
+        candidates = rigid_link_candidates(rays, track_link, len(tree), ref, camera.pixel_scale, noise,
+                                           max(inlier_px, 4.0 * noise))
+        noise = _rigid_noise(candidates) if np.isfinite(_rigid_noise(candidates)) else noise
     hypotheses = []
     choices = _mirror_choices(tree, candidates)
     for k, choice in enumerate(choices):
@@ -219,6 +229,12 @@ def initializations(observations: Observations, camera: Camera, tree: KinematicT
     return [result for name, motions in hypotheses
             for result in _closed_form(name, motions, tree, frames, ref, fit_rays, track_link, observations.track_ids,
                                        noise, camera.pixel_scale)]
+
+
+def _rigid_noise(candidates) -> float:
+    """Median over the links of the noise their rigid fits see, px (NaN where none has one)."""
+    noise = candidates.noise_px
+    return float(np.median(noise[np.isfinite(noise)])) if np.isfinite(noise).any() else np.nan
 
 
 def _mirror_choices(tree, candidates, most: int = MAX_MIRROR_HYPOTHESES) -> list[np.ndarray]:

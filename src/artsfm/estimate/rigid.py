@@ -22,6 +22,7 @@ from .bundle_model import Layout, State
 from .bundle_solver import Observed, Problem, levenberg_marquardt
 from .factorization import affine_motions, consensus_inliers
 from .init import mean_rotation_axis
+from .robust import inlier_scale
 from .track_labels import _project, robust_points
 from .triangulate import triangulate_tracks
 
@@ -41,12 +42,14 @@ class RigidCandidates:
         (NaN where unsolved); cost: (2, L) robust cost of each link's adjustment (inf where
         the link could not be reconstructed); inlier: (F, P) the observations its link's rigid
         fit holds (all of a link's observations where it has none), to be used by whatever is
-        fitted next by least squares
+        fitted next by least squares; noise_px: (L,) the noise sigma (px per coordinate) of the
+        inliers of each link's better fit, corrected for its degrees of freedom (NaN where none)
     """
 
     rotation: np.ndarray
     cost: np.ndarray
     inlier: np.ndarray | None = None
+    noise_px: np.ndarray | None = None
 
 
 def _adjust_link(poses, xyz, rays, ref, pixel_scale, noise_px):
@@ -90,6 +93,7 @@ def rigid_link_candidates(rays, track_link, n_links: int, ref: int, pixel_scale:
     rotation = np.full((2, n_frames, n_links, 3, 3), np.nan)
     cost = np.full((2, n_links), np.inf)
     inlier = np.isfinite(rays[..., 0])
+    noise = np.full(n_links, np.nan)
     for link in range(n_links):
         every = rays[:, track_link == link]
         seen = np.isfinite(every[..., 0])
@@ -126,7 +130,30 @@ def rigid_link_candidates(rays, track_link, n_links: int, ref: int, pixel_scale:
             for k, (poses, c, _) in enumerate(fits):
                 rotation[k, :, link], cost[k, link] = poses[:, :3, :3], c
             inlier[:, track_link == link] = usable
-    return RigidCandidates(rotation, cost, inlier)
+            noise[link] = _fit_noise(min(fits, key=lambda fit: fit[1]), every, usable, pixel_scale)
+    return RigidCandidates(rotation, cost, inlier, noise)
+
+
+def _fit_noise(fit, every, usable, pixel_scale) -> float:
+    """Noise sigma (px per coordinate) of a rigid fit's residuals on its ``usable`` observations,
+    robust to what it kept wrongly and corrected for the fit's degrees of freedom (6 per free
+    frame, 3 per point, 1 scale gauge): the noise the per-link two-view fits see is biased low
+    (by ~20% at 1 px, ~50% at 4 px with the 3 px RANSAC threshold)."""
+    poses, _, xyz = fit
+    solved = np.isfinite(poses[:, 0, 0])
+    has_point = np.isfinite(xyz).all(axis=1)
+    use = usable & solved[:, None] & has_point[None, :]
+    if not use.any():
+        return np.nan
+    safe = np.where(solved[:, None, None], poses, np.eye(4))
+    x = np.where(use[..., None], every[..., :2], np.nan)
+    whiten = np.broadcast_to(pixel_scale * np.eye(2), x.shape[:2] + (2, 2))
+    r, _ = _project(safe, np.where(has_point[:, None], xyz, 0.0), x, whiten)
+    n_res = 2 * int(use.sum())
+    n_params = 6 * (int(use.any(axis=1).sum()) - 1) + 3 * int(use.any(axis=0).sum()) - 1
+    if n_res <= n_params:
+        return np.nan
+    return inlier_scale(r[use]) * float(np.sqrt(n_res / (n_res - n_params)))
 
 
 # Rounds of choosing the inliers again under full perspective after the first rigid fits.
