@@ -45,7 +45,7 @@ class BundleOptions:
     max_iterations: int = 50
     robust: bool = True
     robust_rounds: int = 4
-    screen_iterations: int = 10
+    screen_iterations: int = 25
     adjusted_starts: int = 2
 
 
@@ -93,13 +93,23 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
     clock = time.perf_counter()
     attempts = []  # (name, Result or None, robust cost or why it failed)
     starts = []
-    for init in initializations(observations, camera, tree, reference_frame):
+    screens = {}  # id of an initial Result: its usable start (or None) and screened cost
+
+    def score(init):  # the mirror search (:mod:`.basins`) ranks its starts as the screen does
+        if id(init) not in screens:
+            start = _usable_start(init.diagnostics.get("method", "closed-form"), init, observations, camera, tree, [])
+            screens[id(init)] = (init, start, np.inf if start is None else _screen(start[1], options.screen_iterations))
+        return screens[id(init)][2]
+
+    costs = []
+    for init in initializations(observations, camera, tree, reference_frame, score=score):
         start = _usable_start(init.diagnostics.get("method", "closed-form"), init, observations, camera, tree, attempts)
         if start is not None:
             starts.append(start)
+            costs.append(score(init))
     # A wrong mirror image can fit nearly as well as the right one, so the costs decide; a
     # short adjustment of each is enough to rank them, and only the best are adjusted in full.
-    screened = sorted((_screen(start, options.screen_iterations), k) for k, (_, start) in enumerate(starts))
+    screened = sorted((cost, k) for k, cost in enumerate(costs))
     for rank, (_, k) in enumerate(screened):
         name, start = starts[k]
         if rank < options.adjusted_starts:

@@ -22,6 +22,7 @@
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import Callable
 
 import numpy as np
 import scipy.sparse as sp
@@ -184,41 +185,75 @@ def _translations_and_joint_points(tree, rot, axes, angles, solved, ref, rays, t
 
 
 def initializations(observations: Observations, camera: Camera, tree: KinematicTree,
-                    reference_frame: int | None = None, inlier_px: float = 3.0) -> list[Result]:
+                    reference_frame: int | None = None, inlier_px: float = 3.0,
+                    score: Callable[[Result], float] | None = None) -> list[Result]:
     """Candidate initial values in closed form (module docstring), most promising first.
 
     The links' rotations come from their rigid reconstructions over all frames
     (:mod:`.rigid`), once for each mirror image of the base (the other links' images follow
     from the joints), then from the two-view motions alone. Each Result has status "failed"
     with the reason where the tracks do not determine it.
+
+    score: where given, the cost of a start after a short adjustment (lower is better; inf
+    where unusable): the mirror images are then searched further by it
+    (:func:`.basins.search_mirrors`) and the starts it finds come first.
     """
-    frames, uv = observations.dense()
-    ref_frame = int(frames[0] if reference_frame is None else reference_frame)
-    ref = int(np.searchsorted(frames, ref_frame))
-    rays = camera.rays_from_pixels(uv)
-    track_link = tree.link_indices(observations.track_links)
-    two_view = per_link_motions(rays, track_link, len(tree), ref, inlier_px / camera.pixel_scale)
-    noise = noise_px(two_view, camera)
-    candidates = rigid_link_candidates(rays, track_link, len(tree), ref, camera.pixel_scale, noise,
-                                       max(inlier_px, 4.0 * noise))
-    hypotheses = []
-    choices = _mirror_choices(tree, candidates)
-    for k, choice in enumerate(choices):
-        rotation = two_view.rotation.copy()
-        ok = two_view.ok.copy()
+    starts = MirrorStarts(observations, camera, tree, reference_frame, inlier_px)
+    choices = _mirror_choices(tree, starts.candidates)
+    seeded = [(choice, starts.start(choice, f"mirror images {k + 1} of {len(choices)}"))
+              for k, choice in enumerate(choices)]
+    found = []
+    if score is not None and choices:
+        from .basins import search_mirrors  # it builds its starts here
+
+        found = search_mirrors(starts, seeded, score)
+    return found + [result for _, results in seeded for result in results] + starts.two_view_starts()
+
+
+class MirrorStarts:
+    """The links' rigid reconstructions of one sequence, and closed-form starts (steps 2-6 of
+    the module docstring) from any choice of their mirror images.
+
+    candidates: :class:`.rigid.RigidCandidates`; two_view: the two-view motions
+    (:class:`.init.LinkMotions`) used where a link has no rigid reconstruction
+    """
+
+    def __init__(self, observations: Observations, camera: Camera, tree: KinematicTree,
+                 reference_frame: int | None = None, inlier_px: float = 3.0):
+        frames, uv = observations.dense()
+        ref_frame = int(frames[0] if reference_frame is None else reference_frame)
+        self.ref = int(np.searchsorted(frames, ref_frame))
+        rays = camera.rays_from_pixels(uv)
+        self.track_link = tree.link_indices(observations.track_links)
+        self.two_view = per_link_motions(rays, self.track_link, len(tree), self.ref, inlier_px / camera.pixel_scale)
+        self.noise = noise_px(self.two_view, camera)
+        self.candidates = rigid_link_candidates(rays, self.track_link, len(tree), self.ref, camera.pixel_scale,
+                                                self.noise, max(inlier_px, 4.0 * self.noise))
+        # The linear steps are least squares: they get only what the links' rigid fits hold (gross
+        # outliers and wrongly labelled tracks would put every start far from the basin).
+        self.fit_rays = rays if self.candidates.inlier is None else np.where(self.candidates.inlier[..., None],
+                                                                             rays, np.nan)
+        self.tree, self.frames, self.track_ids, self.pixel_scale = tree, frames, observations.track_ids, camera.pixel_scale
+
+    def start(self, choice: np.ndarray, label: str) -> list[Result]:
+        """The closed-form starts from the mirror images ``choice`` (L,) (-1: the two-view motion)."""
+        rotation = self.two_view.rotation.copy()
+        ok = self.two_view.ok.copy()
         for link in np.nonzero(choice >= 0)[0]:
-            rigid = candidates.rotation[choice[link], :, link]
+            rigid = self.candidates.rotation[choice[link], :, link]
             rotation[:, link] = rigid
             ok[:, link] = np.isfinite(rigid).all(axis=(1, 2))
-        name = f"closed-form, rigid links (mirror images {k + 1} of {len(choices)})"
-        hypotheses.append((name, replace(two_view, rotation=rotation, ok=ok)))
-    hypotheses.append(("closed-form, two-view motions", two_view))
-    # The linear steps are least squares: they get only what the links' rigid fits hold (gross
-    # outliers and wrongly labelled tracks would put every start far from the basin).
-    fit_rays = rays if candidates.inlier is None else np.where(candidates.inlier[..., None], rays, np.nan)
-    return [result for name, motions in hypotheses
-            for result in _closed_form(name, motions, tree, frames, ref, fit_rays, track_link, observations.track_ids,
-                                       noise, camera.pixel_scale)]
+        results = self._closed_form(f"closed-form, rigid links ({label})", replace(self.two_view, rotation=rotation, ok=ok))
+        for result in results:
+            result.diagnostics["mirror_images"] = [int(c) for c in choice]
+        return results
+
+    def two_view_starts(self) -> list[Result]:
+        return self._closed_form("closed-form, two-view motions", self.two_view)
+
+    def _closed_form(self, name, motions):
+        return _closed_form(name, motions, self.tree, self.frames, self.ref, self.fit_rays, self.track_link,
+                            self.track_ids, self.noise, self.pixel_scale)
 
 
 def _mirror_choices(tree, candidates, most: int = MAX_MIRROR_HYPOTHESES) -> list[np.ndarray]:

@@ -1,0 +1,79 @@
+"""The local search over the links' mirror images (artsfm.estimate.basins)."""
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from artsfm.estimate import bundle
+from artsfm.estimate.basins import _neighbours, search_mirrors
+from artsfm.estimate.initialize import MirrorStarts
+from artsfm.geometry import so3
+from artsfm.model import KinematicTree
+from artsfm.simulate import SceneConfig, simulate_scene
+
+
+def _tree():
+    # base - a - b, base - c: a branch and a chain below the base
+    return KinematicTree(("base", "a", "b", "c"), (-1, 0, 1, 0))
+
+
+def test_neighbours_flip_one_link_or_one_subtree():
+    tree = _tree()
+    choice = np.array([0, 0, 0, 0])
+    got = {tuple(c) for c in _neighbours(tree, choice, np.ones(4, bool))}
+    # single links, then the subtree below joint a (links a, b); those below b and c are single
+    assert got == {(1, 0, 0, 0), (0, 1, 0, 0), (0, 0, 1, 0), (0, 0, 0, 1), (0, 1, 1, 0)}
+    fixed = np.array([True, False, True, True])  # a may not flip: the subtree below it is b alone
+    got = {tuple(c) for c in _neighbours(tree, choice, fixed)}
+    assert got == {(1, 0, 0, 0), (0, 0, 1, 0), (0, 0, 0, 1)}
+
+
+def test_the_search_walks_to_the_lowest_cost_choice():
+    tree = _tree()
+    hidden = np.array([1, 0, 1, 1])
+    starts = SimpleNamespace(
+        tree=tree, track_link=np.repeat(np.arange(4), 12),
+        candidates=SimpleNamespace(cost=np.ones((2, 4))),
+        start=lambda choice, label: [SimpleNamespace(choice=choice.copy(), label=label)])
+    def score(result):  # far from the hidden choice costs more, and the search must walk there
+        return float(np.sum(result.choice != hidden))
+
+    seeded = [(np.array([1, 1, 0, 1]), starts.start(np.array([1, 1, 0, 1]), "seed"))]  # a, b wrong
+    found = search_mirrors(starts, seeded, score)
+    np.testing.assert_array_equal(found[0].choice, hidden)
+    # nothing better than the given choices: nothing found
+    assert search_mirrors(starts, [(hidden, starts.start(hidden, "seed"))], score) == []
+
+
+def _true_choice(scene, starts):
+    """(L,) the mirror image of each link closest to its true rotations (from the simulation)."""
+    g = scene.truth.link_poses()[:, :, :3, :3]
+    true = g @ np.swapaxes(g[:1], -1, -2)  # (F, L, 3, 3) from the reference frame (0)
+    rel = np.swapaxes(true[None], -1, -2) @ starts.candidates.rotation  # (2, F, L, 3, 3)
+    err = np.nanmedian(np.linalg.norm(so3.log(rel[:, 1:]), axis=-1), axis=1)  # (2, L)
+    return np.argmin(err, axis=0)
+
+
+@pytest.mark.parametrize("wrong_link", [1, 2])
+def test_the_articulated_cost_undoes_a_wrong_mirror_image(wrong_link):
+    """A 3-link chain at 1 px: seeded with one link's image wrong (as the joints' score can
+    choose), the short adjustments of the flipped starts reach the true images' basin."""
+    scene = simulate_scene(SceneConfig(n_links=3, noise_px=1.0), 0)
+    obs, camera, tree = scene.observations, scene.camera, scene.tree
+    starts = MirrorStarts(obs, camera, tree)
+    truth = _true_choice(scene, starts)
+    wrong = truth.copy()
+    wrong[wrong_link] = 1 - wrong[wrong_link]
+
+    def score(init):
+        start = bundle._usable_start("test", init, obs, camera, tree, [])
+        return np.inf if start is None else bundle._screen(start[1], bundle.BundleOptions().screen_iterations)
+
+    true_cost = min(score(r) for r in starts.start(truth, "truth"))
+    assert min(score(r) for r in starts.start(wrong, "seed")) > 1.2 * true_cost  # the wrong basin
+    found = search_mirrors(starts, [(wrong, starts.start(wrong, "seed"))], score)
+    assert found, "no flip lowered the cost"
+    # (the base's own image hardly matters here: the links' joints fix the base rotations)
+    assert found[0].diagnostics["mirror_images"][1:] == list(truth[1:])
+    assert score(found[0]) == pytest.approx(true_cost, rel=1e-6)
