@@ -10,6 +10,7 @@ from artsfm.estimate.basins import _neighbours, search_mirrors
 from artsfm.estimate.initialize import MirrorStarts
 from artsfm.geometry import so3
 from artsfm.model import KinematicTree
+from artsfm.observations import Observations
 from artsfm.simulate import SceneConfig, simulate_scene
 
 
@@ -55,13 +56,18 @@ def _true_choice(scene, starts):
     return np.argmin(err, axis=0)
 
 
+@pytest.fixture(scope="module")
+def chain3():
+    scene = simulate_scene(SceneConfig(n_links=3, noise_px=1.0), 0)
+    return scene, MirrorStarts(scene.observations, scene.camera, scene.tree)
+
+
 @pytest.mark.parametrize("wrong_link", [1, 2])
-def test_the_articulated_cost_undoes_a_wrong_mirror_image(wrong_link):
+def test_the_articulated_cost_undoes_a_wrong_mirror_image(chain3, wrong_link):
     """A 3-link chain at 1 px: seeded with one link's image wrong (as the joints' score can
     choose), the short adjustments of the flipped starts reach the true images' basin."""
-    scene = simulate_scene(SceneConfig(n_links=3, noise_px=1.0), 0)
+    scene, starts = chain3
     obs, camera, tree = scene.observations, scene.camera, scene.tree
-    starts = MirrorStarts(obs, camera, tree)
     truth = _true_choice(scene, starts)
     wrong = truth.copy()
     wrong[wrong_link] = 1 - wrong[wrong_link]
@@ -77,3 +83,26 @@ def test_the_articulated_cost_undoes_a_wrong_mirror_image(wrong_link):
     # (the base's own image hardly matters here: the links' joints fix the base rotations)
     assert found[0].diagnostics["mirror_images"][1:] == list(truth[1:])
     assert score(found[0]) == pytest.approx(true_cost, rel=1e-6)
+
+
+def test_a_link_out_of_view_leaves_no_frame_of_the_start_unsolved(chain3):
+    """The last link of a 3-link chain out of view in frames 8-19: the closed form used to drop
+    those frames (as on an 8-link chain, seed 13, whose last link is seen in 6 of 20 frames: the
+    adjustment started them from the nearest solved frame and ended 6.5x the bound); now that
+    joint's angle there is the nearest frame's, and the other links are solved in every frame."""
+    scene, _ = chain3
+    obs = scene.observations
+    link = scene.tree.link_indices(obs.track_links)[obs.track]
+    keep = (link != 2) | (obs.frame < 8)
+    obs = Observations(obs.frame[keep], obs.track[keep], obs.uv[keep], obs.track_ids, obs.track_links)
+    starts = MirrorStarts(obs, scene.camera, scene.tree)
+    assert np.isfinite(starts.candidates.rotation[0, :, 2, 0, 0]).sum() == 8  # the case
+    truth = _true_choice(scene, starts)
+    start = starts.start(truth, "truth")[0]
+    assert len(start.frames) == len(scene.truth.frames)
+    g = scene.truth.link_poses()[:, :, :3, :3]
+    true = g @ np.swapaxes(g[:1], -1, -2)
+    h = start.link_poses()[:, :, :3, :3]
+    got = h @ np.swapaxes(h[:1], -1, -2)
+    err = np.degrees(np.linalg.norm(so3.log(np.swapaxes(true[:, :2], -1, -2) @ got[:, :2]), axis=-1))  # (F, 2)
+    assert np.median(err) < 3.0 and err.max() < 10.0, np.round(err.max(axis=0), 1)

@@ -297,7 +297,20 @@ def _closed_form(name, motions, tree, frames, ref, rays, track_link, track_ids, 
     rot[ref] = np.eye(3)
     angles[ref] = 0.0
     determined = [i for i in tree.joints if np.isfinite(axes[i]).all()]
-    solved = np.isfinite(rot).all(axis=(1, 2)) & np.isfinite(angles[:, determined]).all(axis=1)
+    # A link out of view (or left unsolved by its rigid fit) in a frame leaves its joint's angle
+    # unknown there; the frame is solved all the same from the other links, with that angle
+    # from the nearest frame. (Dropping the frame instead had the adjustment start it from the
+    # nearest frame's base pose as well: a distal link seen in 6 of 20 frames put every link
+    # off in 14, and the adjustment in a wrong basin.) The guessed links' observations in those
+    # frames are left out of the linear steps, which take the angles as exact.
+    guessed_angle = np.zeros_like(angles, dtype=bool)
+    for i in determined:
+        guessed_angle[:, i] = ~np.isfinite(angles[:, i])
+        angles[:, i] = _fill_nearest(angles[:, i])
+    guessed_angle[ref] = False
+    guessed = guessed_angle.astype(int) @ tree.moved_by().T.astype(int) > 0  # (F, L): a link's pose
+    rays = np.where(guessed[:, np.maximum(track_link, 0), None] & (track_link >= 0)[None, :, None], np.nan, rays)
+    solved = np.isfinite(rot).all(axis=(1, 2))
     solved[ref] = True
     linear = _translations_and_joint_points(tree, rot, axes, angles, solved, ref, rays, track_link)
     if linear is None:
