@@ -2,10 +2,12 @@
 
 1. Every link's motion from the reference frame to every frame, alone: from its rigid
    reconstruction over all frames (:mod:`.rigid`: affine factorization, then a rigid bundle
-   adjustment; two mirror images, chosen through the joints), or from two views alone (OpenCV
-   5-point, polished) where that fails and as a further candidate.
+   adjustment; two mirror images, chosen through the joints, and where a cost is given
+   searched further by it, :mod:`.basins`), or from two views alone (OpenCV 5-point, polished)
+   where that fails and as a further candidate.
 2. Each joint's axis: the principal axis of the relative rotations of its two links over the
-   frames; its angle in every frame: the rotation about that axis closest to the relative one.
+   frames; its angle in every frame: the rotation about that axis closest to the relative one
+   (in a frame where a link's motion is unknown, the nearest frame's).
 3. The base rotation of every frame: the chordal mean, over the links, of the base rotation each
    link implies through the joint rotations above it (rotation averaging).
 4. With the rotations fixed, the epipolar constraint of every observation is linear in the base
@@ -252,8 +254,16 @@ class MirrorStarts:
         return self._closed_form("closed-form, two-view motions", self.two_view)
 
     def _closed_form(self, name, motions):
-        return _closed_form(name, motions, self.tree, self.frames, self.ref, self.fit_rays, self.track_link,
-                            self.track_ids, self.noise, self.pixel_scale)
+        """The closed-form starts with the angles unknown in some frames filled in, and where
+        there were any, also those without the frames (either way of starting them can land in
+        the wrong basin: chain8 seed 13 only with the frames, seed 14 only without; the
+        short adjustment that ranks the starts decides)."""
+        args = (motions, self.tree, self.frames, self.ref, self.fit_rays, self.track_link, self.track_ids,
+                self.noise, self.pixel_scale)
+        results = _closed_form(name, *args)
+        if any(r.ok and r.diagnostics.get("guessed_angles") for r in results):
+            results += _closed_form(name + ", frames with an unknown angle left out", *args, fill_angles=False)
+        return results
 
 
 def _mirror_choices(tree, candidates, most: int = MAX_MIRROR_HYPOTHESES) -> list[np.ndarray]:
@@ -277,7 +287,8 @@ def initialize(observations: Observations, camera: Camera, tree: KinematicTree,
     return initializations(observations, camera, tree, reference_frame, inlier_px)[0]
 
 
-def _closed_form(name, motions, tree, frames, ref, rays, track_link, track_ids, noise, pixel_scale) -> list[Result]:
+def _closed_form(name, motions, tree, frames, ref, rays, track_link, track_ids, noise, pixel_scale,
+                 fill_angles: bool = True) -> list[Result]:
     """Steps 2-6 of the module docstring from the links' motions: one Result, or with links
     fitted through their joints the few best of step 6 (lowest cost first)."""
     ref_frame = int(frames[ref])
@@ -298,19 +309,19 @@ def _closed_form(name, motions, tree, frames, ref, rays, track_link, track_ids, 
     angles[ref] = 0.0
     determined = [i for i in tree.joints if np.isfinite(axes[i]).all()]
     # A link out of view (or left unsolved by its rigid fit) in a frame leaves its joint's angle
-    # unknown there; the frame is solved all the same from the other links, with that angle
-    # from the nearest frame. (Dropping the frame instead had the adjustment start it from the
-    # nearest frame's base pose as well: a distal link seen in 6 of 20 frames put every link
-    # off in 14, and the adjustment in a wrong basin.) The guessed links' observations in those
-    # frames are left out of the linear steps, which take the angles as exact.
+    # unknown there. With fill_angles the frame is solved all the same from the other links,
+    # with that angle from the nearest frame, and the guessed links' observations in those
+    # frames left out of the linear steps (which take the angles as exact); without, the frame
+    # is left out, and the adjustment starts it from the nearest solved frame's base pose too.
     guessed_angle = np.zeros_like(angles, dtype=bool)
-    for i in determined:
-        guessed_angle[:, i] = ~np.isfinite(angles[:, i])
-        angles[:, i] = _fill_nearest(angles[:, i])
-    guessed_angle[ref] = False
-    guessed = guessed_angle.astype(int) @ tree.moved_by().T.astype(int) > 0  # (F, L): a link's pose
-    rays = np.where(guessed[:, np.maximum(track_link, 0), None] & (track_link >= 0)[None, :, None], np.nan, rays)
-    solved = np.isfinite(rot).all(axis=(1, 2))
+    if fill_angles:
+        for i in determined:
+            guessed_angle[:, i] = ~np.isfinite(angles[:, i])
+            angles[:, i] = _fill_nearest(angles[:, i])
+        guessed_angle[ref] = False
+        guessed = guessed_angle.astype(int) @ tree.moved_by().T.astype(int) > 0  # (F, L): a link's pose
+        rays = np.where(guessed[:, np.maximum(track_link, 0), None] & (track_link >= 0)[None, :, None], np.nan, rays)
+    solved = np.isfinite(rot).all(axis=(1, 2)) & np.isfinite(angles[:, determined]).all(axis=1)
     solved[ref] = True
     linear = _translations_and_joint_points(tree, rot, axes, angles, solved, ref, rays, track_link)
     if linear is None:
@@ -364,6 +375,7 @@ def _closed_form(name, motions, tree, frames, ref, rays, track_link, track_ids, 
             angles=angles[solved], point_tracks=tuple(t for t, k in zip(track_ids, ok) if k),
             point_links=track_link[ok], points=xyz[ok] * rescale,
             diagnostics={"method": name + label, "per_link_noise_px": noise,
+                         "guessed_angles": int(guessed_angle.sum()),
                          "joint_fits": [tree.names[i] for i in tree.joints if not known[i]],
                          "failed_frames": [{"frame": int(frames[f]), "reason": "a link's motion is not known"}
                                            for f in np.nonzero(~solved)[0]]},
