@@ -53,7 +53,7 @@ class BundleOptions:
     max_iterations: int = 50
     robust: bool = True
     robust_rounds: int = 4
-    screen_iterations: int = 10
+    screen_iterations: int = 25
     adjusted_starts: int = 2
     abandon_ratio: float | None = 1.5
 
@@ -102,13 +102,26 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
     clock = time.perf_counter()
     attempts = []  # (name, Result or None, robust cost or why it failed)
     starts = []
-    for init in initializations(observations, camera, tree, reference_frame):
-        start = _usable_start(init.diagnostics.get("method", "closed-form"), init, observations, camera, tree, attempts)
+    screens = {}  # id of an initial Result: it (kept alive), its usable start or why not, its screened cost
+
+    def score(init):  # the mirror search (:mod:`.basins`) ranks its starts as the screen does
+        if id(init) not in screens:
+            why = []
+            start = _usable_start(init.diagnostics.get("method", "closed-form"), init, observations, camera, tree, why)
+            screens[id(init)] = (init, start, why, np.inf if start is None else _screen(start[1], options.screen_iterations))
+        return screens[id(init)][3]
+
+    costs = []
+    for init in initializations(observations, camera, tree, reference_frame, score=score):
+        score(init)
+        _, start, why, cost = screens[id(init)]
+        attempts += why
         if start is not None:
             starts.append(start)
+            costs.append(cost)
     # A wrong mirror image can fit nearly as well as the right one, so the costs decide; a
     # short adjustment of each is enough to rank them, and only the best are adjusted in full.
-    screened = sorted((_screen(start, options.screen_iterations), k) for k, (_, start) in enumerate(starts))
+    screened = sorted((cost, k) for k, cost in enumerate(costs))
     for rank, (cost, k) in enumerate(screened):
         name, start = starts[k]
         if rank >= options.adjusted_starts:

@@ -2,10 +2,12 @@
 
 1. Every link's motion from the reference frame to every frame, alone: from its rigid
    reconstruction over all frames (:mod:`.rigid`: affine factorization, then a rigid bundle
-   adjustment; two mirror images, chosen through the joints), or from two views alone (OpenCV
-   5-point, polished) where that fails and as a further candidate.
+   adjustment; two mirror images, chosen through the joints, and where a cost is given
+   searched further by it, :mod:`.basins`), or from two views alone (OpenCV 5-point, polished)
+   where that fails and as a further candidate.
 2. Each joint's axis: the principal axis of the relative rotations of its two links over the
-   frames; its angle in every frame: the rotation about that axis closest to the relative one.
+   frames; its angle in every frame: the rotation about that axis closest to the relative one
+   (in a frame where a link's motion is unknown, the nearest frame's).
 3. The base rotation of every frame: the chordal mean, over the links, of the base rotation each
    link implies through the joint rotations above it (rotation averaging).
 4. With the rotations fixed, the epipolar constraint of every observation is linear in the base
@@ -22,6 +24,7 @@
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import Callable
 
 import numpy as np
 import scipy.sparse as sp
@@ -187,48 +190,91 @@ def _translations_and_joint_points(tree, rot, axes, angles, solved, ref, rays, t
 
 
 def initializations(observations: Observations, camera: Camera, tree: KinematicTree,
-                    reference_frame: int | None = None, inlier_px: float = 3.0) -> list[Result]:
+                    reference_frame: int | None = None, inlier_px: float = 3.0,
+                    score: Callable[[Result], float] | None = None) -> list[Result]:
     """Candidate initial values in closed form (module docstring), most promising first.
 
     The links' rotations come from their rigid reconstructions over all frames
     (:mod:`.rigid`), once for each mirror image of the base (the other links' images follow
     from the joints), then from the two-view motions alone. Each Result has status "failed"
     with the reason where the tracks do not determine it.
+
+    score: where given, the cost of a start after a short adjustment (lower is better; inf
+    where unusable): the mirror images are then searched further by it
+    (:func:`.basins.search_mirrors`) and the starts it finds come first.
     """
-    frames, uv = observations.dense()
-    ref_frame = int(frames[0] if reference_frame is None else reference_frame)
-    ref = int(np.searchsorted(frames, ref_frame))
-    rays = camera.rays_from_pixels(uv)
-    track_link = tree.link_indices(observations.track_links)
-    two_view = per_link_motions(rays, track_link, len(tree), ref, inlier_px / camera.pixel_scale)
-    noise = noise_px(two_view, camera)
-    candidates = rigid_link_candidates(rays, track_link, len(tree), ref, camera.pixel_scale, noise,
-                                       max(inlier_px, 4.0 * noise))
-    # the rigid fits over all frames see the noise better than the two-view fits; where they see
-    # clearly more, the inlier tests were too tight for it: the links are fitted again
-    if _rigid_noise(candidates) > NOISE_REFIT_RATIO * noise:
-        noise = _rigid_noise(candidates)
-        candidates = rigid_link_candidates(rays, track_link, len(tree), ref, camera.pixel_scale, noise,
-                                           max(inlier_px, 4.0 * noise))
-        noise = _rigid_noise(candidates) if np.isfinite(_rigid_noise(candidates)) else noise
-    hypotheses = []
-    choices = _mirror_choices(tree, candidates)
-    for k, choice in enumerate(choices):
-        rotation = two_view.rotation.copy()
-        ok = two_view.ok.copy()
+    starts = MirrorStarts(observations, camera, tree, reference_frame, inlier_px)
+    choices = _mirror_choices(tree, starts.candidates)
+    seeded = [(choice, starts.start(choice, f"mirror images {k + 1} of {len(choices)}"))
+              for k, choice in enumerate(choices)]
+    found = []
+    if score is not None and choices:
+        from .basins import search_mirrors  # it builds its starts here
+
+        found = search_mirrors(starts, seeded, score)
+    return found + [result for _, results in seeded for result in results] + starts.two_view_starts()
+
+
+class MirrorStarts:
+    """The links' rigid reconstructions of one sequence, and closed-form starts (steps 2-6 of
+    the module docstring) from any choice of their mirror images.
+
+    candidates: :class:`.rigid.RigidCandidates`; two_view: the two-view motions
+    (:class:`.init.LinkMotions`) used where a link has no rigid reconstruction
+    """
+
+    def __init__(self, observations: Observations, camera: Camera, tree: KinematicTree,
+                 reference_frame: int | None = None, inlier_px: float = 3.0):
+        frames, uv = observations.dense()
+        ref_frame = int(frames[0] if reference_frame is None else reference_frame)
+        self.ref = int(np.searchsorted(frames, ref_frame))
+        rays = camera.rays_from_pixels(uv)
+        self.track_link = tree.link_indices(observations.track_links)
+        self.two_view = per_link_motions(rays, self.track_link, len(tree), self.ref, inlier_px / camera.pixel_scale)
+        self.noise = noise_px(self.two_view, camera)
+        self.candidates = rigid_link_candidates(rays, self.track_link, len(tree), self.ref, camera.pixel_scale,
+                                                self.noise, max(inlier_px, 4.0 * self.noise))
+        # the rigid fits over all frames see the noise better than the two-view fits; where they
+        # see clearly more, the inlier tests were too tight for it: the links are fitted again
+        if _rigid_noise(self.candidates) > NOISE_REFIT_RATIO * self.noise:
+            self.noise = _rigid_noise(self.candidates)
+            self.candidates = rigid_link_candidates(rays, self.track_link, len(tree), self.ref, camera.pixel_scale,
+                                                    self.noise, max(inlier_px, 4.0 * self.noise))
+            if np.isfinite(_rigid_noise(self.candidates)):
+                self.noise = _rigid_noise(self.candidates)
+        # The linear steps are least squares: they get only what the links' rigid fits hold (gross
+        # outliers and wrongly labelled tracks would put every start far from the basin).
+        self.fit_rays = rays if self.candidates.inlier is None else np.where(self.candidates.inlier[..., None],
+                                                                             rays, np.nan)
+        self.tree, self.frames, self.track_ids, self.pixel_scale = tree, frames, observations.track_ids, camera.pixel_scale
+
+    def start(self, choice: np.ndarray, label: str) -> list[Result]:
+        """The closed-form starts from the mirror images ``choice`` (L,) (-1: the two-view motion)."""
+        rotation = self.two_view.rotation.copy()
+        ok = self.two_view.ok.copy()
         for link in np.nonzero(choice >= 0)[0]:
-            rigid = candidates.rotation[choice[link], :, link]
+            rigid = self.candidates.rotation[choice[link], :, link]
             rotation[:, link] = rigid
             ok[:, link] = np.isfinite(rigid).all(axis=(1, 2))
-        name = f"closed-form, rigid links (mirror images {k + 1} of {len(choices)})"
-        hypotheses.append((name, replace(two_view, rotation=rotation, ok=ok)))
-    hypotheses.append(("closed-form, two-view motions", two_view))
-    # The linear steps are least squares: they get only what the links' rigid fits hold (gross
-    # outliers and wrongly labelled tracks would put every start far from the basin).
-    fit_rays = rays if candidates.inlier is None else np.where(candidates.inlier[..., None], rays, np.nan)
-    return [result for name, motions in hypotheses
-            for result in _closed_form(name, motions, tree, frames, ref, fit_rays, track_link, observations.track_ids,
-                                       noise, camera.pixel_scale)]
+        results = self._closed_form(f"closed-form, rigid links ({label})", replace(self.two_view, rotation=rotation, ok=ok))
+        for result in results:
+            result.diagnostics["mirror_images"] = [int(c) for c in choice]
+        return results
+
+    def two_view_starts(self) -> list[Result]:
+        return self._closed_form("closed-form, two-view motions", self.two_view)
+
+    def _closed_form(self, name, motions):
+        """The closed-form starts with the angles unknown in some frames filled in, and where
+        there were any, also those without the frames (either way of starting them can land in
+        the wrong basin: chain8 seed 13 only with the frames, seed 14 only without; the
+        short adjustment that ranks the starts decides)."""
+        args = (motions, self.tree, self.frames, self.ref, self.fit_rays, self.track_link, self.track_ids,
+                self.noise, self.pixel_scale)
+        results = _closed_form(name, *args)
+        if any(r.ok and r.diagnostics.get("guessed_angles") for r in results):
+            results += _closed_form(name + ", frames with an unknown angle left out", *args, fill_angles=False)
+        return results
 
 
 def _rigid_noise(candidates) -> float:
@@ -258,7 +304,8 @@ def initialize(observations: Observations, camera: Camera, tree: KinematicTree,
     return initializations(observations, camera, tree, reference_frame, inlier_px)[0]
 
 
-def _closed_form(name, motions, tree, frames, ref, rays, track_link, track_ids, noise, pixel_scale) -> list[Result]:
+def _closed_form(name, motions, tree, frames, ref, rays, track_link, track_ids, noise, pixel_scale,
+                 fill_angles: bool = True) -> list[Result]:
     """Steps 2-6 of the module docstring from the links' motions: one Result, or with links
     fitted through their joints the few best of step 6 (lowest cost first)."""
     ref_frame = int(frames[ref])
@@ -278,6 +325,19 @@ def _closed_form(name, motions, tree, frames, ref, rays, track_link, track_ids, 
     rot[ref] = np.eye(3)
     angles[ref] = 0.0
     determined = [i for i in tree.joints if np.isfinite(axes[i]).all()]
+    # A link out of view (or left unsolved by its rigid fit) in a frame leaves its joint's angle
+    # unknown there. With fill_angles the frame is solved all the same from the other links,
+    # with that angle from the nearest frame, and the guessed links' observations in those
+    # frames left out of the linear steps (which take the angles as exact); without, the frame
+    # is left out, and the adjustment starts it from the nearest solved frame's base pose too.
+    guessed_angle = np.zeros_like(angles, dtype=bool)
+    if fill_angles:
+        for i in determined:
+            guessed_angle[:, i] = ~np.isfinite(angles[:, i])
+            angles[:, i] = _fill_nearest(angles[:, i])
+        guessed_angle[ref] = False
+        guessed = guessed_angle.astype(int) @ tree.moved_by().T.astype(int) > 0  # (F, L): a link's pose
+        rays = np.where(guessed[:, np.maximum(track_link, 0), None] & (track_link >= 0)[None, :, None], np.nan, rays)
     solved = np.isfinite(rot).all(axis=(1, 2)) & np.isfinite(angles[:, determined]).all(axis=1)
     solved[ref] = True
     linear = _translations_and_joint_points(tree, rot, axes, angles, solved, ref, rays, track_link)
@@ -332,6 +392,7 @@ def _closed_form(name, motions, tree, frames, ref, rays, track_link, track_ids, 
             angles=angles[solved], point_tracks=tuple(t for t, k in zip(track_ids, ok) if k),
             point_links=track_link[ok], points=xyz[ok] * rescale,
             diagnostics={"method": name + label, "per_link_noise_px": noise,
+                         "guessed_angles": int(guessed_angle.sum()),
                          "joint_fits": [tree.names[i] for i in tree.joints if not known[i]],
                          "failed_frames": [{"frame": int(frames[f]), "reason": "a link's motion is not known"}
                                            for f in np.nonzero(~solved)[0]]},
