@@ -537,6 +537,8 @@ def _adjust_fitted(tree, state, fitted, free_joints, has_point, solved, ref, obs
     """Short robust articulated adjustment over the links ``fitted`` so far: the state and its
     robust cost (the observations of the other links left out)."""
     on = fitted[observed_all.link] & has_point[observed_all.track]
+    if not on.any():  # nothing of the fitted links is observed: no fit, not a crash
+        return state, np.inf
     observed = observed_all.subset(on)
     points = has_point.copy()
     free_frames = solved.copy()
