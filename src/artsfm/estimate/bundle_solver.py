@@ -147,9 +147,10 @@ class Problem:
         A mean of depths would let most points collapse onto the camera while one recedes.
         """
         z = state.xyz[self.layout.free_points, 2]
-        with np.errstate(invalid="ignore", divide="ignore"):
+        with np.errstate(invalid="ignore", divide="ignore"):  # a point at the camera: an infinite cost
             value = self.prior_weight * (np.mean(np.log(z)) - np.log(self.depth_target))
-        return (value if np.isfinite(value) else np.inf), self.prior_weight / (len(z) * z)
+            slope = self.prior_weight / (len(z) * z)
+        return (value if np.isfinite(value) else np.inf), slope
 
     def cost(self, state: State) -> float:
         obs = self._sorted
