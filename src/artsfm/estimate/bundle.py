@@ -330,9 +330,23 @@ def _robust_cost(start: _Start, state: State, observed: Observed) -> float:
 
 
 def _screen(start: _Start, iterations: int) -> float:
-    """Robust cost after a short robust adjustment at the common noise scale."""
-    sol = levenberg_marquardt(Problem(start.layout, start.observed, start.common_px, start.depth), start.state, iterations)
-    return _robust_cost(start, sol.state, start.observed)
+    """Robust cost after a short robust adjustment at the common noise scale, over at most
+    SCREEN_FRAMES frames spread evenly over the sequence (the reference among them): ranking the
+    starts, which differ in the links' mirror images and joints, needs the whole motion, not
+    every frame of it, and a long sequence would make the many screens of the mirror search
+    cost as much as its frames. Every start is screened on the same frames."""
+    n_frames = len(start.solved)
+    keep = np.zeros(n_frames, bool)
+    keep[::-(-n_frames // SCREEN_FRAMES)] = True
+    keep[start.ref] = True
+    observed = start.observed.subset(keep[start.observed.frame])
+    layout = replace(start.layout, free_frames=start.layout.free_frames & keep)
+    sol = levenberg_marquardt(Problem(layout, observed, start.common_px, start.depth), start.state, iterations)
+    return _robust_cost(start, sol.state, observed)
+
+
+# The screens run on this many frames at most (all of the benchmark's 20-frame scenes).
+SCREEN_FRAMES = 40
 
 
 def _adjust(start: _Start, observations: Observations, options: BundleOptions, abandon_above: float | None = None):
