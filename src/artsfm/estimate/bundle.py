@@ -1,8 +1,9 @@
 """Articulated bundle adjustment: maximum likelihood over all frames at once (``--method ba``).
 
 1. Initial values in closed form over all frames (:mod:`.initialize`): the mirror-image
-   hypotheses of the links' rigid reconstructions and the two-view start each get a short
-   robust adjustment, the best two a full one; the paper's method (:mod:`.paper`) is the start
+   hypotheses of the links' rigid reconstructions, those the local search over them finds
+   (:mod:`.basins`) and the two-view start each get a short robust adjustment (on at most
+   SCREEN_FRAMES frames), the best two a full one; the paper's method (:mod:`.paper`) is the start
    tried where none of them lands near the tracks. The lowest robust cost wins. A later start
    whose first robust run leaves it far above the best one is left there.
 2. Robust refinement: Levenberg-Marquardt on the reprojection error in pixels with a Cauchy loss
