@@ -353,22 +353,24 @@ def case_two_frames_without_model(d):
     return {"model": None}, [f"{path}:", "3 frames", "2 observed", "model file"]
 
 
-def case_link_with_too_few_tracks(d):
-    path = d / "observations.csv"
-    keep = {x["track"] for x in rows(path) if x["link"] == "link2"}
+def _keep_three_tracks(path, link):
+    """observations.csv with only the first 3 tracks of ``link``."""
+    keep = {x["track"] for x in rows(path) if x["link"] == link}
     keep = set(sorted(keep, key=int)[:3])
     write_lines(path, [line for line in csv_lines(path)
-                       if line.split(",")[2] != "link2" or line.split(",")[1] in keep])
+                       if line.split(",")[2] != link or line.split(",")[1] in keep])
+
+
+def case_link_with_too_few_tracks(d):
+    path = d / "observations.csv"
+    _keep_three_tracks(path, "link2")
     return {"extra": ["--method", "paper"]}, [f"{path}: link 'link2':", "has 3 tracks",
                                               f"needs at least {MIN_TRACKS_PER_LINK}"]
 
 
 def case_base_with_too_few_tracks(d):
     path = d / "observations.csv"
-    keep = {x["track"] for x in rows(path) if x["link"] == "base"}
-    keep = set(sorted(keep, key=int)[:3])
-    write_lines(path, [line for line in csv_lines(path)
-                       if line.split(",")[2] != "base" or line.split(",")[1] in keep])
+    _keep_three_tracks(path, "base")
     return {}, [f"{path}: link 'base':", "has 3 tracks", f"the base needs at least {MIN_TRACKS_PER_LINK}"]
 
 

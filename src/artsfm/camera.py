@@ -76,6 +76,21 @@ class Camera:
             return out.reshape(xy.shape)
         return np.stack([self.fx * xy[..., 0] + self.cx, self.fy * xy[..., 1] + self.cy], axis=-1)
 
+    def pixels_from_normalized_jacobian(self, xy) -> np.ndarray:
+        """(n, 2, 2) Jacobian of the pixel position by the normalized coordinates at xy (n, 2):
+        the whitening of normalized residuals into pixels (central differences through the
+        distortion model, whose derivative OpenCV gives only by the 3D point)."""
+        xy = np.asarray(xy, dtype=np.float64)
+        if not self.has_distortion:
+            return np.broadcast_to(np.diag([self.fx, self.fy]), (len(xy), 2, 2)).copy()
+        h = 1e-6
+        cols = []
+        for k in range(2):
+            step = np.zeros(2)
+            step[k] = h
+            cols.append((self.pixels_from_normalized(xy + step) - self.pixels_from_normalized(xy - step)) / (2 * h))
+        return np.stack(cols, axis=-1)
+
     def normalized_from_pixels(self, uv) -> np.ndarray:
         """Undistorted normalized coordinates (x/z, y/z) of pixel positions. uv: (..., 2) -> (..., 2)."""
         uv = np.asarray(uv, dtype=np.float64)

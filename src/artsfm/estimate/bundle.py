@@ -59,19 +59,6 @@ class BundleOptions:
     abandon_ratio: float | None = 1.5
 
 
-def whitening(camera: Camera, x) -> np.ndarray:
-    """(n, 2, 2) Jacobian of the pixel position with respect to normalized coordinates at x (n, 2)."""
-    if not camera.has_distortion:
-        return np.broadcast_to(np.diag([camera.fx, camera.fy]), (len(x), 2, 2)).copy()
-    h = 1e-6
-    cols = []
-    for k in range(2):
-        step = np.zeros(2)
-        step[k] = h
-        cols.append((camera.pixels_from_normalized(x + step) - camera.pixels_from_normalized(x - step)) / (2 * h))
-    return np.stack(cols, axis=-1)
-
-
 def _state_from(result: Result, frames: np.ndarray, track_ids, tree: KinematicTree) -> tuple[State, np.ndarray, np.ndarray]:
     """Initial state over all observed frames (unsolved ones NaN) and tracks (NaN where missing)."""
     rows = np.searchsorted(frames, result.frames)
@@ -291,7 +278,7 @@ def _prepare(init: Result, observations: Observations, camera: Camera, tree: Kin
     x = camera.normalized_from_pixels(observations.uv)
     keep &= np.isfinite(x).all(axis=1)
     observed = Observed(frame_row[keep], observations.track[keep], track_link[observations.track[keep]],
-                        x[keep], whitening(camera, x[keep]))
+                        x[keep], camera.pixels_from_normalized_jacobian(x[keep]))
     # The initial values put some points (nearly) at or behind the camera in some frames: those
     # observations have no image under the model, so they start out as outliers.
     z = depths(state, tree, observed.tuple)

@@ -10,7 +10,7 @@ angles) unchanged.
 
 For isotropic Gaussian pixel noise of standard deviation ``noise_px`` per coordinate the Fisher
 information is ``J^T J / noise_px^2`` with J the Jacobian of the pixel residuals (normalized
-coordinates whitened by the 2x2 Jacobian of distortion and intrinsics, :func:`.bundle.whitening`),
+coordinates whitened by the 2x2 Jacobian of distortion and intrinsics, :meth:`.Camera.pixels_from_normalized_jacobian`),
 so the bound is ``noise_px^2 (J^T J)^-1`` in that gauge.
 
 The bound is that of the clean scene: the rows of the observations are used at the noise-free
@@ -30,7 +30,7 @@ from ..camera import Camera
 from ..model import KinematicTree
 from ..observations import Observations
 from ..result import Result
-from .bundle import _state_from, whitening
+from .bundle import _state_from
 from .bundle_model import Layout, State
 from .bundle_solver import Observed, Problem
 
@@ -106,7 +106,7 @@ def true_observed(state: State, truth: Result, observations: Observations, camer
     if not np.all(y[:, 2] > 0.0):
         raise ValueError("a true point is at or behind the camera in a frame that observes it")
     x = y[:, :2] / y[:, 2:3]
-    return Observed(frame_row, track, link, x, whitening(camera, x))
+    return Observed(frame_row, track, link, x, camera.pixels_from_normalized_jacobian(x))
 
 
 def cramer_rao(scene_truth: Result, observations: Observations, camera: Camera, tree: KinematicTree,

@@ -47,9 +47,7 @@ def with_new_tracks(result: Result, observations: Observations, camera: Camera, 
     x = np.full((len(result.frames), len(tracks), 2), np.nan)
     x[frame_row, column] = camera.normalized_from_pixels(observations.uv[rows])
     whiten = np.zeros(x.shape[:2] + (2, 2))
-    from .bundle import whitening  # noqa: PLC0415 (bundle imports this module)
-
-    whiten[frame_row, column] = whitening(camera, x[frame_row, column])
+    whiten[frame_row, column] = camera.pixels_from_normalized_jacobian(x[frame_row, column])
     rays = np.concatenate([x, np.ones(x.shape[:2] + (1,))], axis=-1)
     cam_from_ref_link = result.link_poses()
     points = np.full((len(tracks), 3), np.nan)

@@ -22,7 +22,7 @@ from .bundle_model import Layout, State
 from .bundle_solver import Observed, Problem, levenberg_marquardt
 from .factorization import affine_motions, consensus_inliers
 from .init import mean_rotation_axis
-from .robust import inlier_scale
+from .robust import CHI_2DOF_999, inlier_scale
 from .track_labels import _project, robust_points
 from .triangulate import triangulate_tracks
 
@@ -110,7 +110,7 @@ def rigid_link_candidates(rays, track_link, n_links: int, ref: int, pixel_scale:
             if round_ == RESELECT_ROUNDS:
                 break
             limit = next_limit
-            scale = max(noise_px, limit / 3.717)
+            scale = max(noise_px, limit / CHI_2DOF_999)  # the limit as an outlier test
             changed = int(np.sum(reselected != fitted))
             if changed == 0 and scale == fitted_scale:
                 break  # a fixed point: every further round would repeat this one

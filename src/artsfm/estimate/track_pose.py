@@ -46,7 +46,6 @@ from ..model import KinematicTree
 from ..observations import Observations
 from ..result import Result
 from . import robust
-from .bundle import whitening
 
 # PnP needs 4 points (P3P and one to choose among its solutions).
 MIN_PNP_TRACKS = 4
@@ -366,7 +365,7 @@ def pose_jacobian(structure: KnownStructure, camera: Camera, pose: _Pose, data: 
     d_pi = np.zeros((len(y), 2, 3))
     d_pi[:, 0, 0] = d_pi[:, 1, 1] = 1.0 / z
     d_pi[:, :, 2] = -x[ok] / z[:, None]
-    jac[ok] = whitening(camera, x[ok]) @ d_pi @ d_y
+    jac[ok] = camera.pixels_from_normalized_jacobian(x[ok]) @ d_pi @ d_y
     return r, jac
 
 
