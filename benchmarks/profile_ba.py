@@ -6,9 +6,9 @@ Usage (single-thread BLAS, as the benchmark measures CPU):
     OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python benchmarks/profile_ba.py 200 [--compare out.npz]
 
 The scene is built as in ``bundle_benchmark.py`` (``SPEED_SMALL`` or ``_speed_config``). Phases
-are timed with ``time.process_time`` by wrapping the solver's entry points: Levenberg-Marquardt
-runs (and inside them normal equations, solve, cost), the covariance, and the initialization;
-the rest of ``reconstruct`` is "outside". ``--save`` writes the estimates, ``--compare`` reports
+are timed with ``time.process_time`` by wrapping entry points, which nest: the closed-form
+starts (with the mirror search's screens), the screens, the full adjustment, the growth,
+Levenberg-Marquardt runs (and inside them normal equations, solve, cost), the covariance. ``--save`` writes the estimates, ``--compare`` reports
 their largest change against a saved run in units of the reported standard deviations.
 """
 
@@ -57,13 +57,12 @@ def _instrument():
     bundle.levenberg_marquardt = lm_counted
     for name in ("normal_equations", "solve", "cost", "covariance"):
         setattr(bundle_solver.Problem, name, _timed(name, getattr(bundle_solver.Problem, name)))
-    if hasattr(bundle, "initializations"):  # every closed-form start (a list)
-        bundle.initializations = _timed("initialize", initialize.initializations)
-    else:
-        bundle.initialize = _timed("initialize", initialize.initialize)
+    # the closed-form starts' time includes the mirror search's screens (they run inside it)
+    bundle.initializations = _timed("initializations", initialize.initializations)
+    bundle._screen = _timed("_screen", bundle._screen)
     bundle._adjust = _timed("_adjust", bundle._adjust)
     bundle.reconstruct_paper = _timed("paper init", paper.reconstruct_paper)
-    bundle._fits_another_link = _timed("_fits_another_link", bundle._fits_another_link)
+    bundle._grow = _timed("_grow", bundle._grow)
 
 
 def _estimates(result) -> dict:
@@ -108,19 +107,17 @@ def main(argv=None):
     if profiler is not None:
         profiler.stop()
         print(profiler.output_text(unicode=False, color=False, show_all=False))
-    init = TIMES["initialize"] + TIMES["paper init"]
     print(f"scene {args.size} seed {args.seed}: {len(scene.observations.frame)} observations, "
           f"status {result.status}, init {result.diagnostics.get('initialization')}, "
           f"tried {result.diagnostics.get('initializations_tried')}")
-    print(f"total CPU {total:.3f} s; solver (total - initialization) {total - init:.3f} s")
+    print(f"total CPU {total:.3f} s (the phases below nest: the screens run inside the closed-form "
+          f"starts' mirror search and after it, Levenberg-Marquardt inside both and the adjustments)")
     print(f"LM runs {LM_ITERATIONS} = {sum(LM_ITERATIONS)} iterations")
-    for name in ("initialize", "paper init", "_adjust", "levenberg_marquardt", "normal_equations", "solve", "cost",
-                 "covariance", "_fits_another_link"):
+    for name in ("initializations", "_screen", "paper init", "_adjust", "_grow", "levenberg_marquardt",
+                 "normal_equations", "solve", "cost", "covariance"):
         if CALLS[name]:
             print(f"  {name:20s} {TIMES[name]:8.3f} s  {CALLS[name]:4d} calls  "
                   f"{1e3 * TIMES[name] / CALLS[name]:8.2f} ms/call")
-    other = total - init - TIMES["levenberg_marquardt"] - TIMES["covariance"]
-    print(f"  {'rest of reconstruct':20s} {other:8.3f} s")
     if args.save:
         np.savez(args.save, **_estimates(result))
     if args.compare:
