@@ -11,7 +11,7 @@ import pytest
 from artsfm.estimate.bundle import reconstruct_ba
 from artsfm.estimate.crb import cramer_rao
 from artsfm.estimate.initialize import initialize
-from artsfm.estimate.sparse_links import fit_sparse_link, half_sphere
+from artsfm.estimate.sparse_links import GRID_TRACKS, _grid_tracks, fill_nearest, fit_sparse_link, half_sphere
 from artsfm.geometry import se3
 from artsfm.observations import Observations
 from artsfm.simulate import SceneConfig, simulate_scene
@@ -137,3 +137,59 @@ def test_sparse3_by_bundle_adjustment_is_near_the_bound():
               - scene.truth.angles[1:, i] for i in (1, 2)]
     rmse = np.degrees(np.sqrt(np.mean(np.concatenate(errors) ** 2)))
     assert rmse < 1.5 * bound.angle_rmse_deg  # 0.84 x the bound on this seed
+
+
+def test_grid_tracks_cover_every_frame_with_the_longest_tracks():
+    rng = np.random.default_rng(3)
+    seen = rng.random((12, 20)) < 0.5
+    seen[:, 4] = True  # seen in every frame
+    seen[11, :] = False
+    seen[11, 17] = True  # the only track of the last frame
+    usable = np.ones(20, bool)
+    usable[9] = False
+    taken = _grid_tracks(seen, usable, 6)
+    assert taken.sum() == 6 and not taken[9]
+    assert taken[4] and taken[17]
+    assert np.array_equal(seen[:, taken].any(axis=1), seen[:, usable].any(axis=1))
+    # with fewer usable tracks than the grid takes, all of them
+    assert np.array_equal(_grid_tracks(seen, usable & (np.arange(20) < 5), 6), usable & (np.arange(20) < 5))
+
+
+def test_fill_nearest():
+    assert np.allclose(fill_nearest(np.array([np.nan, 1.0, np.nan, np.nan, 4.0, np.nan])), [1, 1, 1, 4, 4, 4])
+    assert np.allclose(fill_nearest(np.full(3, np.nan)), 0.0)
+
+
+def test_link_with_many_tracks_is_fitted_on_a_grid_of_them_and_refined_on_all():
+    # 15 tracks, 40% of the observations missing: the axis search takes GRID_TRACKS of them
+    scene = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, missing_fraction=0.4), seed=13)
+    rays, link = rays_and_links(scene)
+    poses = scene.truth.link_poses()
+    bound = cramer_rao(scene.truth, scene.observations, scene.camera, scene.tree, 1.0)
+    for child in (1, 2):
+        on_link = link == child
+        assert on_link.sum() > GRID_TRACKS
+        fit = fit_sparse_link(poses[:, scene.tree.parents[child]], rays[:, on_link], 0, scene.camera.pixel_scale, 1.0)
+        assert fit.reason is None
+        # the parent's poses are exact here, so the fit is at least as good as the bound of the
+        # whole problem; 3 sigma of it
+        assert axis_error_deg(fit.axis, scene.truth.joint_axis[child]) < 3.0 * bound.axis_error_deg[child]
+        seen_ref = np.isfinite(rays[0, on_link, 0])
+        assert np.isfinite(fit.xyz[seen_ref]).all()
+        err = np.linalg.norm(fit.xyz[seen_ref] - scene.truth.points[scene.truth.point_links == child][seen_ref], axis=1)
+        assert np.median(err) < 0.01 * scene.truth.points[:, 2].mean()
+
+
+def test_tracks_not_seen_in_the_reference_frame_are_left_out_of_the_fit():
+    # 5 tracks, 2 of them not seen in the reference frame: the fit is the 3 others' alone
+    scene = simulate_scene(replace(SPARSE3, points_per_link=(12, 5, 5)), seed=6)
+    rays, link = rays_and_links(scene)
+    child = rays[:, link == 1].copy()
+    child[0, :2] = np.nan
+    poses = scene.truth.link_poses()[:, 0]
+    fit = fit_sparse_link(poses, child, 0, scene.camera.pixel_scale, 1.0)
+    alone = fit_sparse_link(poses, child[:, 2:], 0, scene.camera.pixel_scale, 1.0)
+    assert fit.reason is None
+    assert np.isnan(fit.xyz[:2]).all() and np.allclose(fit.xyz[2:], alone.xyz)
+    assert np.allclose(fit.axis, alone.axis) and np.allclose(fit.angles, alone.angles)
+    assert axis_error_deg(fit.axis, scene.truth.joint_axis[1]) < 10.0  # 4.5 deg from 3 tracks

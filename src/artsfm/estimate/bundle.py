@@ -33,7 +33,8 @@ from . import robust, track_labels
 from .bundle_model import Layout, State, depths, residuals
 from .bundle_solver import Observed, Problem, levenberg_marquardt
 from .grow import with_new_tracks
-from .initialize import initializations
+from .initialize import MirrorStarts, initializations
+from .model_check import free_links_test
 from .paper import reconstruct_paper
 
 MIN_JOINT_RANGE = np.deg2rad(0.5)
@@ -89,7 +90,6 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
     """
     clock = time.perf_counter()
     attempts = []  # (name, Result or None, robust cost or why it failed)
-    starts = []
     screens = {}  # id of an initial Result: it (kept alive), its usable start or why not, its screened cost
 
     def score(init):  # the mirror search (:mod:`.basins`) ranks its starts as the screen does
@@ -99,22 +99,25 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
             screens[id(init)] = (init, start, why, np.inf if start is None else _screen(start[1], options.screen_iterations))
         return screens[id(init)][3]
 
-    costs = []
-    for init in initializations(observations, camera, tree, reference_frame, score=score):
-        score(init)
-        _, start, why, cost = screens[id(init)]
-        attempts += why
-        if start is not None:
-            starts.append(start)
-            costs.append(cost)
+    def screened(inits):
+        """[(screened cost, (name, _Start)), ...] of the usable ones, lowest cost first."""
+        out = []
+        for init in inits:
+            score(init)
+            _, start, why, cost = screens[id(init)]
+            attempts.extend(why)
+            if start is not None:
+                out.append((cost, start))
+        return sorted(out, key=lambda item: item[0])
+
+    mirror = MirrorStarts(observations, camera, tree, reference_frame)
     # A wrong mirror image can fit nearly as well as the right one, so the costs decide; a
     # short adjustment of each is enough to rank them, and only the best are adjusted in full.
-    screened = sorted((cost, k) for k, cost in enumerate(costs))
-    for rank, (cost, k) in enumerate(screened):
-        name, start = starts[k]
+    ranked = screened(initializations(observations, camera, tree, reference_frame, score=score, starts=mirror))
+    for rank, (cost, (name, start)) in enumerate(ranked):
         if rank >= options.adjusted_starts:
             attempts.append((name, None, "left out: a higher cost after a short adjustment than the starts adjusted"))
-        elif rank > 0 and options.abandon_ratio is not None and cost > options.abandon_ratio * screened[0][0]:
+        elif rank > 0 and options.abandon_ratio is not None and cost > options.abandon_ratio * ranked[0][0]:
             attempts.append((name, None, f"left out: its cost after a short adjustment is above {options.abandon_ratio} "
                                          "times the best start's"))
         else:
@@ -130,6 +133,13 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
         ref_frame = observations.frames[0] if reference_frame is None else reference_frame
         return Result.failure(tree, ref_frame, f"no initialization: {why}", {"method": "ba"})
     cost, name, result = min(done, key=lambda d: d[0])
+    if _wrong_basin(result):
+        # the joints hold the links where their tracks do not agree: the links' own motions
+        # misled every start, so children are fitted through their joints instead (dearer)
+        for _, start in screened(mirror.top_down_starts())[:options.adjusted_starts]:
+            _run(*start, observations, options, attempts, _best_cost(attempts))
+        done = [(cost, name, result) for name, result, cost in attempts if result is not None]
+        cost, name, result = min(done, key=lambda d: d[0])
     result = _grow(result, observations, camera, tree, options)
     result.diagnostics["initialization"] = name
     result.diagnostics["initializations_tried"] = [n for n, r, _ in attempts if r is not None]
@@ -219,6 +229,16 @@ class _Abandoned(Exception):
     def __init__(self, cost: float):
         super().__init__(cost)
         self.cost = cost
+
+
+def _wrong_basin(result: Result) -> bool:
+    """The fit fails the test against free links (:mod:`.model_check`) at level FREE_LINKS_P."""
+    p_value = result.diagnostics["free_links_test"]["p_value"]
+    return p_value is not None and p_value < FREE_LINKS_P
+
+
+# A fit whose free-links test has a lower p-value is taken for a wrong basin.
+FREE_LINKS_P = 1e-3
 
 
 def _consistent(result: Result) -> bool:
@@ -404,6 +424,7 @@ def _adjust(start: _Start, observations: Observations, options: BundleOptions, a
         angles_not_observed=_angles_not_observed(observable, solved, layout.free_joints, frames, tree),
         per_link_noise_px=init.diagnostics.get("per_link_noise_px", np.nan),
         iterations=iterations, converged=bool(sol.converged),
+        free_links_test=free_links_test(state, layout, final.observed).as_dict(),
     )
     result.diagnostics = diagnostics
     # Initializations are compared at one noise scale, the per-link fits', which all share, with

@@ -19,6 +19,12 @@
    two-view geometry; or below such a link) are initialized through their joint from their
    parent's poses, parents first (:mod:`.sparse_links`); one whose joint the tracks cannot
    determine keeps a NaN axis and the reason, and is held rigid to its parent.
+
+A link's rigid reconstruction alone can be degrees off in every frame (a small link seen in
+perspective trades rotation against translation, the bas-relief ambiguity), and steps 2-5 then
+start the adjustment in a wrong basin however the mirror images are chosen. The top-down
+starts (:meth:`MirrorStarts.top_down_starts`) fit, from each image of the base, every other
+link through its joint as in step 6, which takes from a child only its tracks, not its motion.
 """
 
 from __future__ import annotations
@@ -38,7 +44,7 @@ from .bundle_model import Layout, State, across_basis
 from .bundle_solver import Observed, Problem, levenberg_marquardt
 from .init import mean_rotation_axis, noise_px, per_link_motions, signed_angle
 from .rigid import choose_mirrors, rigid_link_candidates
-from .sparse_links import fit_sparse_link, turn_threshold
+from .sparse_links import fill_nearest, fit_sparse_link, turn_threshold
 from .triangulate import triangulate_tracks
 
 
@@ -191,7 +197,8 @@ def _translations_and_joint_points(tree, rot, axes, angles, solved, ref, rays, t
 
 def initializations(observations: Observations, camera: Camera, tree: KinematicTree,
                     reference_frame: int | None = None, inlier_px: float = 3.0,
-                    score: Callable[[Result], float] | None = None) -> list[Result]:
+                    score: Callable[[Result], float] | None = None,
+                    starts: "MirrorStarts | None" = None) -> list[Result]:
     """Candidate initial values in closed form (module docstring), most promising first.
 
     The links' rotations come from their rigid reconstructions over all frames
@@ -201,9 +208,12 @@ def initializations(observations: Observations, camera: Camera, tree: KinematicT
 
     score: where given, the cost of a start after a short adjustment (lower is better; inf
     where unusable): the mirror images are then searched further by it
-    (:func:`.basins.search_mirrors`) and the starts it finds come first.
+    (:func:`.basins.search_mirrors`) and the starts it finds come first. starts: the
+    :class:`MirrorStarts` of these observations where already built (the top-down starts,
+    :meth:`MirrorStarts.top_down_starts`, are not among these: they cost more, and the
+    bundle adjustment asks for them where its fit fails :mod:`.model_check`).
     """
-    starts = MirrorStarts(observations, camera, tree, reference_frame, inlier_px)
+    starts = MirrorStarts(observations, camera, tree, reference_frame, inlier_px) if starts is None else starts
     choices = _mirror_choices(tree, starts.candidates)
     seeded = [(choice, starts.start(choice, f"mirror images {k + 1} of {len(choices)}"))
               for k, choice in enumerate(choices)]
@@ -248,15 +258,17 @@ class MirrorStarts:
                                                                              rays, np.nan)
         self.tree, self.frames, self.track_ids, self.pixel_scale = tree, frames, observations.track_ids, camera.pixel_scale
 
-    def start(self, choice: np.ndarray, label: str) -> list[Result]:
-        """The closed-form starts from the mirror images ``choice`` (L,) (-1: the two-view motion)."""
+    def start(self, choice: np.ndarray, label: str, top_down: bool = False) -> list[Result]:
+        """The closed-form starts from the mirror images ``choice`` (L,) (-1: the two-view
+        motion); top_down: every link but the base fitted through its joint (module docstring)."""
         rotation = self.two_view.rotation.copy()
         ok = self.two_view.ok.copy()
         for link in np.nonzero(choice >= 0)[0]:
             rigid = self.candidates.rotation[choice[link], :, link]
             rotation[:, link] = rigid
             ok[:, link] = np.isfinite(rigid).all(axis=(1, 2))
-        results = self._closed_form(f"closed-form, rigid links ({label})", replace(self.two_view, rotation=rotation, ok=ok))
+        results = self._closed_form(f"closed-form, rigid links ({label})", replace(self.two_view, rotation=rotation, ok=ok),
+                                    top_down)
         for result in results:
             result.diagnostics["mirror_images"] = [int(c) for c in choice]
         return results
@@ -264,16 +276,26 @@ class MirrorStarts:
     def two_view_starts(self) -> list[Result]:
         return self._closed_form("closed-form, two-view motions", self.two_view)
 
-    def _closed_form(self, name, motions):
+    def top_down_starts(self) -> list[Result]:
+        """The top-down starts from each mirror image of the base that has rotations (its rigid
+        adjustment may have failed: the factorization's image can still be the right one)."""
+        solved = np.isfinite(self.candidates.rotation[:, :, 0]).all(axis=(2, 3))  # (2, F)
+        base_images = np.nonzero(solved.sum(axis=1) > 1)[0]
+        return [result for image in base_images
+                for result in self.start(np.where(np.arange(len(self.tree)) == 0, image, -1),
+                                         f"base image {image + 1}, top-down", top_down=True)]
+
+    def _closed_form(self, name, motions, top_down: bool = False):
         """The closed-form starts with the angles unknown in some frames filled in, and where
         there were any, also those without the frames (either way of starting them can land in
         the wrong basin: chain8 seed 13 only with the frames, seed 14 only without; the
         short adjustment that ranks the starts decides)."""
         args = (motions, self.tree, self.frames, self.ref, self.fit_rays, self.track_link, self.track_ids,
                 self.noise, self.pixel_scale)
-        results = _closed_form(name, *args)
+        results = _closed_form(name, *args, top_down=top_down)
         if any(r.ok and r.diagnostics.get("guessed_angles") for r in results):
-            results += _closed_form(name + ", frames with an unknown angle left out", *args, fill_angles=False)
+            results += _closed_form(name + ", frames with an unknown angle left out", *args, fill_angles=False,
+                                    top_down=top_down)
         return results
 
 
@@ -305,9 +327,10 @@ def initialize(observations: Observations, camera: Camera, tree: KinematicTree,
 
 
 def _closed_form(name, motions, tree, frames, ref, rays, track_link, track_ids, noise, pixel_scale,
-                 fill_angles: bool = True) -> list[Result]:
+                 fill_angles: bool = True, top_down: bool = False) -> list[Result]:
     """Steps 2-6 of the module docstring from the links' motions: one Result, or with links
-    fitted through their joints the few best of step 6 (lowest cost first)."""
+    fitted through their joints (top_down: all but the base) the few best of step 6 (lowest
+    cost first)."""
     ref_frame = int(frames[ref])
     n_links = len(tree)
     axes, angles = _joint_rotations(tree, motions)
@@ -315,7 +338,7 @@ def _closed_form(name, motions, tree, frames, ref, rays, track_link, track_ids, 
                for i in range(n_links)]
     counts = np.bincount(track_link[track_link >= 0], minlength=n_links)
     for i in tree.joints:
-        if counts[i] < MIN_OWN_TRACKS:  # its own motion is no better than a guess
+        if counts[i] < MIN_OWN_TRACKS or top_down:  # its own motion is no better than a guess
             axes[i], angles[:, i], reasons[i] = np.nan, np.nan, None
     known = _known_links(tree, axes)
     for i in tree.joints:
@@ -334,7 +357,7 @@ def _closed_form(name, motions, tree, frames, ref, rays, track_link, track_ids, 
     if fill_angles:
         for i in determined:
             guessed_angle[:, i] = ~np.isfinite(angles[:, i])
-            angles[:, i] = _fill_nearest(angles[:, i])
+            angles[:, i] = fill_nearest(angles[:, i])
         guessed_angle[ref] = False
         guessed = guessed_angle.astype(int) @ tree.moved_by().T.astype(int) > 0  # (F, L): a link's pose
         rays = np.where(guessed[:, np.maximum(track_link, 0), None] & (track_link >= 0)[None, :, None], np.nan, rays)
@@ -365,6 +388,8 @@ def _closed_form(name, motions, tree, frames, ref, rays, track_link, track_ids, 
         trans, points = -trans, -points
         poses = link_poses()
         xyz, ok = triangulated(poses, known)
+    if not ok.any() or not np.median(xyz[ok, 2]) > 0:
+        return [Result.failure(tree, ref_frame, "the linear translations put the points at or behind the camera")]
     scale = 1.0 / np.median(xyz[ok, 2])
     trans, points = trans * scale, points * scale
     poses = link_poses()
@@ -479,7 +504,7 @@ def _fit_through_joints(tree, known, reasons, rot, trans, angles, axes, points, 
                 with_points = hp.copy()
                 with_points[on_link[got]] = True
                 trial = replace(st, xyz=_with_rows(st.xyz, on_link[got], candidate.xyz[got]),
-                                angles=_with_column(st.angles, i, _fill_nearest(candidate.angles)),
+                                angles=_with_column(st.angles, i, fill_nearest(candidate.angles)),
                                 axes=_with_rows(st.axes, i, candidate.axis),
                                 points_on_axis=_with_rows(st.points_on_axis, i, candidate.point))
                 if adjust:
@@ -550,11 +575,3 @@ def _adjust_fitted(tree, state, fitted, free_joints, has_point, solved, ref, obs
     sol = levenberg_marquardt(problem, state, JOINT_FIT_ITERATIONS)
     return sol.state, sol.cost
 
-
-def _fill_nearest(values) -> np.ndarray:
-    """(F,) NaN entries replaced by the nearest finite one (all NaN: zeros)."""
-    good = np.nonzero(np.isfinite(values))[0]
-    if len(good) == 0:
-        return np.zeros_like(values)
-    nearest = good[np.argmin(np.abs(np.arange(len(values))[:, None] - good[None, :]), axis=1)]
-    return values[nearest]

@@ -15,7 +15,11 @@ linear in the lifted unknowns (the axis' point p across n; per track s_j, s_j^2,
 point, hence the points and the angle of every frame. Axis directions are sampled on the half
 sphere ((n, theta) and (-n, -theta) are one motion), each one scored by the reprojection error
 of the model it gives, and the best few refined by a robust Levenberg-Marquardt over the
-axis, the point, the angles and the 3D points with the parent held fixed.
+axis, the point, the angles and the 3D points with the parent held fixed. A link with many tracks
+(the fit is also a start for links that have their own motion, :mod:`.initialize`) is searched on
+at most ``GRID_TRACKS`` of them, those seen in the most frames: the lifted system grows with the
+square of the tracks, and a few already fix the circle's axis; every track is triangulated on the
+model found and the refinements take them all.
 
 A joint whose fit does not explain the tracks significantly better than the link held rigid
 to its parent (a chi-square test at the noise level) does not turn as far as the data can tell:
@@ -32,6 +36,7 @@ from scipy.stats import chi2
 from ..geometry import so3
 from . import robust
 from .bundle_model import across_basis
+from .triangulate import triangulate_tracks
 
 # Axis directions sampled on the half sphere (about 6 degrees apart).
 N_AXES = 500
@@ -45,6 +50,10 @@ SHORT_ITERATIONS = 5
 POLISH_ITERATIONS = 200
 # Refined fits whose axes are closer than this are one.
 DISTINCT_DEG = 3.0
+# At most this many tracks in the search over the axes; of the refined candidates, this many
+# are refined again with every track where there are more.
+GRID_TRACKS = 6
+N_FULL = 3
 
 
 @dataclass(frozen=True)
@@ -260,6 +269,51 @@ def _refine(parent_rot, parent_trans, rays, seen, ref, axis, point, angles, xyz,
     return (*state, cost)
 
 
+def _grid_tracks(seen, usable, most: int) -> np.ndarray:
+    """(K,) bool: all ``usable`` tracks, or where there are more than ``most``, that many of
+    them: each time the one that adds the most frames not yet seen by those taken, then the
+    most frames (every frame with a track keeps an angle, and long tracks fix the circle)."""
+    if usable.sum() <= most:
+        return usable.copy()
+    taken = np.zeros(len(usable), bool)
+    covered = np.zeros(len(seen), bool)
+    frames_seen = seen.sum(axis=0)
+    for _ in range(most):
+        gain = np.where(usable & ~taken, (seen & ~covered[:, None]).sum(axis=0) * len(seen) + frames_seen, -1)
+        k = int(np.argmax(gain))
+        taken[k] = True
+        covered |= seen[:, k]
+    return taken
+
+
+def _triangulated(parent_rot, parent_trans, rays, axis, point, angles, fallback) -> np.ndarray:
+    """(K, 3) points of the child's tracks triangulated on the model (axis, point, angles (F,)),
+    ``fallback`` (K, 3) where a track's rays do not determine one."""
+    rot = so3.exp(axis * np.nan_to_num(angles)[:, None])  # (F, 3, 3) parent_from_child
+    child_rot = parent_rot @ rot
+    child_trans = np.einsum("fij,fj->fi", parent_rot, point - np.einsum("fij,j->fi", rot, point)) + parent_trans
+    poses = np.zeros((len(angles), 1, 4, 4))
+    poses[:, 0, :3, :3], poses[:, 0, :3, 3], poses[:, 0, 3, 3] = child_rot, child_trans, 1.0
+    xyz, _ = triangulate_tracks(rays, np.zeros(rays.shape[1], dtype=np.int64), poses)
+    return np.where(np.isfinite(xyz).all(axis=1)[:, None], xyz, fallback)
+
+
+def _nearest(good) -> np.ndarray:
+    """(F,) index of the nearest ``good`` (F,) entry of each (itself where good; all of them
+    where none is)."""
+    index = np.nonzero(good)[0]
+    if len(index) == 0:
+        return np.arange(len(good))
+    return index[np.argmin(np.abs(np.arange(len(good))[:, None] - index[None, :]), axis=1)]
+
+
+def fill_nearest(values) -> np.ndarray:
+    """(F,) NaN entries replaced by the nearest finite one (all NaN: zeros)."""
+    if not np.isfinite(values).any():
+        return np.zeros_like(values)
+    return values[_nearest(np.isfinite(values))]
+
+
 def turn_threshold(n_angles: int, noise_px: float) -> float:
     """Least drop of the cost (pixels^2, sum of squares) that shows a joint turning: the
     ``TURN_SIGNIFICANCE`` quantile of chi-square with the joint's 4 + ``n_angles`` parameters."""
@@ -307,9 +361,12 @@ def fit_sparse_link(parent_poses, rays, ref: int, pixel_scale: float, noise_px: 
     d /= np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-300)
 
     axes = half_sphere(n_axes)
-    p, s, _, basis = _lifted_circles(c, d, seen, axes)
-    angles, xyz, q = _models_from_circles(c, d, seen, ref, axes, p, s, basis)
-    scores = _grid_costs(prot, ptrans, rays_in, seen, axes, q, angles, xyz, pixel_scale, noise_px)
+    grid = _grid_tracks(seen, usable, GRID_TRACKS)
+    p, s, _, basis = _lifted_circles(c, d[:, grid], seen[:, grid], axes)
+    angles, xyz, q = _models_from_circles(c, d[:, grid], seen[:, grid], ref, axes, p, s, basis)
+    # frames no grid track sees take the angle of the nearest one that does
+    angles = angles[:, _nearest(seen[:, grid].any(axis=1))]
+    scores = _grid_costs(prot, ptrans, rays_in[:, grid], seen[:, grid], axes, q, angles, xyz, pixel_scale, noise_px)
     order = np.argsort(scores)
     picked = []
     cos_min = np.cos(np.radians(MIN_SEPARATION_DEG))
@@ -319,22 +376,39 @@ def fit_sparse_link(parent_poses, rays, ref: int, pixel_scale: float, noise_px: 
         if len(picked) == n_refined:
             break
 
+    def every_track(grid_xyz):
+        """(K, 3) the grid's points (K_grid, 3) among all tracks (zeros elsewhere)."""
+        out = np.zeros((n_tracks, 3))
+        out[grid] = grid_xyz
+        return out
+
+    def on_all_tracks(axis, point, angles, grid_xyz):
+        """(K, 3) every track's point on the model, the grid's own where one is not determined."""
+        return _triangulated(prot, ptrans, rays_in, axis, point, angles, every_track(grid_xyz))
+
     # the link rigid to its parent: the baseline a turning joint must beat
-    rigid_xyz = xyz[order[0]]
+    rigid_xyz = on_all_tracks(axes[0], np.zeros(3), np.zeros(n_frames), xyz[order[0]])
     *_, rigid_xyz, rigid_cost = _refine(prot, ptrans, rays_in, seen, ref, axes[0], np.zeros(3), np.zeros(n_frames),
                                         rigid_xyz, pixel_scale, noise_px, joint_free=False)
-    # a short run from every candidate, then the distinct ones (many fall into one basin) in full
-    short = sorted((_refine(prot, ptrans, rays_in, seen, ref, axes[k], q[k], angles[k], xyz[k], pixel_scale, noise_px,
-                            iterations=SHORT_ITERATIONS) for k in picked), key=lambda fit: fit[-1])
+    # a short run from every candidate (on the grid's tracks), then the distinct ones (many fall
+    # into one basin) in full, on every track
+    short = sorted((_refine(prot, ptrans, rays_in[:, grid], seen[:, grid], ref, axes[k], q[k], angles[k], xyz[k],
+                            pixel_scale, noise_px, iterations=SHORT_ITERATIONS) for k in picked),
+                   key=lambda fit: fit[-1])
     distinct = []
     for fit in short:
         if all(abs(fit[0] @ other[0]) < np.cos(np.radians(DISTINCT_DEG)) for other in distinct):
             distinct.append(fit)
-    fits = sorted((_refine(prot, ptrans, rays_in, seen, ref, *fit[:4], pixel_scale, noise_px) for fit in distinct),
-                  key=lambda fit: fit[-1])
-    # the best polished to convergence (a link with one track has a long, flat valley)
-    fits[0] = _refine(prot, ptrans, rays_in, seen, ref, *fits[0][:4], pixel_scale, noise_px,
-                      iterations=POLISH_ITERATIONS, tolerance=1e-10)
+    if grid.sum() < usable.sum():
+        # the best few in full with every track, whose valley is narrow
+        fits = sorted((_refine(prot, ptrans, rays_in, seen, ref, a, q_, an, on_all_tracks(a, q_, an, x), pixel_scale,
+                               noise_px) for a, q_, an, x, _ in distinct[:N_FULL]), key=lambda fit: fit[-1])
+    else:
+        fits = sorted((_refine(prot, ptrans, rays_in, seen, ref, a, q_, an, every_track(x), pixel_scale, noise_px)
+                       for a, q_, an, x, _ in distinct), key=lambda fit: fit[-1])
+        # the best polished to convergence (a link with one track has a long, flat valley)
+        fits[0] = _refine(prot, ptrans, rays_in, seen, ref, *fits[0][:4], pixel_scale, noise_px,
+                          iterations=POLISH_ITERATIONS, tolerance=1e-10)
     axis, point, angles, points, cost = fits[0]
 
     # (rigid - joint) / sigma^2 is chi-square with the joint's extra parameters under no turn

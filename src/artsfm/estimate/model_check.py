@@ -1,0 +1,84 @@
+"""Is an articulated fit as good as the tracks allow? A likelihood-ratio test against free links.
+
+Each link moving rigidly on its own (6 numbers per frame, a scale of its own) contains the
+articulated model, so at the maximum-likelihood fit the drop of the squared reprojection
+error when the links are freed, divided by the noise variance, is chi-square distributed with
+the difference of the parameter counts (Wilks). A fit in a wrong basin leaves much more: the
+joints hold the links in poses their tracks do not agree with, and the free links move away.
+The relaxation starts from the fit itself, link by link, so it needs no start of its own, and
+the noise variance comes from the free links' residuals, which know nothing of the joints.
+
+The test is only defined where every free link is determined alone: a link needs
+``MIN_TRACKS`` tracks with points, and a frame is freed for it only where it has
+``MIN_FRAME_OBSERVATIONS`` observations (its pose stays the articulated one elsewhere).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.stats import chi2
+
+from ..model import KinematicTree
+from .bundle_model import Layout, State, residuals
+from .bundle_solver import Observed, Problem, levenberg_marquardt
+
+MIN_TRACKS = 4
+MIN_FRAME_OBSERVATIONS = 4
+ITERATIONS = 20
+_ONE_LINK = KinematicTree(("link",), (-1,))
+
+
+@dataclass(frozen=True)
+class FreeLinksTest:
+    """statistic: (RSS articulated - RSS free links) / sigma^2 of the free links; dof: the
+    parameters the free links add; p_value: of the statistic under chi-square(dof); None
+    everywhere with ``reason`` where the test is not defined."""
+
+    statistic: float | None
+    dof: int | None
+    p_value: float | None
+    reason: str | None = None
+
+    def as_dict(self) -> dict:
+        return {"statistic": self.statistic, "dof": self.dof, "p_value": self.p_value, "reason": self.reason}
+
+
+def free_links_test(state: State, layout: Layout, observed: Observed) -> FreeLinksTest:
+    """The test (module docstring) of a converged least-squares fit ``state`` of ``observed``
+    (the inliers it was fitted to) under ``layout``."""
+    tree = layout.tree
+    r = residuals(state, tree, observed.tuple, observed.whiten)
+    rss_articulated = float(np.sum(r**2))
+    n_articulated = layout.n_frames * layout.frame_size + layout.n_joint_params + 3 * layout.n_points - 1
+    poses = state.cam_from_ref_link(tree)  # (F, L, 4, 4)
+    rss_free, n_free = 0.0, 0
+    for link in range(len(tree)):
+        mine = observed.link == link
+        points = np.zeros(len(layout.free_points), bool)
+        points[observed.track[mine]] = True
+        points &= layout.free_points
+        if points.sum() < MIN_TRACKS:
+            return FreeLinksTest(None, None, None, f"link '{tree.names[link]}' has {int(points.sum())} tracks with "
+                                                   f"points; a free link needs {MIN_TRACKS}")
+        counts = np.bincount(observed.frame[mine], minlength=len(layout.free_frames))
+        frames = layout.free_frames & (counts >= MIN_FRAME_OBSERVATIONS)
+        one = Observed(observed.frame[mine], observed.track[mine], np.zeros(int(mine.sum()), np.int64),
+                       observed.x[mine], observed.whiten[mine])
+        start = State(poses[:, link, :3, :3], poses[:, link, :3, 3], np.zeros((len(poses), 1)),
+                      np.array([[0.0, 0.0, 1.0]]), np.zeros((1, 3)), state.xyz)
+        free = Layout(_ONE_LINK, frames, np.zeros(1, bool), points)
+        depth = float(np.exp(np.mean(np.log(state.xyz[points, 2]))))
+        sol = levenberg_marquardt(Problem(free, one, None, depth), start, ITERATIONS)
+        r_link = residuals(sol.state, _ONE_LINK, one.tuple, one.whiten)
+        rss_free += float(np.sum(r_link**2))
+        n_free += 6 * int(frames.sum()) + 3 * int(points.sum()) - 1
+    n_res = r.size
+    dof = n_free - n_articulated
+    if dof < 1 or n_res <= n_free:
+        return FreeLinksTest(None, None, None, f"{n_res} residuals leave the free links ({n_free} parameters) "
+                                               f"no more freedom than the articulated model ({n_articulated})")
+    sigma2 = rss_free / (n_res - n_free)
+    statistic = max(rss_articulated - rss_free, 0.0) / sigma2
+    return FreeLinksTest(float(statistic), int(dof), float(chi2.sf(statistic, dof)))

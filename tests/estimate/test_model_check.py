@@ -1,0 +1,49 @@
+"""The likelihood-ratio test of an articulated fit against free links (artsfm.estimate.model_check)."""
+
+from dataclasses import replace
+
+import numpy as np
+
+from artsfm.estimate.bundle import adjust
+from artsfm.estimate.initialize import MirrorStarts
+from artsfm.evaluate import rereference
+from artsfm.simulate import SceneConfig, simulate_scene
+
+MISSING40 = SceneConfig(n_links=3, noise_px=1.0, missing_fraction=0.4)
+
+
+def _test_from(init, scene) -> dict:
+    result, _ = adjust(init, scene.observations, scene.camera, scene.tree)
+    assert result.ok, result.message
+    return result.diagnostics["free_links_test"]
+
+
+def _truth_start(scene, noise_px):
+    truth = rereference(scene.truth, int(scene.observations.frames[0]))
+    return replace(truth, diagnostics={"per_link_noise_px": noise_px})
+
+
+def test_the_fit_in_the_basin_of_the_truth_passes():
+    for seed in (13, 21):
+        scene = simulate_scene(MISSING40, seed=seed)
+        got = _test_from(_truth_start(scene, 1.0), scene)
+        # 3 links x 20 frames: the free links add 5 numbers per joint and frame, less a few
+        assert 150 < got["dof"] <= 5 * 2 * 18
+        assert got["p_value"] > 1e-3 and got["reason"] is None
+        # the statistic is chi-square(dof): within 5 sigma of its mean
+        assert abs(got["statistic"] - got["dof"]) < 5 * np.sqrt(2 * got["dof"])
+
+
+def test_a_wrong_basin_fails():
+    # seed 13: the links' own motions start the adjustment in a basin 8.6x the bound away
+    scene = simulate_scene(MISSING40, seed=13)
+    start = MirrorStarts(scene.observations, scene.camera, scene.tree).start(np.array([0, 0, 1]), "wrong")[0]
+    got = _test_from(start, scene)
+    assert got["p_value"] < 1e-6
+
+
+def test_links_with_too_few_tracks_leave_the_test_undefined():
+    scene = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, points_per_link=(12, 3, 3)), seed=0)
+    got = _test_from(_truth_start(scene, 1.0), scene)
+    assert got["statistic"] is None and got["p_value"] is None
+    assert got["reason"] == "link 'link1' has 3 tracks with points; a free link needs 4"
