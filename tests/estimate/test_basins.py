@@ -37,8 +37,8 @@ def test_the_search_walks_to_the_lowest_cost_choice():
         tree=tree, track_link=np.repeat(np.arange(4), 12),
         candidates=SimpleNamespace(cost=np.ones((2, 4))),
         start=lambda choice, label: [SimpleNamespace(choice=choice.copy(), label=label)])
-    def score(result):  # far from the hidden choice costs more, and the search must walk there
-        return float(np.sum(result.choice != hidden))
+    def score(results):  # far from the hidden choice costs more, and the search must walk there
+        return [float(np.sum(result.choice != hidden)) for result in results]
 
     seeded = [(np.array([1, 1, 0, 1]), starts.start(np.array([1, 1, 0, 1]), "seed"))]  # a, b wrong
     found = search_mirrors(starts, seeded, score)
@@ -72,17 +72,20 @@ def test_the_articulated_cost_undoes_a_wrong_mirror_image(chain3, wrong_link):
     wrong = truth.copy()
     wrong[wrong_link] = 1 - wrong[wrong_link]
 
-    def score(init):
-        start = bundle._usable_start("test", init, obs, camera, tree, [])
-        return np.inf if start is None else bundle._screen(start[1], bundle.BundleOptions().screen_iterations)
+    def score(inits):
+        costs = []
+        for init in inits:
+            start = bundle._usable_start("test", init, obs, camera, tree, [])
+            costs += [np.inf] if start is None else bundle._screen([start[1]], bundle.BundleOptions())
+        return costs
 
-    true_cost = min(score(r) for r in starts.start(truth, "truth"))
-    assert min(score(r) for r in starts.start(wrong, "seed")) > 1.2 * true_cost  # the wrong basin
+    true_cost = min(score(starts.start(truth, "truth")))
+    assert min(score(starts.start(wrong, "seed"))) > 1.2 * true_cost  # the wrong basin
     found = search_mirrors(starts, [(wrong, starts.start(wrong, "seed"))], score)
     assert found, "no flip lowered the cost"
     # (the base's own image hardly matters here: the links' joints fix the base rotations)
     assert found[0].diagnostics["mirror_images"][1:] == list(truth[1:])
-    assert score(found[0]) == pytest.approx(true_cost, rel=1e-6)
+    assert score(found[:1])[0] == pytest.approx(true_cost, rel=1e-6)
 
 
 def test_a_link_out_of_view_leaves_no_frame_of_the_start_unsolved(chain3):

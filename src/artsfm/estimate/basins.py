@@ -7,8 +7,8 @@ joints that turn little, that score is noise for some joints, and one wrong link
 adjustment in a wrong basin; its cost, though, says so: the wrong image fits the tracks worse
 once the joints hold the links together. So from the best of the greedy choices, the image of
 one link, or of all links below one joint, is flipped at a time, each such start is ranked by
-the short adjustment that ranks all starts (``score``), and the search moves to the best one
-while the cost drops.
+the short adjustment that ranks all starts (``score``, given a round's starts together so that
+it can stop the poor ones early), and the search moves to the best one while the cost drops.
 """
 
 from __future__ import annotations
@@ -40,12 +40,12 @@ def _neighbours(tree, choice: np.ndarray, flippable: np.ndarray) -> list[np.ndar
 
 
 def search_mirrors(starts, seeded: list[tuple[np.ndarray, list[Result]]],
-                   score: Callable[[Result], float]) -> list[Result]:
+                   score: Callable[[list[Result]], list[float]]) -> list[Result]:
     """The starts of a better choice of mirror images than the given ones, or [].
 
     starts: :class:`.initialize.MirrorStarts` of the sequence; seeded: the given choices (L,)
-    (mirror index per link, -1 where none) with their closed-form starts; score: cost of a start
-    after a short adjustment (inf where unusable).
+    (mirror index per link, -1 where none) with their closed-form starts; score: costs of
+    starts after a short adjustment (inf where unusable), given a batch of them.
     returns: the closed-form starts of the best choice found, where it beats every given one
     """
     tree = starts.tree
@@ -54,19 +54,25 @@ def search_mirrors(starts, seeded: list[tuple[np.ndarray, list[Result]]],
     from .initialize import MIN_OWN_TRACKS
 
     both = np.isfinite(starts.candidates.cost).all(axis=0) & (counts >= MIN_OWN_TRACKS)
-    visited = {tuple(choice): min((score(r) for r in results), default=np.inf) for choice, results in seeded}
+    visited = dict(zip((tuple(choice) for choice, _ in seeded), _scored([results for _, results in seeded], score)))
     best = min(visited, key=visited.get)
     best_cost, best_results = visited[best], None
     for round_ in range(MAX_ROUNDS):
         current = np.array(best)
+        found = [(tuple(choice), starts.start(choice, f"mirror search {round_ + 1}.{k + 1}"))
+                 for k, choice in enumerate(_neighbours(tree, current, both & (current >= 0)))
+                 if tuple(choice) not in visited]
         moved = False
-        for k, choice in enumerate(_neighbours(tree, current, both & (current >= 0))):
-            if tuple(choice) in visited:
-                continue
-            results = starts.start(choice, f"mirror search {round_ + 1}.{k + 1}")
-            visited[tuple(choice)] = cost = min((score(r) for r in results), default=np.inf)
+        for (choice, results), cost in zip(found, _scored([results for _, results in found], score)):
+            visited[choice] = cost
             if cost < best_cost:
-                best, best_cost, best_results, moved = tuple(choice), cost, results, True
+                best, best_cost, best_results, moved = choice, cost, results, True
         if not moved:
             break
     return best_results or []
+
+
+def _scored(groups: list[list[Result]], score) -> list[float]:
+    """The lowest cost of each group of starts (inf where empty), all scored in one batch."""
+    costs = iter(score([r for results in groups for r in results]) if groups else [])
+    return [min((next(costs) for _ in results), default=np.inf) for results in groups]

@@ -57,6 +57,9 @@ class BundleOptions:
     screen_iterations: int = 25
     adjusted_starts: int = 2
     abandon_ratio: float | None = 1.5
+    screen_stages: tuple[int, ...] = ()
+    screen_prune_ratio: float = np.inf
+    consistent_ratio: float | None = None
 
 
 def _state_from(result: Result, frames: np.ndarray, track_ids, tree: KinematicTree) -> tuple[State, np.ndarray, np.ndarray]:
@@ -92,16 +95,25 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
     starts = []
     screens = {}  # id of an initial Result: it (kept alive), its usable start or why not, its screened cost
 
-    def score(init):  # the mirror search (:mod:`.basins`) ranks its starts as the screen does
-        if id(init) not in screens:
+    stage_best = []  # the lowest cost of every screen so far after each stage
+
+    def score(inits):  # the mirror search (:mod:`.basins`) ranks its starts as the screen does
+        fresh = {id(init): init for init in inits if id(init) not in screens}
+        prepared = {}
+        for key, init in fresh.items():
             why = []
-            start = _usable_start(init.diagnostics.get("method", "closed-form"), init, observations, camera, tree, why)
-            screens[id(init)] = (init, start, why, np.inf if start is None else _screen(start[1], options.screen_iterations))
-        return screens[id(init)][3]
+            prepared[key] = (init, _usable_start(init.diagnostics.get("method", "closed-form"), init, observations,
+                                                 camera, tree, why), why)
+        usable = [key for key, (_, start, _) in prepared.items() if start is not None]
+        screened = dict(zip(usable, _screen([prepared[key][1][1] for key in usable], options, stage_best)))
+        for key, (init, start, why) in prepared.items():
+            screens[key] = (init, start, why, screened.get(key, np.inf))
+        return [screens[id(init)][3] for init in inits]
 
     costs = []
-    for init in initializations(observations, camera, tree, reference_frame, score=score):
-        score(init)
+    found = initializations(observations, camera, tree, reference_frame, score=score)
+    score(found)
+    for init in found:
         _, start, why, cost = screens[id(init)]
         attempts += why
         if start is not None:
@@ -117,6 +129,11 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
         elif rank > 0 and options.abandon_ratio is not None and cost > options.abandon_ratio * screened[0][0]:
             attempts.append((name, None, f"left out: its cost after a short adjustment is above {options.abandon_ratio} "
                                          "times the best start's"))
+        elif (rank > 0 and options.consistent_ratio is not None and cost > options.consistent_ratio * screened[0][0]
+              and any(result is not None and _consistent(result) for _, result, _ in attempts)):
+            attempts.append((name, None, f"left out: the best start's adjustment is consistent with the tracks, and "
+                                         f"this one's cost after a short adjustment is above {options.consistent_ratio} "
+                                         "times its"))
         else:
             _run(name, start, observations, options, attempts, _best_cost(attempts))
     if not any(result is not None and _consistent(result) for _, result, _ in attempts):
@@ -317,20 +334,43 @@ def _robust_cost(start: _Start, state: State, observed: Observed) -> float:
     return float(np.sum(np.where(np.isfinite(rho), rho, unexplained))) + start.behind * unexplained
 
 
-def _screen(start: _Start, iterations: int) -> float:
-    """Robust cost after a short robust adjustment at the common noise scale, over at most
-    SCREEN_FRAMES frames spread evenly over the sequence (the reference among them): ranking the
-    starts, which differ in the links' mirror images and joints, needs the whole motion, not
-    every frame of it, and a long sequence would make the many screens of the mirror search
-    cost as much as its frames. Every start is screened on the same frames."""
-    n_frames = len(start.solved)
-    keep = np.zeros(n_frames, bool)
-    keep[::-(-n_frames // SCREEN_FRAMES)] = True
-    keep[start.ref] = True
-    observed = start.observed.subset(keep[start.observed.frame])
-    layout = replace(start.layout, free_frames=start.layout.free_frames & keep)
-    sol = levenberg_marquardt(Problem(layout, observed, start.common_px, start.depth), start.state, iterations)
-    return _robust_cost(start, sol.state, observed)
+def _screen(starts: list[_Start], options: BundleOptions, stage_best: list[float] | None = None) -> list[float]:
+    """Robust costs after a short robust adjustment at the common noise scale (up to
+    ``options.screen_iterations`` iterations), each over at most SCREEN_FRAMES frames spread
+    evenly over the sequence (the reference among them): ranking the starts, which differ in
+    the links' mirror images and joints, needs the whole motion, not every frame of it, and a
+    long sequence would make the many screens of the mirror search cost as much as its frames.
+    Every start is screened on the same frames.
+
+    Successive halving: the runs stop at the iteration counts ``options.screen_stages``, and a
+    start whose cost there is above ``options.screen_prune_ratio`` times the lowest any start
+    had there (these or, in ``stage_best``, updated here, those screened before) is left with
+    that cost. The lowest cost of all is always a complete run's, and one left is above the
+    ratio times it.
+    """
+    stages = sorted({k for k in options.screen_stages if 0 < k < options.screen_iterations}) + [options.screen_iterations]
+    stage_best = [] if stage_best is None else stage_best
+    stage_best += [np.inf] * (len(stages) - len(stage_best))
+    runs = []
+    for start in starts:
+        n_frames = len(start.solved)
+        keep = np.zeros(n_frames, bool)
+        keep[::-(-n_frames // SCREEN_FRAMES)] = True
+        keep[start.ref] = True
+        observed = start.observed.subset(keep[start.observed.frame])
+        layout = replace(start.layout, free_frames=start.layout.free_frames & keep)
+        runs.append((Problem(layout, observed, start.common_px, start.depth), observed))
+    sols, costs = [None] * len(starts), [np.inf] * len(starts)
+    alive, done = list(range(len(starts))), 0
+    for k, stage in enumerate(stages):
+        for i in alive:
+            if sols[i] is None or not sols[i].converged:
+                sols[i] = levenberg_marquardt(runs[i][0], starts[i].state, stage - done, resume=sols[i])
+                costs[i] = _robust_cost(starts[i], sols[i].state, runs[i][1])
+        done = stage
+        stage_best[k] = min([stage_best[k]] + [costs[i] for i in alive])
+        alive = [i for i in alive if costs[i] <= options.screen_prune_ratio * stage_best[k]]
+    return costs
 
 
 # The screens run on this many frames at most (all of the benchmark's 20-frame scenes).

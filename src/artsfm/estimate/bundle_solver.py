@@ -253,10 +253,17 @@ class Problem:
 
 @dataclass(frozen=True)
 class Solution:
+    """state, cost and iterations of a run; converged: it stopped at the minimum (not at its
+    iteration limit); damping, nu, ne: where it stands, so that :func:`levenberg_marquardt`
+    given them continues it exactly as one longer run would have (None: not to be continued)."""
+
     state: State
     cost: float
     iterations: int
     converged: bool
+    damping: float = 1e-4
+    nu: float = 2.0
+    ne: NormalEquations | None = None
 
 
 def predicted_decrease(ne: NormalEquations, delta, damping: float) -> float:
@@ -269,8 +276,11 @@ def predicted_decrease(ne: NormalEquations, delta, damping: float) -> float:
 
 
 def levenberg_marquardt(problem: Problem, state: State, max_iterations: int = 100,
-                        tolerance: float = 1e-6) -> Solution:
-    """Minimize the problem's cost from ``state``.
+                        tolerance: float = 1e-6, resume: Solution | None = None) -> Solution:
+    """Minimize the problem's cost from ``state``, or continue the unconverged run ``resume``
+    of the same problem (its state, damping and linearization; ``state`` is then ignored) for
+    up to ``max_iterations`` more iterations: a run of k iterations continued by m is the run
+    of k + m (rankings by short runs can stop the poor ones early, :mod:`.bundle`).
 
     Stops (converged) at an accepted step whose actual and predicted decrease of the cost are
     both below ``tolerance`` times the noise variance per residual (``2 cost / m``, m residual
@@ -285,9 +295,12 @@ def levenberg_marquardt(problem: Problem, state: State, max_iterations: int = 10
     gain ratio rho (actual over predicted decrease), so it settles where the model holds
     instead of cycling down by 3 and back up by rejected steps.
     """
-    damping, nu = 1e-4, 2.0
-    ne = problem.normal_equations(state)
-    cost = ne.cost
+    if resume is not None and resume.ne is not None:
+        state, cost, damping, nu, ne = resume.state, resume.cost, resume.damping, resume.nu, resume.ne
+    else:
+        damping, nu = 1e-4, 2.0
+        ne = problem.normal_equations(state)
+        cost = ne.cost
     n_residuals = 2 * len(problem.observed.frame)
     for it in range(1, max_iterations + 1):
         delta = problem.solve(ne, damping)
@@ -305,11 +318,11 @@ def levenberg_marquardt(problem: Problem, state: State, max_iterations: int = 10
             state, cost = candidate, new_cost
             damping, nu = max(damping * max(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3), 1e-12), 2.0
             if done:
-                return Solution(state, cost, it, True)
+                return Solution(state, cost, it, True, damping, nu)
             ne = problem.normal_equations(state)
         else:
             damping *= nu
             nu *= 2.0
             if damping > 1e12:
-                return Solution(state, cost, it, True)
-    return Solution(state, cost, max_iterations, False)
+                return Solution(state, cost, it, True, damping, nu)
+    return Solution(state, cost, max_iterations, False, damping, nu, ne)

@@ -191,7 +191,7 @@ def _translations_and_joint_points(tree, rot, axes, angles, solved, ref, rays, t
 
 def initializations(observations: Observations, camera: Camera, tree: KinematicTree,
                     reference_frame: int | None = None, inlier_px: float = 3.0,
-                    score: Callable[[Result], float] | None = None) -> list[Result]:
+                    score: Callable[[list[Result]], list[float]] | None = None) -> list[Result]:
     """Candidate initial values in closed form (module docstring), most promising first.
 
     The links' rotations come from their rigid reconstructions over all frames
@@ -199,8 +199,8 @@ def initializations(observations: Observations, camera: Camera, tree: KinematicT
     from the joints), then from the two-view motions alone. Each Result has status "failed"
     with the reason where the tracks do not determine it.
 
-    score: where given, the cost of a start after a short adjustment (lower is better; inf
-    where unusable): the mirror images are then searched further by it
+    score: where given, the costs of a batch of starts after a short adjustment (lower is
+    better; inf where unusable): the mirror images are then searched further by it
     (:func:`.basins.search_mirrors`) and the starts it finds come first.
     """
     starts = MirrorStarts(observations, camera, tree, reference_frame, inlier_px)
