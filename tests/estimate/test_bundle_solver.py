@@ -105,3 +105,17 @@ def test_levenberg_marquardt_stops_at_the_minimum():
     polished = levenberg_marquardt(problem, sol.state, 200, tolerance=0.0)
     sigma2 = 2.0 * sol.cost / (2 * len(problem.observed.frame))
     assert sol.cost - polished.cost < 1e-4 * sigma2
+
+
+def test_a_continued_run_is_the_longer_run():
+    """Stopped after a few iterations and continued, a run ends exactly where one run of as many
+    iterations does (the screens' successive halving relies on it)."""
+    problem, state = _problem(2, 0.02)
+    start = bm.retract(state, problem.layout, 1e-2 * np.random.default_rng(1).normal(size=_dense(problem, state)[0].shape[1]))
+    whole = levenberg_marquardt(problem, start, 12)
+    part = levenberg_marquardt(problem, start, 3)
+    assert not part.converged
+    rest = levenberg_marquardt(problem, start, 9, resume=part)
+    assert rest.cost == whole.cost and rest.converged == whole.converged
+    np.testing.assert_array_equal(rest.state.xyz, whole.state.xyz)
+    np.testing.assert_array_equal(rest.state.angles, whole.state.angles)
