@@ -109,3 +109,25 @@ def test_a_link_out_of_view_leaves_no_frame_of_the_start_unsolved(chain3):
     got = h @ np.swapaxes(h[:1], -1, -2)
     err = np.degrees(np.linalg.norm(so3.log(np.swapaxes(true[:, :2], -1, -2) @ got[:, :2]), axis=-1))  # (F, 2)
     assert np.median(err) < 3.0 and err.max() < 10.0, np.round(err.max(axis=0), 1)
+
+
+def test_successive_halving_keeps_the_best_screen(chain3):
+    """Screens stopped in stages leave the lowest cost exactly that of complete runs, and every
+    start they leave early above the ratio times it (so none of them would be adjusted in full)."""
+    scene, starts = chain3
+    obs, camera, tree = scene.observations, scene.camera, scene.tree
+    truth = _true_choice(scene, starts)
+    choices = [truth] + [np.where(np.arange(len(tree)) == k, 1 - truth, truth) for k in range(len(tree))]
+    prepared = [bundle._usable_start("test", r, obs, camera, tree, []) for c in choices for r in starts.start(c, "x")]
+    prepared = [p[1] for p in prepared if p is not None]
+    complete = bundle._screen(prepared, bundle.BundleOptions(screen_stages=()))
+    options = bundle.BundleOptions(screen_stages=(2, 5), screen_prune_ratio=1.5)
+    staged = bundle._screen(prepared, options)
+    assert min(staged) == min(complete)
+    for full, early in zip(complete, staged):
+        assert early >= full * (1 - 1e-12)
+        if early != full:  # left early
+            assert early > options.screen_prune_ratio * min(complete)
+    assert any(early != full for full, early in zip(complete, staged))  # the case
+    # without pruning, stopping and continuing changes nothing
+    assert bundle._screen(prepared, bundle.BundleOptions(screen_stages=(2, 5), screen_prune_ratio=np.inf)) == complete

@@ -55,13 +55,17 @@ class BundleOptions:
     stays above it, :func:`_screen`; at least abandon_ratio, so that no start it leaves would
     have been adjusted in full); same_basin: a later start whose cost after the short
     adjustment is the best start's to within this fraction is not adjusted in full (the short
-    runs took both to one minimum; None: it is).
+    runs took both to one minimum; None, the default: it is). Off because the full adjustment
+    starts from the closed form, not from the screened state, and its robust rounds can end
+    apart from two starts of one screened minimum: tree6 seed 10, both screened to 1847.8,
+    adjusted to robust costs 2167 and 1866; leaving out the second took its RMSE/CRB from
+    0.86 to 2.31.
 
     The screen stages (5, 10) at ratio 2 were chosen on the traced screens of the benchmark's
     chain3-1px, chain8, tree6, outliers and missing40 scenarios, seeds 0-15: every trial keeps
     the starts of the basin that won, also at ratio 1.5 (stages (3, 8) at 1.5 lost it in 2 of
     80: a start that reaches the best minimum slowly), with 40% fewer screen iterations; in
-    42 of the 80 the second full adjustment started in the first one's minimum."""
+    42 of the 80 the second full adjustment starts in the first one's screened minimum."""
 
     max_iterations: int = 50
     robust: bool = True
@@ -71,7 +75,8 @@ class BundleOptions:
     abandon_ratio: float | None = 1.5
     screen_stages: tuple[int, ...] = (5, 10)
     screen_prune_ratio: float = 2.0
-    same_basin: float | None = 1e-4
+    same_basin: float | None = None
+    warm_start: bool = False
 
 
 def _state_from(result: Result, frames: np.ndarray, track_ids, tree: KinematicTree) -> tuple[State, np.ndarray, np.ndarray]:
@@ -117,8 +122,13 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
             prepared[key] = (init, _usable_start(init.diagnostics.get("method", "closed-form"), init, observations,
                                                  camera, tree, why), why)
         usable = [key for key, (_, start, _) in prepared.items() if start is not None]
-        screened = dict(zip(usable, _screen([prepared[key][1][1] for key in usable], options, stage_best)))
+        states = []
+        screened = dict(zip(usable, _screen([prepared[key][1][1] for key in usable], options, stage_best, states)))
+        warm = dict(zip(usable, states))
         for key, (init, start, why) in prepared.items():
+            if start is not None and options.warm_start and warm[key] is not None:
+                # the full adjustment goes on from the screen's state, which holds every frame
+                start = (start[0], replace(start[1], state=warm[key]))
             screens[key] = (init, start, why, screened.get(key, np.inf))
         return [screens[id(init)][3] for init in inits]
 
@@ -345,7 +355,8 @@ def _robust_cost(start: _Start, state: State, observed: Observed) -> float:
     return float(np.sum(np.where(np.isfinite(rho), rho, unexplained))) + start.behind * unexplained
 
 
-def _screen(starts: list[_Start], options: BundleOptions, stage_best: list[float] | None = None) -> list[float]:
+def _screen(starts: list[_Start], options: BundleOptions, stage_best: list[float] | None = None,
+            states: list | None = None) -> list[float]:
     """Robust costs after a short robust adjustment at the common noise scale (up to
     ``options.screen_iterations`` iterations), each over at most SCREEN_FRAMES frames spread
     evenly over the sequence (the reference among them): ranking the starts, which differ in
@@ -358,6 +369,8 @@ def _screen(starts: list[_Start], options: BundleOptions, stage_best: list[float
     had there (these or, in ``stage_best``, updated here, those screened before) is left with
     that cost. The lowest cost of all is always a complete run's, and one left is above the
     ratio times it.
+    states: where given, gets each start's State after its screen where the screen held every
+    frame and ran to its end (None otherwise)
     """
     stages = sorted({k for k in options.screen_stages if 0 < k < options.screen_iterations}) + [options.screen_iterations]
     stage_best = [] if stage_best is None else stage_best
@@ -380,7 +393,11 @@ def _screen(starts: list[_Start], options: BundleOptions, stage_best: list[float
                 costs[i] = _robust_cost(starts[i], sols[i].state, runs[i][1])
         done = stage
         stage_best[k] = min([stage_best[k]] + [costs[i] for i in alive])
-        alive = [i for i in alive if costs[i] <= options.screen_prune_ratio * stage_best[k]]
+        if k < len(stages) - 1:
+            alive = [i for i in alive if costs[i] <= options.screen_prune_ratio * stage_best[k]]
+    if states is not None:
+        states += [sols[i].state if i in alive and len(runs[i][1].frame) == len(starts[i].observed.frame) else None
+                   for i in range(len(starts))]
     return costs
 
 
