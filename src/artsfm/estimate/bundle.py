@@ -59,7 +59,11 @@ class BundleOptions:
     starts from the closed form, not from the screened state, and its robust rounds can end
     apart from two starts of one screened minimum: tree6 seed 10, both screened to 1847.8,
     adjusted to robust costs 2167 and 1866; leaving out the second took its RMSE/CRB from
-    0.86 to 2.31.
+    0.86 to 2.31. warm_start: the full adjustment goes on from the screened state where the
+    screen held every frame (off: from the closed form). Off because, measured with same_basin on the
+    same 80 trials (and alone on those two seeds), it made chain3-1px seed 6 (RMSE/CRB 4.19 ->
+    8.39) and outliers seed 6 (4.56 -> 8.32) gross, though it mended others (outliers seeds 7, 9, 10: 9.2, 94, 4.7 -> 0.8, 5.1,
+    0.6; missing40 seed 13: 8.6 -> 3.5).
 
     The screen stages (5, 10) at ratio 2 were chosen on the traced screens of the benchmark's
     chain3-1px, chain8, tree6, outliers and missing40 scenarios, seeds 0-15: every trial keeps
