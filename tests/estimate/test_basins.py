@@ -37,8 +37,8 @@ def test_the_search_walks_to_the_lowest_cost_choice():
         tree=tree, track_link=np.repeat(np.arange(4), 12),
         candidates=SimpleNamespace(cost=np.ones((2, 4))),
         start=lambda choice, label: [SimpleNamespace(choice=choice.copy(), label=label)])
-    def score(result):  # far from the hidden choice costs more, and the search must walk there
-        return float(np.sum(result.choice != hidden))
+    def score(results):  # far from the hidden choice costs more, and the search must walk there
+        return [float(np.sum(result.choice != hidden)) for result in results]
 
     seeded = [(np.array([1, 1, 0, 1]), starts.start(np.array([1, 1, 0, 1]), "seed"))]  # a, b wrong
     found = search_mirrors(starts, seeded, score)
@@ -72,17 +72,20 @@ def test_the_articulated_cost_undoes_a_wrong_mirror_image(chain3, wrong_link):
     wrong = truth.copy()
     wrong[wrong_link] = 1 - wrong[wrong_link]
 
-    def score(init):
-        start = bundle._usable_start("test", init, obs, camera, tree, [])
-        return np.inf if start is None else bundle._screen(start[1], bundle.BundleOptions().screen_iterations)
+    def score(inits):
+        costs = []
+        for init in inits:
+            start = bundle._usable_start("test", init, obs, camera, tree, [])
+            costs += [np.inf] if start is None else bundle._screen([start[1]], bundle.BundleOptions())
+        return costs
 
-    true_cost = min(score(r) for r in starts.start(truth, "truth"))
-    assert min(score(r) for r in starts.start(wrong, "seed")) > 1.2 * true_cost  # the wrong basin
+    true_cost = min(score(starts.start(truth, "truth")))
+    assert min(score(starts.start(wrong, "seed"))) > 1.2 * true_cost  # the wrong basin
     found = search_mirrors(starts, [(wrong, starts.start(wrong, "seed"))], score)
     assert found, "no flip lowered the cost"
     # (the base's own image hardly matters here: the links' joints fix the base rotations)
     assert found[0].diagnostics["mirror_images"][1:] == list(truth[1:])
-    assert score(found[0]) == pytest.approx(true_cost, rel=1e-6)
+    assert score(found[:1])[0] == pytest.approx(true_cost, rel=1e-6)
 
 
 def test_a_link_out_of_view_leaves_no_frame_of_the_start_unsolved(chain3):
@@ -106,3 +109,41 @@ def test_a_link_out_of_view_leaves_no_frame_of_the_start_unsolved(chain3):
     got = h @ np.swapaxes(h[:1], -1, -2)
     err = np.degrees(np.linalg.norm(so3.log(np.swapaxes(true[:, :2], -1, -2) @ got[:, :2]), axis=-1))  # (F, 2)
     assert np.median(err) < 3.0 and err.max() < 10.0, np.round(err.max(axis=0), 1)
+
+
+def test_successive_halving_keeps_the_best_screen(chain3):
+    """Screens stopped in stages leave the lowest cost exactly that of complete runs, and every
+    start they leave early above the ratio times it (so none of them would be adjusted in full)."""
+    scene, starts = chain3
+    obs, camera, tree = scene.observations, scene.camera, scene.tree
+    truth = _true_choice(scene, starts)
+    choices = [truth] + [np.where(np.arange(len(tree)) == k, 1 - truth, truth) for k in range(len(tree))]
+    prepared = [bundle._usable_start("test", r, obs, camera, tree, []) for c in choices for r in starts.start(c, "x")]
+    prepared = [p[1] for p in prepared if p is not None]
+    complete = bundle._screen(prepared, bundle.BundleOptions(screen_stages=()))
+    options = bundle.BundleOptions(screen_stages=(2, 5), screen_prune_ratio=1.5)
+    staged = bundle._screen(prepared, options)
+    assert min(staged) == min(complete)
+    for full, early in zip(complete, staged):
+        assert early >= full * (1 - 1e-12)
+        if early != full:  # left early
+            assert early > options.screen_prune_ratio * min(complete)
+    assert any(early != full for full, early in zip(complete, staged))  # the case
+    # without pruning, stopping and continuing changes nothing
+    assert bundle._screen(prepared, bundle.BundleOptions(screen_stages=(2, 5), screen_prune_ratio=np.inf)) == complete
+
+
+def test_the_screens_hand_on_their_states_only_where_they_held_every_frame(chain3, monkeypatch):
+    scene, starts = chain3
+    obs, camera, tree = scene.observations, scene.camera, scene.tree
+    prepared = [bundle._usable_start("test", r, obs, camera, tree, []) for r in starts.start(_true_choice(scene, starts), "x")]
+    prepared = [p[1] for p in prepared if p is not None]
+    states = []
+    costs = bundle._screen(prepared, bundle.BundleOptions(), None, states)
+    assert len(states) == len(prepared) and all(s is not None for s in states)
+    # the state is the one the cost was taken at
+    assert bundle._robust_cost(prepared[0], states[0], prepared[0].observed) == costs[0]
+    monkeypatch.setattr(bundle, "SCREEN_FRAMES", 5)  # 20 frames: the screens see every 4th
+    states = []
+    bundle._screen(prepared, bundle.BundleOptions(), None, states)
+    assert all(s is None for s in states)
