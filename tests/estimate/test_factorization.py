@@ -136,3 +136,26 @@ def test_a_track_seen_only_by_the_pair_is_not_judged():
     seen[2:, :3] = False  # tracks 0-2 only in frames 0 and 1
     inlier = _pair_inliers(np.where(seen[..., None], xy, np.nan), seen, 0, 1, 5e-3, 40, rng)
     assert inlier[:2, :3].all()
+
+
+def test_a_point_far_beyond_the_object_is_left_out():
+    """A track whose point sits a hundred times the object's size away (what a track of bad
+    observations can take where the rotations barely hold depth) is left out and the object
+    factorized without it: the rotations of the others stay exact, their points keep their
+    median centre at the origin."""
+    rng = np.random.default_rng(4)
+    n_frames, n_points = 12, 12
+    rot = so3.exp(0.5 * rng.normal(size=(n_frames, 3)))
+    scale = rng.uniform(0.15, 0.25, n_frames)
+    shift = rng.normal(scale=0.1, size=(n_frames, 2))
+    xyz = rng.normal(size=(n_points, 3)) * [1.0, 0.4, 0.3]
+    xyz[0] = [0.0, 0.0, 200.0]
+    xy = scale[:, None, None] * np.einsum("fij,pj->fpi", rot[:, :2], xyz) + shift[:, None, :]
+    pair = affine_motions(xy, 0)
+    for m in pair:
+        assert np.isnan(m.points[0]).all() and np.isfinite(m.points[1:]).all()
+        np.testing.assert_allclose(np.median(m.points[1:], axis=0), 0.0, atol=1e-9)
+    truth = rot @ rot[0].T
+    best = min(np.max(np.linalg.norm(so3.log(np.swapaxes(truth, -1, -2) @ _relative(m.cam_from_object)), axis=-1))
+               for m in pair)
+    assert best < 1e-6

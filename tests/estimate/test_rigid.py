@@ -68,15 +68,16 @@ def test_rigid_reconstructions_of_a_simulated_arm_hold_its_rotations(seed):
 
 
 def test_rigid_fits_judge_outliers_and_wrong_labels_under_full_perspective():
-    """Over seeds 0-5 of the outliers scenario (uniform random pixels and wrongly labelled
+    """Over seeds 0-11 of the outliers scenario (uniform random pixels and wrongly labelled
     tracks, ~18% of a link's observations bad): the fits' inlier masks keep few of the bad
     observations and drop few good ones, and the better mirror image of most links is within
-    a few degrees (oracle inliers give 2-4 deg median). Measured: 81 of 650 bad kept, 202 of
-    3670 good dropped, 16 of 18 links within 6 deg (the sampling before the batched draws:
-    69, 425, 15; one seed alone swings with the draw, seed 2 from 5 to 19 bad kept)."""
+    a few degrees (oracle inliers give 2-4 deg median). Measured: 116 of 1296 bad kept (most
+    of them of wrongly labelled tracks that the link's fit explains within the noise), 223 of
+    7344 good dropped, 28 of 36 links within 6 deg (before the fits were compared on all the
+    link's observations and wrong tracks left out whole: 182, 371, 28)."""
     config = SceneConfig(n_links=3, noise_px=1.0, outlier_fraction=0.1, mislabel_fraction=0.05)
     kept, n_bad, dropped, n_good, close = 0, 0, 0, 0, 0
-    for seed in range(6):
+    for seed in range(12):
         scene = simulate_scene(config, seed)
         obs, camera = scene.observations, scene.camera
         _, uv = obs.dense()
@@ -95,9 +96,9 @@ def test_rigid_fits_judge_outliers_and_wrong_labels_under_full_perspective():
                                                                      @ cand.rotation[k, :, link]), axis=1)))
                       for k in (0, 1)]
             close += min(errors) < 6.0
-    assert kept <= 0.15 * n_bad
-    assert dropped <= 0.08 * n_good
-    assert close >= 15
+    assert kept <= 0.11 * n_bad
+    assert dropped <= 0.04 * n_good
+    assert close >= 26
 
 
 @pytest.mark.parametrize("noise_px", [1.0, 4.0])
@@ -122,3 +123,42 @@ def test_the_links_are_fitted_again_when_their_fits_see_more_noise():
     noise = {r.diagnostics["per_link_noise_px"] for r in starts if r.ok}
     assert len(noise) == 1
     assert noise.pop() == pytest.approx(4.0, rel=0.15)
+
+
+def test_a_track_off_in_most_frames_is_left_out_as_a_whole():
+    """Residual lengths of 1 px noise with 10% gross outliers in every track: no track is
+    marked; a track 6 px off in 70% of its frames (one moving with another link) is."""
+    from artsfm.estimate.rigid import _wrong_tracks
+
+    rng = np.random.default_rng(5)
+    n_frames, n_tracks = 20, 12
+    error = np.linalg.norm(rng.normal(size=(n_frames, n_tracks, 2)), axis=-1)
+    gross = rng.random((n_frames, n_tracks)) < 0.1
+    error[gross] = rng.uniform(50.0, 500.0, size=gross.sum())
+    error[rng.random(n_frames) < 0.7, 3] += 6.0
+    error[0, 5] = np.nan  # unjudged observations do not count
+    marked = _wrong_tracks(error, 1.0)
+    np.testing.assert_array_equal(np.nonzero(marked)[0], [3])
+
+
+def test_start_points_behind_the_camera_are_triangulated_on_the_poses():
+    """An affine shape with stretched depths puts points behind the camera; on exact poses
+    the start of those points is their triangulation, and every start is within the noise of
+    the rays of its point."""
+    from artsfm.estimate.rigid import _start_points
+    from artsfm.geometry import se3
+
+    rng = np.random.default_rng(6)
+    n_frames, n_tracks, pixel_scale = 10, 8, 800.0
+    poses = se3.make(so3.exp(0.1 * rng.normal(size=(n_frames, 3))), 0.2 * rng.normal(size=(n_frames, 3)))
+    poses[0] = np.eye(4)
+    xyz = rng.normal(scale=0.3, size=(n_tracks, 3)) + [0.0, 0.0, 5.0]
+    y = np.einsum("fij,pj->fpi", poses[:, :3, :3], xyz) + poses[:, None, :3, 3]
+    rays = y / y[..., 2:]
+    rays[..., :2] += rng.normal(scale=1.0 / pixel_scale, size=rays[..., :2].shape)
+    shape = xyz.copy()
+    shape[:2, 2] = [-40.0, -3.0]  # behind the camera
+    start = _start_points(poses, shape, rays, pixel_scale, 1.0)
+    assert np.all(start[:, 2] > 0)
+    # a point 5 units away seen over ~0.2 unit baselines at 1 px / 800 px: depth sigma ~0.03
+    np.testing.assert_allclose(start, xyz, atol=0.15)

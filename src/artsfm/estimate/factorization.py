@@ -33,7 +33,7 @@ class AffineMotion:
     """One of the two weak-perspective reconstructions of a rigid object.
 
     cam_from_object: (F, 4, 4) per frame (NaN rows where the frame has too few tracks);
-    points: (P, 3) object coordinates (centroid at the origin; NaN where a track is unused);
+    points: (P, 3) object coordinates (median at the origin; NaN where a track is unused);
     residual: RMS of the affine fit, normalized units
     """
 
@@ -361,13 +361,40 @@ def _batched_lstsq(a, b):
     return np.swapaxes(vt, 1, 2) @ (inverse[..., None] * (np.swapaxes(u, 1, 2) @ b))
 
 
-def affine_motions(xy, ref: int) -> tuple[AffineMotion, AffineMotion] | None:
+def affine_motions(xy, ref: int, rounds: int = 3) -> tuple[AffineMotion, AffineMotion] | None:
     """The two weak-perspective reconstructions of one rigid object, or None if too little data.
 
     xy: (F, P, 2) normalized image coordinates, NaN where unobserved; ref: a frame row that
     must be among the solved ones. Frames with fewer than MIN_TRACKS of the used tracks, and
     tracks seen in fewer than MIN_FRAMES frames, are left out (NaN).
+
+    A track whose point lands beyond FAR_POINT times the object's median distance from its
+    centre is left out and the object factorized again (at most ``rounds`` times): with
+    little rotation a point's depth is barely held, and a track carrying bad observations
+    (a few pixels off, within the outlier tests; or moving with another object) can take a
+    depth a hundred times the object's size that explains them, pulling every rotation by
+    tens of degrees.
     """
+    for _ in range(rounds):
+        pair = _affine_motions(xy, ref)
+        if pair is None:
+            return None
+        points = pair[0].points
+        distance = np.linalg.norm(points, axis=1)  # from the median centre
+        used = np.isfinite(distance)
+        far = used & (distance > FAR_POINT * np.median(distance[used]))
+        if not far.any() or used.sum() - far.sum() < MIN_TRACKS:
+            return pair
+        xy = np.where(far[None, :, None], np.nan, xy)
+    return _affine_motions(xy, ref)
+
+
+# A point this many times the object's median distance from its centre is not the object's.
+FAR_POINT = 10.0
+
+
+def _affine_motions(xy, ref: int) -> tuple[AffineMotion, AffineMotion] | None:
+    """:func:`affine_motions` without the test of far points."""
     seen = np.isfinite(xy).all(axis=-1)
     use_tracks = seen.sum(axis=0) >= MIN_FRAMES
     use_frames = seen[:, use_tracks].sum(axis=1) >= MIN_TRACKS
@@ -385,8 +412,11 @@ def affine_motions(xy, ref: int) -> tuple[AffineMotion, AffineMotion] | None:
     for mirror in (np.eye(3), np.diag([1.0, 1.0, -1.0])):
         rot, scale = _rotations(rows_x, rows_y, q @ mirror)
         shape = np.linalg.solve(q @ mirror, s[:3]).T  # (P', 3)
-        centre = shape.mean(axis=0)
-        # x ~ scale (R X)_xy + a, with X about its centroid: the centroid at depth 1/scale
+        # x ~ scale (R X)_xy + a, with X about its centre: the centre at depth 1/scale. The
+        # median, not the centroid: a track seen in few frames of little rotation can have its
+        # depth stretched a hundredfold, and the centroid would follow it, putting every other
+        # point behind the camera
+        centre = np.median(shape, axis=0)
         lateral = trans / scale[:, None] + np.einsum("fij,j->fi", rot[:, :2], centre)
         t = np.column_stack([lateral, 1.0 / scale])
         poses = np.full((len(xy), 4, 4), np.nan)

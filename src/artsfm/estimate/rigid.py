@@ -22,8 +22,8 @@ from .bundle_model import Layout, State
 from .bundle_solver import Observed, Problem, levenberg_marquardt
 from .factorization import affine_motions, consensus_inliers
 from .init import mean_rotation_axis
-from .robust import CHI_2DOF_999, inlier_scale
-from .track_labels import _project, robust_points
+from .robust import CHI_2DOF_999, RAYLEIGH_MEDIAN, inlier_scale
+from .track_labels import _median_over_frames, _project, robust_points
 from .triangulate import triangulate_tracks
 
 MIN_OBSERVATIONS = 12
@@ -39,8 +39,8 @@ class RigidCandidates:
     """The two mirror-image rigid reconstructions of every link, refined under perspective.
 
     rotation: (2, F, L, 3, 3) rotation of each link from the reference frame to each frame
-        (NaN where unsolved); cost: (2, L) robust cost of each link's adjustment (inf where
-        the link could not be reconstructed); inlier: (F, P) the observations its link's rigid
+        (NaN where unsolved); cost: (2, L) truncated cost of all of each link's observations
+        under each fit (px^2, :func:`_judge`; inf where the link could not be reconstructed); inlier: (F, P) the observations its link's rigid
         fit holds (all of a link's observations where it has none), to be used by whatever is
         fitted next by least squares; noise_px: (L,) the noise sigma (px per coordinate) of the
         inliers of each link's better fit, corrected for its degrees of freedom (NaN where none)
@@ -99,14 +99,16 @@ def rigid_link_candidates(rays, track_link, n_links: int, ref: int, pixel_scale:
         seen = np.isfinite(every[..., 0])
         usable = consensus_inliers(every[..., :2], seen, inlier_px / pixel_scale, seed=link)
         fits = _link_fits(every, usable, ref, pixel_scale, noise_px)
-        # each round's fit is judged like a sampled hypothesis, by the observations it holds
-        # within inlier_px; the best is kept (a round can break a fit that was nearly right)
-        best, limit = (-1, usable, fits), np.inf
+        # each round's fit is judged like a sampled hypothesis, by the truncated cost of all the
+        # link's observations at inlier_px; the best is kept (a round can break a fit that was
+        # nearly right)
+        best, limit = (-np.inf, usable, fits, None), np.inf
         fitted, fitted_scale = usable, noise_px  # what the current fits were fitted to
         for round_ in range(RESELECT_ROUNDS + 1 if fits is not None else 0):
-            reselected, next_limit, held = _reselect(fits, every, seen, pixel_scale, noise_px, inlier_px, limit)
-            if held > best[0]:
-                best = (held, usable if round_ == 0 else reselected, fits)
+            reselected, next_limit, score, fit_costs = _reselect(fits, every, seen, pixel_scale, noise_px, inlier_px,
+                                                                 limit)
+            if score > best[0]:
+                best = (score, usable if round_ == 0 else reselected, fits, fit_costs)
             if round_ == RESELECT_ROUNDS:
                 break
             limit = next_limit
@@ -125,12 +127,12 @@ def rigid_link_candidates(rays, track_link, n_links: int, ref: int, pixel_scale:
             if refit is None:
                 break
             fits, fitted, fitted_scale = refit, reselected, scale
-        _, usable, fits = best
-        if fits is not None:
-            for k, (poses, c, _) in enumerate(fits):
-                rotation[k, :, link], cost[k, link] = poses[:, :3, :3], c
+        _, usable, fits, fit_costs = best
+        if fits is not None and fit_costs is not None:
+            for k, (poses, _, _) in enumerate(fits):
+                rotation[k, :, link], cost[k, link] = poses[:, :3, :3], fit_costs[k]
             inlier[:, track_link == link] = usable
-            noise[link] = _fit_noise(min(fits, key=lambda fit: fit[1]), every, usable, pixel_scale)
+            noise[link] = _fit_noise(fits[int(np.argmin(fit_costs))], every, usable, pixel_scale)
     return RigidCandidates(rotation, cost, inlier, noise)
 
 
@@ -175,13 +177,50 @@ def _link_fits(every, usable, ref, pixel_scale, noise_px):
         ref_from_object = affine.cam_from_object[ref]
         poses = affine.cam_from_object @ se3.inverse(ref_from_object)
         xyz = affine.points @ ref_from_object[:3, :3].T + ref_from_object[:3, 3]
-        fits.append(_adjust_link(poses, xyz, sub, ref, pixel_scale, noise_px))
+        fits.append(_adjust_link(poses, _start_points(poses, xyz, sub, pixel_scale, noise_px), sub, ref,
+                                 pixel_scale, noise_px))
     return fits
 
 
+def _start_points(poses, shape_xyz, sub, pixel_scale, noise_px):
+    """(P, 3) start of each track's point for the rigid adjustment from the affine poses (F, 4, 4):
+    its point of the affine shape (P, 3) or its robust triangulation on the poses, whichever
+    reprojects better (truncated cost, :func:`_truncated_cost`).
+
+    The metric upgrade of a link that turns little barely sees the depth: a few bad
+    observations left in the factorization can stretch the shape's depth a hundredfold and put
+    points behind the camera (seen: a third of the links of the outliers scenario), while the
+    rotations stay within degrees. The adjustment would drop such points and could end on the
+    few left; triangulated on the poses they are in front and near the observations.
+    """
+    solved = np.isfinite(poses[:, 0, 0])
+    safe = np.where(solved[:, None, None], poses, np.eye(4))
+    seen = np.isfinite(sub[..., 0]) & solved[:, None]
+    x = np.where(seen[..., None], sub[..., :2], np.nan)
+    whiten = np.broadcast_to(pixel_scale * np.eye(2), seen.shape + (2, 2))
+    linear, _ = triangulate_tracks(np.where(seen[..., None], sub, np.nan), np.zeros(seen.shape[1], np.int64),
+                                   safe[:, None])
+    triangulated = robust_points(safe, np.nan_to_num(linear), x, whiten, noise_px)
+    limit = CHI_2DOF_999 * noise_px
+    cost_shape = _truncated_cost(safe, np.nan_to_num(shape_xyz), x, whiten, limit)
+    cost_tri = np.where(np.isfinite(linear).all(axis=1), _truncated_cost(safe, triangulated, x, whiten, limit), np.inf)
+    use_shape = np.isfinite(shape_xyz).all(axis=1) & (np.nan_to_num(shape_xyz[:, 2]) > 0) & (cost_shape <= cost_tri)
+    use_tri = ~use_shape & np.isfinite(cost_tri)
+    return np.where(use_shape[:, None], shape_xyz, np.where(use_tri[:, None], triangulated, np.nan))
+
+
+def _truncated_cost(poses, xyz, x, whiten, limit):
+    """(P,) sum over each track's observations x (F, P, 2) of min(|r|, limit)^2 (pixels) of its
+    point xyz (P, 3) under the poses (F, 4, 4); an observation behind the camera costs the limit."""
+    r, _ = _project(poses, xyz, x, whiten)
+    error = np.linalg.norm(r, axis=-1)
+    observed = np.isfinite(x[..., 0])
+    return np.where(observed, np.minimum(np.nan_to_num(error, nan=limit), limit) ** 2, 0.0).sum(axis=0)
+
+
 def _reselect(fits, every, seen, pixel_scale, noise_px, inlier_px, previous):
-    """(F, P) bool: the link's observations near its better rigid fit, the limit (px) and how
-    many observations are within ``inlier_px`` of the fit.
+    """(F, P) bool: the link's observations near its better rigid fit, the limit (px), the
+    fit's score (higher is better) and the truncated cost (2,) of each fit.
 
     The sampled consensus judges under weak perspective and from few frames; the rigid fit
     under full perspective, from all frames and robust to what it kept wrongly, judges every
@@ -190,8 +229,30 @@ def _reselect(fits, every, seen, pixel_scale, noise_px, inlier_px, previous):
     A fit degrees off leaves good observations pixels off, so the limit starts at a few times
     the median residual (gross outliers are hundreds of pixels off) and shrinks, round by
     round, to ``inlier_px``.
+
+    Fits are compared by the same measure, the truncated cost of all the link's observations
+    (:func:`_judge`): their adjustment costs are not comparable where the adjustments held
+    different observations (a broken fit that kept few points costs nearly nothing). A track
+    whose residuals are large over most of its frames (:func:`_wrong_tracks`) is left out as a
+    whole: a track of another link fits this one where the joint between them is near its
+    reference angle, and those observations would pull the fit towards the other link.
     """
-    poses = min(fits, key=lambda fit: fit[1])[0]
+    judged = [_judge(fit, every, seen, pixel_scale, noise_px, inlier_px) for fit in fits]
+    costs = np.array([c for _, c in judged])
+    error = judged[int(np.argmin(costs))][0]
+    finite = error[np.isfinite(error)]
+    if not finite.size:
+        return seen, previous, -np.inf, costs
+    limit = min(previous, max(inlier_px, RESELECT_MEDIANS * float(np.median(finite))))
+    keep = np.isfinite(error) & (error < limit) & ~_wrong_tracks(error, noise_px)[None, :]
+    return keep, limit, -float(costs.min()), costs
+
+
+def _judge(fit, every, seen, pixel_scale, noise_px, inlier_px):
+    """Residual lengths (F, P) of every observation (px; NaN where its frame is unsolved or its
+    point undetermined) of one fit, the tracks triangulated robustly on its poses, and their
+    truncated cost: sum of min(error, inlier_px)^2, unjudged observations at the limit."""
+    poses = fit[0]
     n_frames, n_tracks = seen.shape
     solved = np.isfinite(poses[:, 0, 0])
     safe = np.where(solved[:, None, None], poses, np.eye(4))
@@ -200,15 +261,31 @@ def _reselect(fits, every, seen, pixel_scale, noise_px, inlier_px, previous):
     linear, _ = triangulate_tracks(every, np.zeros(n_tracks, np.int64), safe[:, None])
     xyz = robust_points(safe, np.nan_to_num(linear), x, whiten, noise_px)
     r, _ = _project(safe, xyz, x, whiten)
-    error = np.linalg.norm(r, axis=-1)
-    finite = error[np.isfinite(error)]
-    if not finite.size:
-        return seen, previous, 0
-    limit = min(previous, max(inlier_px, RESELECT_MEDIANS * float(np.median(finite))))
-    held = int(np.sum(error < inlier_px))
-    return seen & solved[:, None] & (error < limit), limit, held
+    error = np.where(np.isfinite(linear).all(axis=1)[None, :], np.linalg.norm(r, axis=-1), np.nan)
+    cost = float(np.sum(np.where(seen, np.minimum(np.nan_to_num(error, nan=inlier_px), inlier_px) ** 2, 0.0)))
+    return error, cost
 
 
+def _wrong_tracks(error, noise_px) -> np.ndarray:
+    """(P,) bool: tracks whose median residual length over their frames, of error (F, P) (px,
+    NaN where unjudged), is beyond TRACK_MEDIAN_RATIO times what the link's noise gives.
+
+    A gross outlier moves one observation, so the median of a track holding a few is that of
+    the noise; a track that moves with another link is off in most of its frames. The noise is
+    that of the fit's residuals, which a fit still degrees off inflates for every track alike.
+    """
+    ok = np.isfinite(error)
+    if not ok.any():
+        return np.zeros(error.shape[1], bool)
+    lengths = error[ok]
+    sigma = max(noise_px, inlier_scale(np.column_stack([lengths, np.zeros_like(lengths)])))  # (n, 2): their lengths
+    median = _median_over_frames(np.where(ok, error, 0.0), ok)
+    return np.isfinite(median) & (median > TRACK_MEDIAN_RATIO * RAYLEIGH_MEDIAN * sigma)
+
+
+# A track's median residual beyond this many times the noise's median (Rayleigh, ~6 standard
+# deviations of the median of 20 observations, ~3 of 4) marks it as moving with another object.
+TRACK_MEDIAN_RATIO = 2.0
 RESELECT_MEDIANS = 3.0
 
 
