@@ -50,6 +50,8 @@ MIN_OWN_TRACKS = 5
 # The links are fitted again with the noise their rigid fits see where it is above this many
 # times the two-view estimate.
 NOISE_REFIT_RATIO = 1.25
+# The refit's noise is kept only within this factor of the noise it was fitted with.
+REFIT_NOISE_LIMIT = 2.0
 
 
 def _joint_rotations(tree, motions):
@@ -240,8 +242,12 @@ class MirrorStarts:
             self.noise = _rigid_noise(self.candidates)
             self.candidates = rigid_link_candidates(rays, self.track_link, len(tree), self.ref, camera.pixel_scale,
                                                     self.noise, max(inlier_px, 4.0 * self.noise))
-            if np.isfinite(_rigid_noise(self.candidates)):
-                self.noise = _rigid_noise(self.candidates)
+            # a refit that broke a link can see any noise (seen: 6298 px): its estimate is taken
+            # only where it is not far above the one it was fitted with (its wider inlier tests
+            # do see more: 3.1 -> 4.0 px at 4 px)
+            refit_noise = _rigid_noise(self.candidates)
+            if np.isfinite(refit_noise) and refit_noise <= REFIT_NOISE_LIMIT * self.noise:
+                self.noise = refit_noise
         # The linear steps are least squares: they get only what the links' rigid fits hold (gross
         # outliers and wrongly labelled tracks would put every start far from the basin).
         self.fit_rays = rays if self.candidates.inlier is None else np.where(self.candidates.inlier[..., None],

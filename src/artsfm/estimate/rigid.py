@@ -184,14 +184,17 @@ def _link_fits(every, usable, ref, pixel_scale, noise_px):
 
 def _start_points(poses, shape_xyz, sub, pixel_scale, noise_px):
     """(P, 3) start of each track's point for the rigid adjustment from the affine poses (F, 4, 4):
-    its point of the affine shape (P, 3) or its robust triangulation on the poses, whichever
-    reprojects better (truncated cost, :func:`_truncated_cost`).
+    its point of the affine shape (P, 3), or its robust triangulation on the poses where the
+    shape's point is missing, behind the camera in a frame that sees it, or reprojects more
+    than START_SHAPE_RATIO times worse (truncated cost, :func:`_truncated_cost`).
 
     The metric upgrade of a link that turns little barely sees the depth: a few bad
     observations left in the factorization can stretch the shape's depth a hundredfold and put
     points behind the camera (seen: a third of the links of the outliers scenario), while the
     rotations stay within degrees. The adjustment would drop such points and could end on the
-    few left; triangulated on the poses they are in front and near the observations.
+    few left; triangulated on the poses they are in front and near the observations. Elsewhere
+    the shape is kept: taking every triangulation that reprojects a little better moved the
+    starts of clean scenes out of the basin (chain3-4px seed 1: 0.87 -> 15x the CRB, CPU 3x).
     """
     solved = np.isfinite(poses[:, 0, 0])
     safe = np.where(solved[:, None, None], poses, np.eye(4))
@@ -204,9 +207,16 @@ def _start_points(poses, shape_xyz, sub, pixel_scale, noise_px):
     limit = CHI_2DOF_999 * noise_px
     cost_shape = _truncated_cost(safe, np.nan_to_num(shape_xyz), x, whiten, limit)
     cost_tri = np.where(np.isfinite(linear).all(axis=1), _truncated_cost(safe, triangulated, x, whiten, limit), np.inf)
-    use_shape = np.isfinite(shape_xyz).all(axis=1) & (np.nan_to_num(shape_xyz[:, 2]) > 0) & (cost_shape <= cost_tri)
+    depth = np.einsum("fj,pj->fp", safe[:, 2, :3], np.nan_to_num(shape_xyz)) + safe[:, 2, 3][:, None]  # (F, P)
+    in_front = np.where(seen, depth > 0, True).all(axis=0)
+    use_shape = np.isfinite(shape_xyz).all(axis=1) & in_front & (cost_shape <= START_SHAPE_RATIO * cost_tri)
     use_tri = ~use_shape & np.isfinite(cost_tri)
     return np.where(use_shape[:, None], shape_xyz, np.where(use_tri[:, None], triangulated, np.nan))
+
+
+# A point of the affine shape in front of the camera is the start unless it reprojects this many
+# times worse than its triangulation (a point pulled away by bad observations, not the noise).
+START_SHAPE_RATIO = 4.0
 
 
 def _truncated_cost(poses, xyz, x, whiten, limit):
