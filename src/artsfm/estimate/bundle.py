@@ -5,7 +5,10 @@
    (:mod:`.basins`) and the two-view start each get a short robust adjustment (on at most
    SCREEN_FRAMES frames), the best two a full one; the paper's method (:mod:`.paper`) is the start
    tried where none of them lands near the tracks. The lowest robust cost wins. A later start
-   whose first robust run leaves it far above the best one is left there.
+   whose first robust run leaves it far above the best one is left there. Where the winner
+   fails the test against free links (:mod:`.model_check`), the top-down starts, which take
+   the children's motions from their joints rather than from their own rigid fits, are
+   screened and adjusted too.
 2. Robust refinement: Levenberg-Marquardt on the reprojection error in pixels with a Cauchy loss
    whose scale, the noise of the inliers (:func:`.robust.inlier_scale`), shrinks round by round;
    after each round every track is scored on every link (:mod:`.track_labels`): wrong labels
