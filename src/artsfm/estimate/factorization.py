@@ -383,6 +383,11 @@ def affine_motions(xy, ref: int, rounds: int = 3) -> tuple[AffineMotion, AffineM
         distance = np.linalg.norm(points, axis=1)  # from the median centre
         used = np.isfinite(distance)
         far = used & (distance > FAR_POINT * np.median(distance[used]))
+        # only where every frame it is seen in keeps enough tracks: a track followed over few
+        # frames (a tracker's) has its depth barely held, and dropping it must not drop frames
+        seen = np.isfinite(xy).all(axis=-1)
+        kept = seen[:, used & ~far].sum(axis=1) >= MIN_TRACKS  # (F,)
+        far &= (~seen | kept[:, None]).all(axis=0)
         if not far.any() or used.sum() - far.sum() < MIN_TRACKS:
             return pair
         xy = np.where(far[None, :, None], np.nan, xy)
