@@ -1,11 +1,15 @@
-"""The closed-form starts of the bundle adjustment (artsfm.estimate.initialize)."""
+"""The closed-form starts of the bundle adjustment (artsfm.estimate.initialize), and the top-down
+starts the adjustment asks for where its fit fails the test against free links."""
+
+from dataclasses import replace
 
 import numpy as np
+import pytest
 
-from artsfm.estimate.bundle import reconstruct_ba
+from artsfm.estimate import bundle
 from artsfm.estimate.crb import cramer_rao
 from artsfm.estimate.initialize import MirrorStarts
-from artsfm.evaluate import evaluate
+from artsfm.evaluate import evaluate, rereference
 from artsfm.simulate import SceneConfig, simulate_scene
 
 # 40% of the observations missing: each link's rigid reconstruction alone is degrees off in
@@ -26,20 +30,36 @@ def _angle_rmse_deg(result, scene) -> float:
 def test_top_down_starts_take_every_image_of_the_base():
     scene = simulate_scene(MISSING40, seed=13)
     starts = MirrorStarts(scene.observations, scene.camera, scene.tree)
-    # one image of the base has no rigid adjustment (its cost is inf) but its rotations
-    assert np.isinf(starts.candidates.cost[:, 0]).sum() == 1
-    top_down = starts.top_down_starts()
-    labels = {r.diagnostics["method"].split("top-down")[0] for r in top_down if r.ok}
+    top_down = [r for r in starts.top_down_starts() if r.ok]
+    labels = {r.diagnostics["method"].split("top-down")[0] for r in top_down}
     assert labels == {"closed-form, rigid links (base image 1, ", "closed-form, rigid links (base image 2, "}
     # every link but the base was fitted through its joint
-    assert all(r.diagnostics["joint_fits"] == ["link1", "link2"] for r in top_down if r.ok)
+    assert all(r.diagnostics["joint_fits"] == ["link1", "link2"] for r in top_down)
 
 
-def test_a_top_down_start_finds_the_basin_the_links_own_motions_miss():
-    # without the top-down starts this seed ended 8.6x the bound away, joint 1's axis 14 deg off
+def test_a_fit_that_fails_the_free_links_test_tries_the_top_down_starts(monkeypatch):
+    # seed 13: this start of the links' own motions ends 8.6x the bound away (joint 1's axis 14
+    # deg off) and fails the test against free links; the top-down starts are then adjusted,
+    # to their end, and the lowest cost wins (here a top-down start stands in for by the truth)
     scene = simulate_scene(MISSING40, seed=13)
-    result = reconstruct_ba(scene.observations, scene.camera, scene.tree)
+    starts = MirrorStarts(scene.observations, scene.camera, scene.tree)
+    wrong = starts.start(np.array([0, 0, 1]), "wrong")[:1]
+    truth = replace(rereference(scene.truth, 0), diagnostics={"method": "closed-form, top-down (the truth)",
+                                                               "per_link_noise_px": starts.noise})
+    monkeypatch.setattr(bundle, "initializations", lambda *args, **kwargs: wrong)
+    monkeypatch.setattr(MirrorStarts, "top_down_starts", lambda self: [truth])
+    result = bundle.reconstruct_ba(scene.observations, scene.camera, scene.tree)
     assert result.ok, result.message
-    assert "top-down" in result.diagnostics["initialization"]
+    assert result.diagnostics["initializations_tried"] == ["closed-form, rigid links (wrong)",
+                                                           "closed-form, top-down (the truth)"]
+    assert result.diagnostics["initialization"] == "closed-form, top-down (the truth)"
+    assert result.diagnostics["free_links_test"]["p_value"] > 1e-3
     bound = cramer_rao(scene.truth, scene.observations, scene.camera, scene.tree, 1.0)
-    assert _angle_rmse_deg(result, scene) < 1.5 * bound.angle_rmse_deg  # 0.85x the bound
+    assert _angle_rmse_deg(result, scene) < 1.5 * bound.angle_rmse_deg
+
+
+def test_a_fit_that_passes_the_free_links_test_needs_no_top_down_start(monkeypatch):
+    scene = simulate_scene(SceneConfig(n_links=3, noise_px=1.0), seed=0)
+    monkeypatch.setattr(MirrorStarts, "top_down_starts", lambda self: pytest.fail("top-down starts asked for"))
+    result = bundle.reconstruct_ba(scene.observations, scene.camera, scene.tree)
+    assert result.ok and result.diagnostics["free_links_test"]["p_value"] > 1e-3

@@ -10,7 +10,6 @@ import pytest
 
 from artsfm.estimate.bundle import reconstruct_ba
 from artsfm.estimate.crb import cramer_rao
-from artsfm.estimate.initialize import initialize
 from artsfm.estimate.sparse_links import GRID_TRACKS, _grid_tracks, fill_nearest, fit_sparse_link, half_sphere
 from artsfm.geometry import se3
 from artsfm.observations import Observations
@@ -97,15 +96,17 @@ def test_joint_that_never_turns_is_undetermined_with_its_reason():
     assert np.isfinite(fit.xyz).all()
     assert np.linalg.norm(fit.xyz - still.points[still.point_links == 2], axis=1).max() < 0.05 * still.points[:, 2].mean()
 
-    # through the initialization: with a well-tracked parent (link1 has its own motion)
+    # through the bundle adjustment, with a well-tracked parent (link1 has its own motion):
+    # here the start's joint fit keeps a small turn, which the adjustment's test of the angles
+    # (bundle._still_joints) finds within the noise
     scene = simulate_scene(replace(SPARSE3, points_per_link=(12, 12, 3)), seed=2)
     angles = scene.truth.angles.copy()
     angles[:, 2] = 0.0
     obs = reprojected(scene, replace(scene.truth, angles=angles), rng, 1.0)
-    init = initialize(obs, scene.camera, scene.tree)
-    assert init.ok
-    assert np.isnan(init.joint_axis[2]).all() and "does not turn" in init.joint_reason[2]
-    assert np.isfinite(init.joint_axis[1]).all() and init.joint_reason[1] is None
+    result = reconstruct_ba(obs, scene.camera, scene.tree)
+    assert result.ok, result.message
+    assert np.isnan(result.joint_axis[2]).all() and "does not turn" in result.joint_reason[2]
+    assert np.isfinite(result.joint_axis[1]).all() and result.joint_reason[1] is None
 
 
 def test_too_few_observations_is_a_reason_not_an_axis():

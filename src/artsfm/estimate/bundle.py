@@ -27,6 +27,7 @@ import time
 from dataclasses import dataclass, replace
 
 import numpy as np
+from scipy.stats import chi2
 
 from ..camera import Camera
 from ..model import KinematicTree
@@ -38,6 +39,7 @@ from .bundle_solver import Observed, Problem, levenberg_marquardt
 from .grow import with_new_tracks
 from .initialize import MirrorStarts, initializations
 from .model_check import free_links_test
+from .sparse_links import TURN_SIGNIFICANCE
 from .paper import reconstruct_paper
 
 MIN_JOINT_RANGE = np.deg2rad(0.5)
@@ -179,9 +181,10 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
     cost, name, result = min(done, key=lambda d: d[0])
     if _wrong_basin(result):
         # the joints hold the links where their tracks do not agree: the links' own motions
-        # misled every start, so children are fitted through their joints instead (dearer)
+        # misled every start, so children are fitted through their joints instead (dearer);
+        # each runs to its end, the cost of a wrong basin being no measure to leave one by
         for _, start in screened(mirror.top_down_starts())[:options.adjusted_starts]:
-            _run(*start, observations, options, attempts, _best_cost(attempts))
+            _run(*start, observations, options, attempts)
         done = [(cost, name, result) for name, result, cost in attempts if result is not None]
         cost, name, result = min(done, key=lambda d: d[0])
     result = _grow(result, observations, camera, tree, options)
@@ -467,14 +470,26 @@ def _adjust(start: _Start, observations: Observations, options: BundleOptions, a
     layout = replace(layout, free_points=layout.free_points & ~bad_tracks & ~far)
     inlier = ~outlier_obs & layout.free_points[observed.track]
     final = Problem(layout, observed.subset(inlier), None, depth)
-    sol = levenberg_marquardt(final, state, options.max_iterations)
-    state, iterations = sol.state, iterations + sol.iterations
-
-    r = residuals(state, tree, final.observed.tuple, final.observed.whiten)
-    n_params = layout.n_frames * layout.frame_size + layout.n_joint_params + 3 * layout.n_points - 1
-    dof = max(r.size - n_params, 1)
-    sigma2 = float(np.sum(r**2) / dof)
-    cov_struct, cov_frame = final.covariance(state)
+    reasons = list(reasons)
+    for _ in range(2):
+        sol = levenberg_marquardt(final, state, options.max_iterations)
+        state, iterations = sol.state, iterations + sol.iterations
+        r = residuals(state, tree, final.observed.tuple, final.observed.whiten)
+        n_params = layout.n_frames * layout.frame_size + layout.n_joint_params + 3 * layout.n_points - 1
+        dof = max(r.size - n_params, 1)
+        sigma2 = float(np.sum(r**2) / dof)
+        cov_struct, cov_frame = final.covariance(state)
+        still, why = _still_joints(state, layout, cov_frame, sigma2)
+        if not still.any():
+            break
+        # held rigid to its parent and adjusted again: an axis fitted to the noise is no axis
+        for i in np.nonzero(still)[0]:
+            reasons[i] = why[i]
+        angles = state.angles.copy()
+        angles[:, still] = 0.0
+        state = replace(state, angles=angles)
+        layout = replace(layout, free_joints=layout.free_joints & ~still)
+        final = Problem(layout, final.observed, None, depth)
     seen = np.zeros((len(frames), len(tree)), bool)
     seen[final.observed.frame, final.observed.link] = True
     observable = (seen.astype(int) @ tree.moved_by().astype(int)) > 0
@@ -559,6 +574,31 @@ def _robust_rounds(start: _Start, state: State, layout: Layout, observed: Observ
         if not changed and scale > 0.9 * previous:
             break
     return state, observed, link, bad, scale, iterations
+
+
+def _still_joints(state: State, layout: Layout, cov_frame, sigma2: float):
+    """(L,) bool: the free joints whose angles are all within the noise of 0, and the reasons.
+
+    A Wald test: the squared angles over their variances (the diagonal of the frames' covariance
+    blocks; their correlations through the axis are left out), summed over the free frames, is
+    chi-square with that many degrees of freedom where the joint does not turn. A sparse link
+    whose joint never turns can otherwise keep a small turn about some axis that fits its few
+    tracks' noise.
+    """
+    n_joints = len(layout.tree) - 1
+    var = np.einsum("fii->fi", cov_frame)[:, 6:6 + n_joints] * sigma2  # (F_free, J)
+    theta = state.angles[layout.free_frames][:, 1:]
+    usable = np.isfinite(var) & (var > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        statistic = np.where(usable, theta**2 / var, 0.0).sum(axis=0)
+    n = usable.sum(axis=0)
+    threshold = chi2.ppf(TURN_SIGNIFICANCE, np.maximum(n, 1))
+    still = np.zeros(len(layout.tree), bool)
+    still[1:] = layout.free_joints[1:] & (n > 0) & (statistic < threshold)
+    why = [None] + [f"the joint does not turn as far as the data can tell: its angles are within the noise of 0 "
+                    f"(Wald statistic {statistic[j]:.1f} over {n[j]} frames; a turn shows above {threshold[j]:.1f})"
+                    for j in range(n_joints)]
+    return still, why
 
 
 def _few_per_link(flag, link, has_point, n_links: int, fraction: float = 1.0 / 3.0) -> np.ndarray:

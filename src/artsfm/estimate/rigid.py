@@ -129,8 +129,10 @@ def rigid_link_candidates(rays, track_link, n_links: int, ref: int, pixel_scale:
             fits, fitted, fitted_scale = refit, reselected, scale
         _, usable, fits, fit_costs = best
         if fits is not None and fit_costs is not None:
-            for k, (poses, _, _) in enumerate(fits):
-                rotation[k, :, link], cost[k, link] = poses[:, :3, :3], fit_costs[k]
+            for k, (poses, adjusted, _) in enumerate(fits):
+                # a fit whose adjustment had too little to work on is no reconstruction
+                rotation[k, :, link] = poses[:, :3, :3]
+                cost[k, link] = fit_costs[k] if np.isfinite(adjusted) else np.inf
             inlier[:, track_link == link] = usable
             noise[link] = _fit_noise(fits[int(np.argmin(fit_costs))], every, usable, pixel_scale)
     return RigidCandidates(rotation, cost, inlier, noise)
