@@ -471,7 +471,7 @@ def _adjust(start: _Start, observations: Observations, options: BundleOptions, a
     inlier = ~outlier_obs & layout.free_points[observed.track]
     final = Problem(layout, observed.subset(inlier), None, depth)
     reasons = list(reasons)
-    for _ in range(2):
+    while True:  # each pass holds at least one more joint rigid, or is the last
         sol = levenberg_marquardt(final, state, options.max_iterations)
         state, iterations = sol.state, iterations + sol.iterations
         r = residuals(state, tree, final.observed.tuple, final.observed.whiten)
