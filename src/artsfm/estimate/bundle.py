@@ -39,7 +39,7 @@ from .bundle_solver import Observed, Problem, levenberg_marquardt
 from .grow import with_new_tracks
 from .initialize import MirrorStarts, initializations
 from .model_check import free_links_test
-from .sparse_links import TURN_SIGNIFICANCE
+from .sparse_links import TURN_SIGNIFICANCE, nearest_index
 from .paper import reconstruct_paper
 
 MIN_JOINT_RANGE = np.deg2rad(0.5)
@@ -173,20 +173,18 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
         start = _usable_start("paper", paper, observations, camera, tree, attempts)
         if start is not None:
             _run(*start, observations, options, attempts, _best_cost(attempts))
-    done = [(cost, name, result) for name, result, cost in attempts if result is not None]
-    if not done:
+    if _best(attempts) is None:
         why = "; ".join(f"{name}: {why}" for name, _, why in attempts)
         ref_frame = observations.frames[0] if reference_frame is None else reference_frame
         return Result.failure(tree, ref_frame, f"no initialization: {why}", {"method": "ba"})
-    cost, name, result = min(done, key=lambda d: d[0])
+    _, name, result = _best(attempts)
     if _wrong_basin(result):
         # the joints hold the links where their tracks do not agree: the links' own motions
         # misled every start, so children are fitted through their joints instead (dearer);
         # each runs to its end, the cost of a wrong basin being no measure to leave one by
         for _, start in screened(mirror.top_down_starts())[:options.adjusted_starts]:
             _run(*start, observations, options, attempts)
-        done = [(cost, name, result) for name, result, cost in attempts if result is not None]
-        cost, name, result = min(done, key=lambda d: d[0])
+        _, name, result = _best(attempts)
     result = _grow(result, observations, camera, tree, options)
     result.diagnostics["initialization"] = name
     result.diagnostics["initializations_tried"] = [n for n, r, _ in attempts if r is not None]
@@ -231,9 +229,8 @@ def _grow(result: Result, observations: Observations, camera: Camera, tree: Kine
 def _dof_factor(layout: Layout, n_observations: int) -> float:
     """Residuals of a fit are smaller than the noise by sqrt(dof / n): the noise scale
     estimated from them is corrected by the inverse, so that the outlier test keeps its level."""
-    n_params = layout.n_frames * layout.frame_size + layout.n_joint_params + 3 * layout.n_points - 1
     n_res = 2 * n_observations
-    return float(np.sqrt(n_res / max(n_res - n_params, 1)))
+    return float(np.sqrt(n_res / max(n_res - layout.n_params, 1)))
 
 
 def _usable_start(name, init, observations, camera, tree, attempts):
@@ -246,10 +243,17 @@ def _usable_start(name, init, observations, camera, tree, attempts):
     return name, _prepare(init, observations, camera, tree)
 
 
+def _best(attempts) -> tuple | None:
+    """(robust cost, name, Result) of the start adjusted so far with the lowest cost, None
+    before the first."""
+    done = [(cost, name, result) for name, result, cost in attempts if result is not None]
+    return min(done, key=lambda d: d[0]) if done else None
+
+
 def _best_cost(attempts) -> float | None:
     """The lowest robust cost of the starts adjusted so far, None before the first."""
-    costs = [cost for _, result, cost in attempts if result is not None]
-    return min(costs) if costs else None
+    best = _best(attempts)
+    return None if best is None else best[0]
 
 
 def _run(name, start, observations, options, attempts, best_cost: float | None = None) -> None:
@@ -329,8 +333,7 @@ def _prepare(init: Result, observations: Observations, camera: Camera, tree: Kin
     state, initialized, has_point = _state_from(init, frames, observations.track_ids, tree)
     # Frames the initialization could not solve start from their nearest solved neighbour; the
     # adjustment either pulls them in or they are reported as failed below.
-    known = np.nonzero(initialized)[0]
-    nearest = known[np.argmin(np.abs(np.arange(len(frames))[:, None] - known[None, :]), axis=1)]
+    nearest = nearest_index(initialized)
     state = replace(state, rot=state.rot[nearest], trans=state.trans[nearest], angles=state.angles[nearest])
     frame_row = np.searchsorted(frames, observations.frame)
     track_link = tree.link_indices(observations.track_links)
@@ -475,8 +478,7 @@ def _adjust(start: _Start, observations: Observations, options: BundleOptions, a
         sol = levenberg_marquardt(final, state, options.max_iterations)
         state, iterations = sol.state, iterations + sol.iterations
         r = residuals(state, tree, final.observed.tuple, final.observed.whiten)
-        n_params = layout.n_frames * layout.frame_size + layout.n_joint_params + 3 * layout.n_points - 1
-        dof = max(r.size - n_params, 1)
+        dof = max(r.size - layout.n_params, 1)
         sigma2 = float(np.sum(r**2) / dof)
         cov_struct, cov_frame = final.covariance(state)
         still, why = _still_joints(state, layout, cov_frame, sigma2)

@@ -25,6 +25,9 @@ import numpy as np
 from ..geometry import se3, so3
 from ..model import KinematicTree, forward_kinematics
 
+# A rigid object alone: the tree of the per-link rigid adjustments.
+ONE_LINK = KinematicTree(("link",), (-1,))
+
 
 @dataclass(frozen=True)
 class State:
@@ -98,6 +101,11 @@ class Layout:
     @property
     def n_points(self) -> int:
         return int(self.free_points.sum())
+
+    @property
+    def n_params(self) -> int:
+        """Free parameters, less the one scale the depth prior fixes."""
+        return self.n_frames * self.frame_size + self.n_joint_params + 3 * self.n_points - 1
 
     def frame_slot(self) -> np.ndarray:
         """(F,) position of each frame among the free frames, -1 where fixed."""

@@ -15,19 +15,17 @@ The test is only defined where every free link is determined alone: a link needs
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.stats import chi2
 
-from ..model import KinematicTree
-from .bundle_model import Layout, State, residuals
+from .bundle_model import ONE_LINK, Layout, State, residuals
 from .bundle_solver import Observed, Problem, levenberg_marquardt
 
 MIN_TRACKS = 4
 MIN_FRAME_OBSERVATIONS = 4
 ITERATIONS = 20
-_ONE_LINK = KinematicTree(("link",), (-1,))
 
 
 @dataclass(frozen=True)
@@ -51,7 +49,7 @@ def free_links_test(state: State, layout: Layout, observed: Observed) -> FreeLin
     tree = layout.tree
     r = residuals(state, tree, observed.tuple, observed.whiten)
     rss_articulated = float(np.sum(r**2))
-    n_articulated = layout.n_frames * layout.frame_size + layout.n_joint_params + 3 * layout.n_points - 1
+    n_articulated = layout.n_params
     poses = state.cam_from_ref_link(tree)  # (F, L, 4, 4)
     rss_free, n_free = 0.0, 0
     for link in range(len(tree)):
@@ -64,16 +62,15 @@ def free_links_test(state: State, layout: Layout, observed: Observed) -> FreeLin
                                                    f"points; a free link needs {MIN_TRACKS}")
         counts = np.bincount(observed.frame[mine], minlength=len(layout.free_frames))
         frames = layout.free_frames & (counts >= MIN_FRAME_OBSERVATIONS)
-        one = Observed(observed.frame[mine], observed.track[mine], np.zeros(int(mine.sum()), np.int64),
-                       observed.x[mine], observed.whiten[mine])
+        one = replace(observed.subset(mine), link=np.zeros(int(mine.sum()), np.int64))
         start = State(poses[:, link, :3, :3], poses[:, link, :3, 3], np.zeros((len(poses), 1)),
                       np.array([[0.0, 0.0, 1.0]]), np.zeros((1, 3)), state.xyz)
-        free = Layout(_ONE_LINK, frames, np.zeros(1, bool), points)
+        free = Layout(ONE_LINK, frames, np.zeros(1, bool), points)
         depth = float(np.exp(np.mean(np.log(state.xyz[points, 2]))))
         sol = levenberg_marquardt(Problem(free, one, None, depth), start, ITERATIONS)
-        r_link = residuals(sol.state, _ONE_LINK, one.tuple, one.whiten)
+        r_link = residuals(sol.state, ONE_LINK, one.tuple, one.whiten)
         rss_free += float(np.sum(r_link**2))
-        n_free += 6 * int(frames.sum()) + 3 * int(points.sum()) - 1
+        n_free += free.n_params
     n_res = r.size
     dof = n_free - n_articulated
     if dof < 1 or n_res <= n_free:

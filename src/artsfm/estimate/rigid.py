@@ -18,7 +18,7 @@ import numpy as np
 
 from ..geometry import se3, so3
 from ..model import KinematicTree
-from .bundle_model import Layout, State
+from .bundle_model import ONE_LINK, Layout, State
 from .bundle_solver import Observed, Problem, levenberg_marquardt
 from .factorization import affine_motions, consensus_inliers
 from .init import mean_rotation_axis
@@ -31,7 +31,6 @@ MIN_OBSERVATIONS = 12
 # initial values of the articulated adjustment, ~sqrt(2 tolerance) standard deviations from
 # their own minimum is as good as at it
 ADJUST_TOLERANCE = 1e-3
-_ONE_LINK = KinematicTree(("link",), (-1,))
 
 
 @dataclass(frozen=True)
@@ -68,7 +67,7 @@ def _adjust_link(poses, xyz, rays, ref, pixel_scale, noise_px):
                   np.zeros((1, 3)), np.where(has_point[:, None], xyz, 0.0))
     free_frames = solved.copy()
     free_frames[ref] = False
-    layout = Layout(_ONE_LINK, free_frames, np.zeros(1, bool), has_point)
+    layout = Layout(ONE_LINK, free_frames, np.zeros(1, bool), has_point)
     whiten = np.broadcast_to(pixel_scale * np.eye(2), (len(frame), 2, 2))
     observed = Observed(frame, track, np.zeros(len(frame), np.int64), rays[frame, track, :2], whiten)
     depth = float(np.exp(np.mean(np.log(xyz[has_point, 2]))))

@@ -298,7 +298,7 @@ def _triangulated(parent_rot, parent_trans, rays, axis, point, angles, fallback)
     return np.where(np.isfinite(xyz).all(axis=1)[:, None], xyz, fallback)
 
 
-def _nearest(good) -> np.ndarray:
+def nearest_index(good) -> np.ndarray:
     """(F,) index of the nearest ``good`` (F,) entry of each (itself where good; all of them
     where none is)."""
     index = np.nonzero(good)[0]
@@ -311,7 +311,7 @@ def fill_nearest(values) -> np.ndarray:
     """(F,) NaN entries replaced by the nearest finite one (all NaN: zeros)."""
     if not np.isfinite(values).any():
         return np.zeros_like(values)
-    return values[_nearest(np.isfinite(values))]
+    return values[nearest_index(np.isfinite(values))]
 
 
 def turn_threshold(n_angles: int, noise_px: float) -> float:
@@ -365,7 +365,7 @@ def fit_sparse_link(parent_poses, rays, ref: int, pixel_scale: float, noise_px: 
     p, s, _, basis = _lifted_circles(c, d[:, grid], seen[:, grid], axes)
     angles, xyz, q = _models_from_circles(c, d[:, grid], seen[:, grid], ref, axes, p, s, basis)
     # frames no grid track sees take the angle of the nearest one that does
-    angles = angles[:, _nearest(seen[:, grid].any(axis=1))]
+    angles = angles[:, nearest_index(seen[:, grid].any(axis=1))]
     scores = _grid_costs(prot, ptrans, rays_in[:, grid], seen[:, grid], axes, q, angles, xyz, pixel_scale, noise_px)
     order = np.argsort(scores)
     picked = []
