@@ -19,6 +19,11 @@
    residuals, in the gauge of the reference frame (identity) and the mean point depth.
 6. Growth (:mod:`.grow`): tracks the start left out that two solved frames see are triangulated
    and the whole adjusted again, with the frames they reach, while it gains frames or tracks.
+
+A sequence of more frames than ``BundleOptions.keyframes`` goes through steps 1-5 on that many
+keyframes first (:mod:`.keyframes`); their solution, carried to every frame, is adjusted over all
+frames (steps 2-5 without scoring the tracks again), then grown (step 6). The starts' cost then
+no longer grows with the sequence; the adjustment over all frames does, linearly.
 """
 
 from __future__ import annotations
@@ -38,6 +43,7 @@ from .bundle_model import Layout, State, depths, residuals
 from .bundle_solver import Observed, Problem, levenberg_marquardt
 from .grow import with_new_tracks
 from .initialize import MirrorStarts, initializations
+from .keyframes import in_frames, interpolated, select_keyframes
 from .model_check import free_links_test
 from .sparse_links import TURN_SIGNIFICANCE, nearest_index
 from .paper import reconstruct_paper
@@ -75,7 +81,11 @@ class BundleOptions:
     chain3-1px, chain8, tree6, outliers and missing40 scenarios, seeds 0-15: every trial keeps
     the starts of the basin that won, also at ratio 1.5 (stages (3, 8) at 1.5 lost it in 2 of
     80: a start that reaches the best minimum slowly), with 40% fewer screen iterations; in
-    42 of the 80 the second full adjustment starts in the first one's screened minimum."""
+    42 of the 80 the second full adjustment starts in the first one's screened minimum.
+
+    keyframes: a sequence of more frames is solved on this many spread over it first, and
+    that solution, carried to every frame, adjusted over all of them (:mod:`.keyframes`;
+    None: every sequence is solved on all of its frames from the start)."""
 
     max_iterations: int = 50
     robust: bool = True
@@ -87,6 +97,7 @@ class BundleOptions:
     screen_prune_ratio: float = 2.0
     same_basin: float | None = None
     warm_start: bool = False
+    keyframes: int | None = 20
 
 
 def _state_from(result: Result, frames: np.ndarray, track_ids, tree: KinematicTree) -> tuple[State, np.ndarray, np.ndarray]:
@@ -118,6 +129,13 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
     the adjustment with the lowest robust cost wins.
     """
     clock = time.perf_counter()
+    if options.keyframes is not None and len(observations.frames) > options.keyframes:
+        result = _from_keyframes(observations, camera, tree, reference_frame, options)
+        if result is not None:
+            result = _grow(result, observations, camera, tree, options)
+            result.diagnostics["runtime_s"] = time.perf_counter() - clock
+            return result
+        options = replace(options, keyframes=None)  # the keyframes alone failed: every frame from the start
     attempts = []  # (name, Result or None, robust cost or why it failed)
     screens = {}  # id of an initial Result: it (kept alive), its usable start or why not, its screened cost
 
@@ -191,6 +209,38 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
     result.diagnostics["initializations_left"] = [{"initialization": n, "why": why}
                                                   for n, r, why in attempts if r is None]
     result.diagnostics["runtime_s"] = time.perf_counter() - clock
+    return result
+
+
+def _from_keyframes(observations: Observations, camera: Camera, tree: KinematicTree, reference_frame: int | None,
+                    options: BundleOptions) -> Result | None:
+    """The solution on ``options.keyframes`` keyframes (:func:`reconstruct_ba` on them), carried
+    to every frame and adjusted over all of them; None where the keyframes have no solution.
+
+    The keyframes' decisions on the tracks (links, tracks no link explains, points whose depth
+    is not observed) stand: the adjustment over all frames re-weights and rejects observations,
+    but scores no track again (that is most of its cost, and the keyframes saw every track
+    they decided on).
+    """
+    frames = observations.frames
+    ref_frame = int(frames[0] if reference_frame is None else reference_frame)
+    keys = frames[select_keyframes(frames, ref_frame, options.keyframes)]
+    keyed = reconstruct_ba(in_frames(observations, keys), camera, tree, reference_frame,
+                           replace(options, keyframes=None))
+    if not keyed.ok:
+        return None
+    labels = tree.link_indices(observations.track_links)
+    index = {t: i for i, t in enumerate(observations.track_ids)}
+    labels[[index[t] for t in keyed.point_tracks]] = keyed.point_links
+    start = _prepare(interpolated(keyed, frames), observations, camera, tree, labels)
+    result, _ = _adjust(start, observations, options, relabel=False)
+    d, k = result.diagnostics, keyed.diagnostics
+    for key in ("outlier_tracks", "depth_not_observable", "relabelled_tracks"):
+        d[key] = k[key] + [t for t in d[key] if t not in k[key]]
+    for key in ("initialization", "initializations_tried", "initializations_left"):
+        d[key] = k[key]
+    d["keyframes"] = [int(f) for f in keys]
+    d["iterations"] += k["iterations"]
     return result
 
 
@@ -324,10 +374,13 @@ class _Start:
     common_px: float
     rows: np.ndarray
     behind_rows: np.ndarray
+    screen_tracks: np.ndarray
 
 
-def _prepare(init: Result, observations: Observations, camera: Camera, tree: KinematicTree) -> _Start:
-    """The initial Result over all frames and tracks, with the frames and joints it can free."""
+def _prepare(init: Result, observations: Observations, camera: Camera, tree: KinematicTree,
+             labels: np.ndarray | None = None) -> _Start:
+    """The initial Result over all frames and tracks, with the frames and joints it can free.
+    labels: (P,) the link of each track where not the observations' (-1: none)"""
     frames = observations.frames
     ref = int(np.searchsorted(frames, init.reference_frame))
     state, initialized, has_point = _state_from(init, frames, observations.track_ids, tree)
@@ -336,7 +389,7 @@ def _prepare(init: Result, observations: Observations, camera: Camera, tree: Kin
     nearest = nearest_index(initialized)
     state = replace(state, rot=state.rot[nearest], trans=state.trans[nearest], angles=state.angles[nearest])
     frame_row = np.searchsorted(frames, observations.frame)
-    track_link = tree.link_indices(observations.track_links)
+    track_link = tree.link_indices(observations.track_links) if labels is None else labels
     on_link = has_point[observations.track] & (track_link[observations.track] >= 0)
     counts = np.bincount(frame_row[on_link], minlength=len(frames))
     solved = counts >= 6 + len(tree) - 1
@@ -374,8 +427,11 @@ def _prepare(init: Result, observations: Observations, camera: Camera, tree: Kin
     depth = float(np.exp(np.mean(np.log(state.xyz[has_point & (state.xyz[:, 2] > 0), 2]))))
     common = init.diagnostics.get("per_link_noise_px", np.nan)
     common = common if np.isfinite(common) else robust.noise_scale(residuals(state, tree, observed.tuple, observed.whiten))
+    screen = _screen_frames(len(frames), ref)[frame_row] & (track_link[observations.track] >= 0)
+    screen_tracks = _screen_tracks(frame_row[screen], observations.track[screen],
+                                   track_link[observations.track[screen]], len(frames), len(track_link))
     return _Start(init, state, layout, observed, solved, failed, reasons, depth, ref, track_link, behind, common,
-                  rows[in_front], rows[~in_front])
+                  rows[in_front], rows[~in_front], screen_tracks)
 
 
 def _robust_cost(start: _Start, state: State, observed: Observed) -> float:
@@ -409,12 +465,10 @@ def _screen(starts: list[_Start], options: BundleOptions, stage_best: list[float
     stage_best += [np.inf] * (len(stages) - len(stage_best))
     runs = []
     for start in starts:
-        n_frames = len(start.solved)
-        keep = np.zeros(n_frames, bool)
-        keep[::-(-n_frames // SCREEN_FRAMES)] = True
-        keep[start.ref] = True
-        observed = start.observed.subset(keep[start.observed.frame])
-        layout = replace(start.layout, free_frames=start.layout.free_frames & keep)
+        keep = _screen_frames(len(start.solved), start.ref)
+        observed = start.observed.subset(keep[start.observed.frame] & start.screen_tracks[start.observed.track])
+        layout = replace(start.layout, free_frames=start.layout.free_frames & keep,
+                         free_points=start.layout.free_points & start.screen_tracks)
         runs.append((Problem(layout, observed, start.common_px, start.depth), observed))
     sols, costs = [None] * len(starts), [np.inf] * len(starts)
     alive, done = list(range(len(starts))), 0
@@ -433,14 +487,51 @@ def _screen(starts: list[_Start], options: BundleOptions, stage_best: list[float
     return costs
 
 
-# The screens run on this many frames at most (all of the benchmark's 20-frame scenes).
+# The screens run on this many frames at most (all of the benchmark's 20-frame scenes), and on
+# this many tracks of each link (all of the benchmark's but tracks-mid's 24).
 SCREEN_FRAMES = 40
+SCREEN_TRACKS = 16
 
 
-def _adjust(start: _Start, observations: Observations, options: BundleOptions, abandon_above: float | None = None):
+def _screen_frames(n_frames: int, ref: int) -> np.ndarray:
+    """(F,) bool: at most SCREEN_FRAMES frames spread evenly, the reference among them."""
+    keep = np.zeros(n_frames, bool)
+    keep[::-(-n_frames // SCREEN_FRAMES)] = True
+    keep[ref] = True
+    return keep
+
+
+def _screen_tracks(frame, track, link, n_frames: int, n_tracks: int) -> np.ndarray:
+    """(P,) bool: the tracks of each link the screens use, all where it has at most SCREEN_TRACKS,
+    else that many: each time the one that sees the most frames none of those taken sees, then
+    the one seen most (each frame keeps what it can of the link, and long tracks hold its shape).
+
+    frame, track, link: (n,) the observations (in the screen frames) and their tracks' links
+    """
+    seen = np.zeros((n_frames, n_tracks), bool)
+    seen[frame, track] = True
+    taken = np.zeros(n_tracks, bool)
+    for l in np.unique(link):
+        mine = np.zeros(n_tracks, bool)
+        mine[track[link == l]] = True
+        if mine.sum() <= SCREEN_TRACKS:
+            taken |= mine
+            continue
+        covered = np.zeros(n_frames, bool)
+        for _ in range(SCREEN_TRACKS):
+            gain = np.where(mine & ~taken, (seen & ~covered[:, None]).sum(axis=0) * n_frames + seen.sum(axis=0), -1)
+            k = int(np.argmax(gain))
+            taken[k] = True
+            covered |= seen[:, k]
+    return taken
+
+
+def _adjust(start: _Start, observations: Observations, options: BundleOptions, abandon_above: float | None = None,
+            relabel: bool = True):
     """Robust adjustment, outlier rejection and the final least squares from one start.
 
     abandon_above: stop after the first robust run if the robust cost is above this
+    relabel: score the tracks on the links between the robust runs (:func:`_robust_rounds`)
     returns: the Result and the robust cost of its residuals (to compare initializations)
     raises: _Abandoned
     """
@@ -454,7 +545,7 @@ def _adjust(start: _Start, observations: Observations, options: BundleOptions, a
     iterations = 0
     if options.robust:
         state, observed, track_link, bad_tracks, scale, iterations = _robust_rounds(
-            start, state, layout, observed, options, abandon_above)
+            start, state, layout, observed, options, abandon_above, relabel)
         layout = replace(layout, free_points=layout.free_points & ~bad_tracks)
         kept = ~bad_tracks[observed.track]
         r = residuals(state, tree, observed.tuple, observed.whiten)
@@ -525,7 +616,7 @@ def _adjust(start: _Start, observations: Observations, options: BundleOptions, a
 
 
 def _robust_rounds(start: _Start, state: State, layout: Layout, observed: Observed, options: BundleOptions,
-                   abandon_above: float | None = None):
+                   abandon_above: float | None = None, relabel: bool = True):
     """Cauchy adjustments with an annealed noise scale, the tracks' links checked after each.
 
     The scale starts at what the initial values leave and shrinks as the solution improves, so
@@ -533,7 +624,8 @@ def _robust_rounds(start: _Start, state: State, layout: Layout, observed: Observ
     link (:mod:`.track_labels`): a wrongly labelled track moves to the link that explains it,
     one no link explains is left out, and the next adjustment runs without their pull; the
     decisions are made afresh each round from the given labels, so an early one at a coarse
-    scale is not final.
+    scale is not final. relabel False: the tracks are not scored (their labels stand), the
+    rounds only anneal the scale.
     returns: state, observed (with the links decided), track_link (P,), bad_tracks (P,), the
     noise scale (px) of the last adjustment's inliers and the iterations
     raises: _Abandoned where the robust cost is above ``abandon_above`` after the first run
@@ -558,7 +650,7 @@ def _robust_rounds(start: _Start, state: State, layout: Layout, observed: Observ
         n_inliers = int(np.sum(~robust.outlier_observations(r, scale)))
         scale *= _dof_factor(problem.layout, n_inliers)
         changed = False
-        if round_ < options.robust_rounds - 1:
+        if relabel and round_ < options.robust_rounds - 1:
             scores = track_labels.link_scores(state.cam_from_ref_link(tree), state.xyz, observed.frame,
                                               observed.track, observed.x, observed.whiten, n_tracks, scale)
             new_link, new_bad, new_held = track_labels.decide(scores, given)
