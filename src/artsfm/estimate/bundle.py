@@ -137,6 +137,7 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
             return result
         options = replace(options, keyframes=None)  # the keyframes alone failed: every frame from the start
     attempts = []  # (name, Result or None, robust cost or why it failed)
+    fits = {}  # id of an adjusted Result: its fit, for the free-links test of the one used (_checked)
     screens = {}  # id of an initial Result: it (kept alive), its usable start or why not, its screened cost
 
     stage_best = []  # the lowest cost of every screen so far after each stage
@@ -185,24 +186,26 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
             attempts.append((name, None, "left out: its cost after a short adjustment is the best start's "
                                          f"(within {options.same_basin:g}), the same minimum"))
         else:
-            _run(name, start, observations, options, attempts, _best_cost(attempts))
+            _run(name, start, observations, options, attempts, _best_cost(attempts), fits)
     if not any(result is not None and _consistent(result) for _, result, _ in attempts):
         paper = reconstruct_paper(observations, camera, tree, reference_frame)
         start = _usable_start("paper", paper, observations, camera, tree, attempts)
         if start is not None:
-            _run(*start, observations, options, attempts, _best_cost(attempts))
+            _run(*start, observations, options, attempts, _best_cost(attempts), fits)
     if _best(attempts) is None:
         why = "; ".join(f"{name}: {why}" for name, _, why in attempts)
         ref_frame = observations.frames[0] if reference_frame is None else reference_frame
         return Result.failure(tree, ref_frame, f"no initialization: {why}", {"method": "ba"})
     _, name, result = _best(attempts)
+    result = _checked(result, fits[id(result)])
     if _wrong_basin(result):
         # the joints hold the links where their tracks do not agree: the links' own motions
         # misled every start, so children are fitted through their joints instead (dearer);
         # each runs to its end, the cost of a wrong basin being no measure to leave one by
         for _, start in screened(mirror.top_down_starts())[:options.adjusted_starts]:
-            _run(*start, observations, options, attempts)
+            _run(*start, observations, options, attempts, fits=fits)
         _, name, result = _best(attempts)
+        result = _checked(result, fits[id(result)])
     result = _grow(result, observations, camera, tree, options)
     result.diagnostics["initialization"] = name
     result.diagnostics["initializations_tried"] = [n for n, r, _ in attempts if r is not None]
@@ -233,7 +236,7 @@ def _from_keyframes(observations: Observations, camera: Camera, tree: KinematicT
     index = {t: i for i, t in enumerate(observations.track_ids)}
     labels[[index[t] for t in keyed.point_tracks]] = keyed.point_links
     start = _prepare(interpolated(keyed, frames), observations, camera, tree, labels)
-    result, _ = _adjust(start, observations, options, relabel=False)
+    result, _, _ = _adjust(start, observations, options, relabel=False)
     d, k = result.diagnostics, keyed.diagnostics
     for key in ("outlier_tracks", "depth_not_observable", "relabelled_tracks"):
         d[key] = k[key] + [t for t in d[key] if t not in k[key]]
@@ -248,7 +251,8 @@ def adjust(init: Result, observations: Observations, camera: Camera, tree: Kinem
            options: BundleOptions = BundleOptions()) -> tuple[Result, float]:
     """Bundle adjustment from one given initial Result (a previous result, a hand-made guess)
     instead of the automatic starts: the Result and its robust cost at the start's noise scale."""
-    return _adjust(_prepare(init, observations, camera, tree), observations, options)
+    result, cost, _ = _adjust(_prepare(init, observations, camera, tree), observations, options)
+    return result, cost
 
 
 def _grow(result: Result, observations: Observations, camera: Camera, tree: KinematicTree,
@@ -306,12 +310,13 @@ def _best_cost(attempts) -> float | None:
     return None if best is None else best[0]
 
 
-def _run(name, start, observations, options, attempts, best_cost: float | None = None) -> None:
+def _run(name, start, observations, options, attempts, best_cost: float | None = None, fits: dict | None = None) -> None:
     """Adjust one start in full; its Result and cost, or why it broke down or was left, go to
-    ``attempts``."""
+    ``attempts``. fits: where given, gets the fit of its Result (by id) for :func:`_checked`,
+    which the Result then still needs; else the Result has its test."""
     abandon_above = None if best_cost is None or options.abandon_ratio is None else options.abandon_ratio * best_cost
     try:
-        result, cost = _adjust(start, observations, options, abandon_above)
+        result, cost, fit = _adjust(start, observations, options, abandon_above, check=fits is None)
     except (ValueError, np.linalg.LinAlgError) as exc:
         # e.g. outlier rejection left a free frame without observations: a failed start,
         # reported as such rather than raised
@@ -321,7 +326,17 @@ def _run(name, start, observations, options, attempts, best_cost: float | None =
         attempts.append((name, None, f"left after its first robust run: robust cost {left.cost:.4g}, above "
                                      f"{options.abandon_ratio} times the best start's {best_cost:.4g}"))
         return
+    if fits is not None:
+        fits[id(result)] = fit
     attempts.append((name, result, cost))
+
+
+def _checked(result: Result, fit) -> Result:
+    """``result`` with the test of its fit against free links in its diagnostics (:mod:`.model_check`;
+    one adjustment per link, so only for the Results that are used). fit: (State, Layout, Observed)"""
+    if "free_links_test" not in result.diagnostics:
+        result.diagnostics["free_links_test"] = free_links_test(*fit).as_dict()
+    return result
 
 
 class _Abandoned(Exception):
@@ -527,12 +542,14 @@ def _screen_tracks(frame, track, link, n_frames: int, n_tracks: int) -> np.ndarr
 
 
 def _adjust(start: _Start, observations: Observations, options: BundleOptions, abandon_above: float | None = None,
-            relabel: bool = True):
+            relabel: bool = True, check: bool = True):
     """Robust adjustment, outlier rejection and the final least squares from one start.
 
     abandon_above: stop after the first robust run if the robust cost is above this
     relabel: score the tracks on the links between the robust runs (:func:`_robust_rounds`)
-    returns: the Result and the robust cost of its residuals (to compare initializations)
+    check: test the fit against free links (else the caller does, :func:`_checked`)
+    returns: the Result, the robust cost of its residuals (to compare initializations) and the
+    fit (State, Layout, Observed) the test takes
     raises: _Abandoned
     """
     init, state, layout, observed, solved = start.init, start.state, start.layout, start.observed, start.solved.copy()
@@ -606,13 +623,15 @@ def _adjust(start: _Start, observations: Observations, options: BundleOptions, a
         angles_not_observed=_angles_not_observed(observable, solved, layout.free_joints, frames, tree),
         per_link_noise_px=init.diagnostics.get("per_link_noise_px", np.nan),
         iterations=iterations, converged=bool(sol.converged),
-        free_links_test=free_links_test(state, layout, final.observed).as_dict(),
     )
     result.diagnostics = diagnostics
+    fit = (state, layout, final.observed)
+    if check:
+        _checked(result, fit)
     # Initializations are compared at one noise scale, the per-link fits', which all share, with
     # the links the adjustment decided.
     robust_cost = _robust_cost(start, state, observed)
-    return result, robust_cost
+    return result, robust_cost, fit
 
 
 def _robust_rounds(start: _Start, state: State, layout: Layout, observed: Observed, options: BundleOptions,
