@@ -12,6 +12,7 @@ from artsfm.evaluate import evaluate
 from artsfm.geometry import so3
 from artsfm.model import KinematicTree
 from artsfm.observations import Observations
+from artsfm.result import Result
 from artsfm.simulate import SceneConfig, simulate_paper, simulate_scene
 
 
@@ -207,3 +208,19 @@ def test_a_start_screened_into_the_best_ones_minimum_is_not_adjusted_again():
     assert len(d["initializations_tried"]) == 1 and len(same) == 1
     again = reconstruct_ba(sc.observations, sc.camera, sc.tree, options=BundleOptions(same_basin=None)).diagnostics
     assert again["initializations_tried"] == d["initializations_tried"] + [same[0]["initialization"]]
+
+
+def _tested(p_value):
+    result = Result.failure(KinematicTree(("b", "a"), (-1, 0)), 0, "stand-in")
+    result.diagnostics["free_links_test"] = {"p_value": p_value}
+    return result
+
+
+def test_the_cheapest_fit_the_free_links_test_accepts_is_chosen_else_the_cheapest():
+    attempts = [("wrong", _tested(1e-9), 10.0), ("left", None, "why"), ("right", _tested(0.2), 12.0),
+                ("dearer", _tested(0.5), 15.0)]
+    assert bundle._accepted(attempts, {})[0] == "right"
+    # a test that cannot be made (links too sparsely tracked) rejects nothing
+    assert bundle._accepted([("sparse", _tested(None), 11.0)] + attempts, {})[0] == "sparse"
+    rejected = [("wrong", _tested(1e-9), 10.0), ("worse", _tested(1e-12), 9.0)]
+    assert bundle._accepted(rejected, {})[0] == "worse"

@@ -204,8 +204,7 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
         # each runs to its end, the cost of a wrong basin being no measure to leave one by
         for _, start in screened(mirror.top_down_starts())[:options.adjusted_starts]:
             _run(*start, observations, options, attempts, fits=fits)
-        _, name, result = _best(attempts)
-        result = _checked(result, fits[id(result)])
+        name, result = _accepted(attempts, fits)
     result = _grow(result, observations, camera, tree, options)
     result.diagnostics["initialization"] = name
     result.diagnostics["initializations_tried"] = [n for n, r, _ in attempts if r is not None]
@@ -329,6 +328,24 @@ def _run(name, start, observations, options, attempts, best_cost: float | None =
     if fits is not None:
         fits[id(result)] = fit
     attempts.append((name, result, cost))
+
+
+def _accepted(attempts, fits: dict) -> tuple[str, Result]:
+    """(name, Result) of the adjusted start with the lowest robust cost among those the test
+    against free links accepts, or where it accepts none, of the lowest robust cost.
+
+    The robust cost compares fits of the same tracks, but also their decisions on the tracks:
+    a fit in the right basin that keeps a wrongly labelled track its short adjustment did not
+    move pays for it (outliers seed 10: robust cost 5789 against 5216, the test's p-value 0.16
+    against 6e-10, RMSE 0.65 against 2.85 times the bound). The test's verdict on the joints
+    ranks first."""
+    done = sorted(((cost, k) for k, (_, result, cost) in enumerate(attempts) if result is not None))
+    for _, k in done:
+        name, result, _ = attempts[k]
+        if not _wrong_basin(_checked(result, fits.get(id(result)))):
+            return name, result
+    name, result, _ = attempts[done[0][1]]
+    return name, result
 
 
 def _checked(result: Result, fit) -> Result:
