@@ -49,6 +49,11 @@ from .sparse_links import TURN_SIGNIFICANCE, nearest_index
 from .paper import reconstruct_paper
 
 MIN_JOINT_RANGE = np.deg2rad(0.5)
+# The robust runs stop closer than this to their minimum (in the noise variance, as
+# :func:`.bundle_solver.levenberg_marquardt` measures it: about 0.045 sigma at worst): they
+# decide which observations and tracks to leave out, and the final least squares converges
+# fully from where they end.
+ROBUST_TOLERANCE = 1e-3
 
 
 @dataclass(frozen=True)
@@ -675,7 +680,7 @@ def _robust_rounds(start: _Start, state: State, layout: Layout, observed: Observ
         out = bad | held
         use = observed.subset(~out[observed.track])
         problem = Problem(replace(layout, free_points=layout.free_points & ~out), use, scale, start.depth)
-        sol = levenberg_marquardt(problem, state, options.max_iterations)
+        sol = levenberg_marquardt(problem, state, options.max_iterations, ROBUST_TOLERANCE)
         state, iterations = sol.state, iterations + sol.iterations
         if round_ == 0 and abandon_above is not None:
             cost = _robust_cost(start, state, observed)
