@@ -131,19 +131,3 @@ def test_successive_halving_keeps_the_best_screen(chain3):
     assert any(early != full for full, early in zip(complete, staged))  # the case
     # without pruning, stopping and continuing changes nothing
     assert bundle._screen(prepared, bundle.BundleOptions(screen_stages=(2, 5), screen_prune_ratio=np.inf)) == complete
-
-
-def test_the_screens_hand_on_their_states_only_where_they_held_every_frame(chain3, monkeypatch):
-    scene, starts = chain3
-    obs, camera, tree = scene.observations, scene.camera, scene.tree
-    prepared = [bundle._usable_start("test", r, obs, camera, tree, []) for r in starts.start(_true_choice(scene, starts), "x")]
-    prepared = [p[1] for p in prepared if p is not None]
-    states = []
-    costs = bundle._screen(prepared, bundle.BundleOptions(), None, states)
-    assert len(states) == len(prepared) and all(s is not None for s in states)
-    # the state is the one the cost was taken at
-    assert bundle._robust_cost(prepared[0], states[0], prepared[0].observed) == costs[0]
-    monkeypatch.setattr(bundle, "SCREEN_FRAMES", 5)  # 20 frames: the screens see every 4th
-    states = []
-    bundle._screen(prepared, bundle.BundleOptions(), None, states)
-    assert all(s is None for s in states)

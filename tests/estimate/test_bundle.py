@@ -199,17 +199,6 @@ def test_the_starts_left_out_are_listed_with_why():
     assert d["initialization"] not in [item["initialization"] for item in left]
 
 
-def test_a_start_screened_into_the_best_ones_minimum_is_not_adjusted_again():
-    """Seed 0 of this scene: the second-ranked start's short adjustment ends at the best one's
-    cost (the same minimum); with same_basin it is left out, without it adjusted in full."""
-    sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, n_frames=10), 0)
-    d = reconstruct_ba(sc.observations, sc.camera, sc.tree, options=BundleOptions(same_basin=1e-4)).diagnostics
-    same = [item for item in d["initializations_left"] if "the same minimum" in item["why"]]
-    assert len(d["initializations_tried"]) == 1 and len(same) == 1
-    again = reconstruct_ba(sc.observations, sc.camera, sc.tree, options=BundleOptions(same_basin=None)).diagnostics
-    assert again["initializations_tried"] == d["initializations_tried"] + [same[0]["initialization"]]
-
-
 def _tested(p_value):
     result = Result.failure(KinematicTree(("b", "a"), (-1, 0)), 0, "stand-in")
     result.diagnostics["free_links_test"] = {"p_value": p_value}

@@ -70,17 +70,11 @@ class BundleOptions:
     screen_prune_ratio: the short adjustments stop at these iteration counts, and a start whose
     cost there is above this many times the lowest any start had there is left there (its cost
     stays above it, :func:`_screen`; at least abandon_ratio, so that no start it leaves would
-    have been adjusted in full); same_basin: a later start whose cost after the short
-    adjustment is the best start's to within this fraction is not adjusted in full (the short
-    runs took both to one minimum; None, the default: it is). Off because the full adjustment
-    starts from the closed form, not from the screened state, and its robust rounds can end
-    apart from two starts of one screened minimum: tree6 seed 10, both screened to 1847.8,
-    adjusted to robust costs 2167 and 1866; leaving out the second took its RMSE/CRB from
-    0.86 to 2.31. warm_start: the full adjustment goes on from the screened state where the
-    screen held every frame (off: from the closed form). Off because, measured with same_basin on the
-    same 80 trials (and alone on those two seeds), it made chain3-1px seed 6 (RMSE/CRB 4.19 ->
-    8.39) and outliers seed 6 (4.56 -> 8.32) gross, though it mended others (outliers seeds 7, 9, 10: 9.2, 94, 4.7 -> 0.8, 5.1,
-    0.6; missing40 seed 13: 8.6 -> 3.5).
+    have been adjusted in full). Two options tried and removed: leaving out a start screened
+    into the best one's minimum (tree6 seed 10: both screened to 1847.8, but their full
+    adjustments, from the closed forms, ended at robust costs 2167 and 1866, RMSE/CRB 0.86
+    against 2.31 without the second), and the full adjustment going on from the screened state
+    (mended outliers seeds 7, 9, 10, but made chain3-1px and outliers seed 6 gross).
 
     The screen stages (5, 10) at ratio 2 were chosen on the traced screens of the benchmark's
     chain3-1px, chain8, tree6, outliers and missing40 scenarios, seeds 0-15: every trial keeps
@@ -100,8 +94,6 @@ class BundleOptions:
     abandon_ratio: float | None = 1.5
     screen_stages: tuple[int, ...] = (5, 10)
     screen_prune_ratio: float = 2.0
-    same_basin: float | None = None
-    warm_start: bool = False
     keyframes: int | None = 20
 
 
@@ -155,13 +147,8 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
             prepared[key] = (init, _usable_start(init.diagnostics.get("method", "closed-form"), init, observations,
                                                  camera, tree, why), why)
         usable = [key for key, (_, start, _) in prepared.items() if start is not None]
-        states = []
-        screen_costs = dict(zip(usable, _screen([prepared[key][1][1] for key in usable], options, stage_best, states)))
-        warm = dict(zip(usable, states))
+        screen_costs = dict(zip(usable, _screen([prepared[key][1][1] for key in usable], options, stage_best)))
         for key, (init, start, why) in prepared.items():
-            if start is not None and options.warm_start and warm[key] is not None:
-                # the full adjustment goes on from the screen's state, which holds every frame
-                start = (start[0], replace(start[1], state=warm[key]))
             screens[key] = (init, start, why, screen_costs.get(key, np.inf))
         return [screens[id(init)][3] for init in inits]
 
@@ -186,10 +173,6 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
         elif rank > 0 and options.abandon_ratio is not None and cost > options.abandon_ratio * ranked[0][0]:
             attempts.append((name, None, f"left out: its cost after a short adjustment is above {options.abandon_ratio} "
                                          "times the best start's"))
-        elif rank > 0 and options.same_basin is not None and cost - ranked[0][0] <= options.same_basin * ranked[0][0]:
-            # the short adjustment took it where it took the best start: its full one would repeat that one
-            attempts.append((name, None, "left out: its cost after a short adjustment is the best start's "
-                                         f"(within {options.same_basin:g}), the same minimum"))
         else:
             _run(name, start, observations, options, attempts, _best_cost(attempts), fits)
     if not any(result is not None and _consistent(result) for _, result, _ in attempts):
@@ -480,22 +463,20 @@ def _robust_cost(start: _Start, state: State, observed: Observed) -> float:
     return float(np.sum(np.where(np.isfinite(rho), rho, unexplained))) + start.behind * unexplained
 
 
-def _screen(starts: list[_Start], options: BundleOptions, stage_best: list[float] | None = None,
-            states: list | None = None) -> list[float]:
+def _screen(starts: list[_Start], options: BundleOptions, stage_best: list[float] | None = None) -> list[float]:
     """Robust costs after a short robust adjustment at the common noise scale (up to
     ``options.screen_iterations`` iterations), each over at most SCREEN_FRAMES frames spread
     evenly over the sequence (the reference among them): ranking the starts, which differ in
     the links' mirror images and joints, needs the whole motion, not every frame of it, and a
     long sequence would make the many screens of the mirror search cost as much as its frames.
-    Every start is screened on the same frames.
+    Every start is screened on the same frames, and on the same tracks (at most SCREEN_TRACKS
+    per link, :func:`_screen_tracks`).
 
     Successive halving: the runs stop at the iteration counts ``options.screen_stages``, and a
     start whose cost there is above ``options.screen_prune_ratio`` times the lowest any start
     had there (these or, in ``stage_best``, updated here, those screened before) is left with
     that cost. The lowest cost of all is always a complete run's, and one left is above the
     ratio times it.
-    states: where given, gets each start's State after its screen where the screen held every
-    frame and ran to its end (None otherwise)
     """
     stages = sorted({k for k in options.screen_stages if 0 < k < options.screen_iterations}) + [options.screen_iterations]
     stage_best = [] if stage_best is None else stage_best
@@ -518,9 +499,6 @@ def _screen(starts: list[_Start], options: BundleOptions, stage_best: list[float
         stage_best[k] = min([stage_best[k]] + [costs[i] for i in alive])
         if k < len(stages) - 1:
             alive = [i for i in alive if costs[i] <= options.screen_prune_ratio * stage_best[k]]
-    if states is not None:
-        states += [sols[i].state if i in alive and len(runs[i][1].frame) == len(starts[i].observed.frame) else None
-                   for i in range(len(starts))]
     return costs
 
 
