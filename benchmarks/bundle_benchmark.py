@@ -165,14 +165,7 @@ def run_trial(job: tuple) -> dict:
     row["time_s"], row["cpu_s"] = time.perf_counter() - start, time.process_time() - start_cpu
     row["iterations"] = result.diagnostics.get("iterations", np.nan)
     if kind == "speed" and result.ok:
-        # the initialization alone, to split the time of the adjustment from it
-        from artsfm.estimate.initialize import initialize
-
-        t, t_cpu = time.perf_counter(), time.process_time()
-        initialize(scene.observations, scene.camera, scene.tree, None)
-        row["init_time_s"] = time.perf_counter() - t
-        row["init_cpu_s"] = time.process_time() - t_cpu
-        row["initialization"] = result.diagnostics.get("initialization")
+        _time_start(row, scene, result)
     if not result.ok:
         row["cause"], row["message"] = "status failed", result.message[:200]
         return row
@@ -201,6 +194,28 @@ def run_trial(job: tuple) -> dict:
         row["cause"] = "NaN angles in an ok result"
         row["message"] = f"{err.size - finite_err.size} of {err.size} observable angles are NaN"
     return row
+
+
+def _time_start(row: dict, scene, result) -> None:
+    """The start alone, timed again to split the time of the adjustment over all frames from it:
+    on a sequence solved on keyframes, that solve (its starts and adjustment); else the
+    closed-form initialization."""
+    from artsfm.estimate.bundle import reconstruct_ba
+    from artsfm.estimate.initialize import initialize
+    from artsfm.estimate.keyframes import in_frames
+
+    keys = result.diagnostics.get("keyframes")
+    t, t_cpu = time.perf_counter(), time.process_time()
+    if keys:
+        keyed = reconstruct_ba(in_frames(scene.observations, np.asarray(keys)), scene.camera, scene.tree)
+        row["init_iterations"] = keyed.diagnostics.get("iterations", 0)
+    else:
+        initialize(scene.observations, scene.camera, scene.tree, None)
+        row["init_iterations"] = 0
+    row["init_time_s"] = time.perf_counter() - t
+    row["init_cpu_s"] = time.process_time() - t_cpu
+    row["keyframes"] = len(keys) if keys else 0
+    row["initialization"] = result.diagnostics.get("initialization")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -332,9 +347,9 @@ def speed_table(rows: list[dict]):
     """Markdown table, and per size: frames, observations, median wall, median CPU."""
     sizes = [("small", SPEED_SMALL[0], 20)] + [(str(f), f"6 links x 30 tracks/link x {f} frames", f) for f in SPEED_FRAMES]
     head = ("| problem | observations | trials | ok | wall time median (s) | CPU time median (s) "
-            "| of which initialization, median CPU (s) | BA iterations median "
-            "| (CPU - initialization) / iteration, median (s) | initialization used |")
-    lines = [head, "|" + "---|" * 10]
+            "| keyframes | of which the start, median CPU (s) | BA iterations median, all (on all frames) "
+            "| (CPU - start) / iteration on all frames, median (s) | initialization used |")
+    lines = [head, "|" + "---|" * 11]
     points = []
     for key, label, frames in sizes:
         mine = [r for r in rows if r["kind"] == "speed" and r["scenario"] == key]
@@ -345,12 +360,14 @@ def speed_table(rows: list[dict]):
         cpu = stat([r["cpu_s"] for r in mine], np.median)
         init = stat([r["init_cpu_s"] for r in mine], np.median)
         inits = sorted({str(r.get("initialization")) for r in mine if r.get("initialization")})
-        per_iter = stat([(r["cpu_s"] - r["init_cpu_s"]) / r["iterations"] for r in mine
-                          if r["iterations"] and np.isfinite(r["iterations"])], np.median)
+        after = [r["iterations"] - r.get("init_iterations", 0) for r in mine]
+        per_iter = stat([(r["cpu_s"] - r["init_cpu_s"]) / n for r, n in zip(mine, after)
+                         if n and np.isfinite(n)], np.median)
+        keys = sorted({r.get("keyframes", 0) for r in mine})
         lines.append(f"| {label} | {int(np.median([r['n_obs'] for r in mine]))} | {len(mine)} | {len(ok)} "
-                     f"| {fmt(wall, 3)} | {fmt(cpu, 3)} | {fmt(init, 3)} "
-                     f"| {fmt(stat([r['iterations'] for r in mine], np.median), 0)} | {fmt(per_iter, 4)} "
-                     f"| {', '.join(inits) or 'n/a'} |")
+                     f"| {fmt(wall, 3)} | {fmt(cpu, 3)} | {', '.join(str(k) if k else '-' for k in keys)} "
+                     f"| {fmt(init, 3)} | {fmt(stat([r['iterations'] for r in mine], np.median), 0)} "
+                     f"({fmt(stat(after, np.median), 0)}) | {fmt(per_iter, 4)} | {', '.join(inits) or 'n/a'} |")
         if key != "small":
             points.append((frames, wall, cpu, init))
     return "\n".join(lines), points
@@ -370,7 +387,7 @@ def plot_scaling(points, path: Path) -> str:
     ax.loglog(f, wall, "o-", label="wall time (median)")
     ax.loglog(f, cpu, "s-", label="CPU time (median)")
     if np.isfinite(init).all():
-        ax.loglog(f, init, "^--", label="of which initialization (CPU)")
+        ax.loglog(f, init, "^--", label="of which the start (CPU)")
     ax.loglog(f, cpu[0] * f / f[0], ":", color="grey", label="linear in frames")
     ax.axhline(5.0, color="red", lw=0.8, ls="--", label="target at 200 frames: 5 s")
     ax.set_xlabel("frames (6-link chain, 30 tracks per link)")
@@ -472,10 +489,13 @@ Failures and notes (counts, then the first distinct messages):
 
 `reconstruct(..., method="ba")` on 6-link chains with 30 tracks per link (1 px), {args.speed_trials}
 trials per size run in the same {args.workers}-worker pool (each solve single-threaded), and the issue's
-small problem. Times include the initialization (closed form, and the paper's method where that fails);
-"of which initialization" is the CPU time of `artsfm.estimate.initialize.initialize` alone on the
-same scene (the closed-form start; where the adjustment also tried the paper's start, that is in
-the total but not here). Judge the speed by the CPU times: wall times include waiting for the cores
+small problem. Times include the initialization. Sequences longer than 20 frames are solved on 20
+keyframes first (`BundleOptions.keyframes`), and that solution adjusted over all frames; "of which
+the start" is the CPU time of that keyframe solve (its starts and adjustment), timed again alone on
+the keyframes, and for the small problem that of the closed-form initialization
+(`artsfm.estimate.initialize.initialize`) alone. The iterations in brackets, and the time per
+iteration, are those after the start (for the small problem the start has none of its own: the
+adjustments' iterations are all of them). Judge the speed by the CPU times: wall times include waiting for the cores
 whenever other jobs share the machine (see the load average above).
 Plot: `benchmarks/ba_scaling.png`.
 
