@@ -22,6 +22,12 @@ The bound is ``artsfm.estimate.crb.cramer_rao`` of the clean scene (true links, 
 the scenario's noise, over the same angles.
 
     python benchmarks/bundle_benchmark.py --trials 200 --seed 0 --workers 2 --out benchmarks/RESULTS.md
+
+or in parts of one commit, rendered together:
+
+    python benchmarks/bundle_benchmark.py --trials 100 --seed 0 --json a.json --out -
+    python benchmarks/bundle_benchmark.py --trials 100 --seed 100 --speed-trials 0 --json b.json --out -
+    python benchmarks/bundle_benchmark.py --from-json a.json b.json
 """
 
 from __future__ import annotations
@@ -33,6 +39,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import argparse
+import json
 import datetime
 import multiprocessing
 import platform
@@ -401,6 +408,25 @@ def plot_scaling(points, path: Path) -> str:
     return f"log-log slope of the CPU time against the number of frames: {slope:.2f} (1 = linear)"
 
 
+def _saved_runs(args):
+    """Rows, summed wall time and commit of the runs saved in ``args.from_json``; the trial counts
+    and first seed of ``args`` set to what they hold, and their commands to ``args.commands``."""
+    runs = [json.loads(path.read_text()) for path in args.from_json]
+    commits = {run["commit"] for run in runs}
+    if len(commits) != 1:
+        raise SystemExit(f"the runs measured different code: {', '.join(sorted(commits))}")
+    rows = [row for run in runs for row in run["rows"]]
+    seeds = [row["seed"] for row in rows if row["kind"] == "mc"]
+    per_method = {m: max((sum(1 for r in rows if r["kind"] == "mc" and r["method"] == m and r["scenario"] == name)
+                          for name in SCENARIOS), default=0) for m in METHODS}
+    args.trials, args.paper_trials = per_method["ba"], per_method["paper"]
+    args.seed = min(seeds) if seeds else args.seed
+    args.speed_trials = max((sum(1 for r in rows if r["kind"] == "speed" and r["scenario"] == str(f))
+                             for f in SPEED_FRAMES), default=0)
+    args.commands = [run["command"] for run in runs]
+    return rows, sum(run["elapsed_s"] for run in runs), commits.pop()
+
+
 # ---------------------------------------------------------------------------------------------
 # RESULTS.md
 
@@ -425,15 +451,14 @@ def _code_note(start: str, end: str) -> str:
 def section(args, scenarios, tables: dict, elapsed_s: float, load, code: str) -> str:
     import cv2
 
-    command = "python benchmarks/bundle_benchmark.py " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    command = "`; `".join(args.commands)
     described = "\n".join(f"- **{k}**: {SCENARIOS[k][0]}" for k in scenarios)
     paper_trials = args.paper_trials if args.paper_trials is not None else args.trials
     trials_note = ""
     if args.trials < 200 or paper_trials < args.trials:
         trials_note = (f"\n**Fewer trials than the issue's 200 per scenario**: {args.trials} seeded trials of ba and "
                        f"opencv per scenario and {paper_trials} of the paper method (its reconstructions take "
-                       "several seconds each), to keep the run within about 15 minutes on the 2 cores; the "
-                       "statistics below carry the matching Monte Carlo uncertainty.\n")
+                       "several seconds each); the statistics below carry the matching Monte Carlo uncertainty.\n")
     return f"""{SECTION}
 
 Command: `{command}`
@@ -521,6 +546,9 @@ def main(argv=None) -> int:
     parser.add_argument("--json", type=Path, default=None, help="also write every trial's row to this JSON file")
     parser.add_argument("--out", type=Path, default=Path(__file__).with_name("RESULTS.md"),
                         help="Markdown file whose bundle adjustment section is replaced ('-': write nothing)")
+    parser.add_argument("--from-json", type=Path, nargs="+", default=None,
+                        help="render the tables from the rows of earlier runs (their --json files, of one "
+                             "commit; e.g. trials 0-99 and 100-199 run apart) instead of running trials")
     args = parser.parse_args(argv)
     scenarios = [s.strip() for s in args.scenarios.split(",") if s.strip()]
     unknown = [s for s in scenarios if s not in SCENARIOS]
@@ -538,20 +566,25 @@ def main(argv=None) -> int:
                 if method == "paper" and i >= paper_trials:
                     continue
                 jobs.append(("mc", name, method, args.seed + i))
-    start = time.perf_counter()
-    rows = []
-    commit_start = commit()
-    with multiprocessing.Pool(args.workers) as pool:
-        for k, row in enumerate(pool.imap_unordered(run_trial, jobs, chunksize=1), 1):
-            rows.append(row)
-            if k % 50 == 0 or k == len(jobs):
-                print(f"  {k}/{len(jobs)} reconstructions, {time.perf_counter() - start:.0f} s", file=sys.stderr, flush=True)
-    elapsed = time.perf_counter() - start
-    code = _code_note(commit_start, commit())
+    args.commands = ["python benchmarks/bundle_benchmark.py " + " ".join(shlex.quote(a) for a in sys.argv[1:])]
+    if args.from_json:
+        rows, elapsed, code = _saved_runs(args)
+        scenarios = [name for name in SCENARIOS if any(r["kind"] == "mc" and r["scenario"] == name for r in rows)]
+    else:
+        start = time.perf_counter()
+        rows = []
+        commit_start = commit()
+        with multiprocessing.Pool(args.workers) as pool:
+            for k, row in enumerate(pool.imap_unordered(run_trial, jobs, chunksize=1), 1):
+                rows.append(row)
+                if k % 50 == 0 or k == len(jobs):
+                    print(f"  {k}/{len(jobs)} reconstructions, {time.perf_counter() - start:.0f} s", file=sys.stderr,
+                          flush=True)
+        elapsed = time.perf_counter() - start
+        code = _code_note(commit_start, commit())
     if args.json:
-        import json
-
-        args.json.write_text(json.dumps(rows, default=lambda o: o.item() if hasattr(o, "item") else str(o), indent=0))
+        saved = {"command": args.commands[0], "commit": code, "elapsed_s": elapsed, "rows": rows}
+        args.json.write_text(json.dumps(saved, default=lambda o: o.item() if hasattr(o, "item") else str(o), indent=0))
 
     summary = summarize(rows, scenarios)
     speed, points = speed_table(rows)
