@@ -96,11 +96,12 @@ class _PointRows:
 
 
 def _frame_grams(frame, z, n_frames) -> np.ndarray:
-    """(n_frames, K, K) ``z_f^T z_f`` of each frame's rows of z (n, 2, K), ``frame`` (n,) sorted.
+    """(n_frames, K, K) ``z_f^T z_f`` of each frame's rows of z (n, r, K) (r rows per
+    observation), ``frame`` (n,) sorted.
 
     One BLAS product per frame: a loop over the frames, not over the observations."""
     rows = z.reshape(-1, z.shape[2])
-    bounds = 2 * np.searchsorted(frame, np.arange(n_frames + 1))
+    bounds = z.shape[1] * np.searchsorted(frame, np.arange(n_frames + 1))
     grams = np.zeros((n_frames, z.shape[2], z.shape[2]))
     for f in np.nonzero(bounds[1:] > bounds[:-1])[0]:
         block = rows[bounds[f]:bounds[f + 1]]

@@ -142,58 +142,54 @@ def _rigid_base_translations(rot, solved, ref, rays, base_tracks):
 def _translations_and_joint_points(tree, rot, axes, angles, solved, ref, rays, track_link):
     """Base translations (F, 3) and joint points (L, 3) up to one scale, from the linear system
     of the tracks on links whose motion is known (:func:`_known_links`)."""
+    import scipy.linalg as sla  # (local: the module's imports are edited elsewhere)
+
+    from .bundle_solver import _frame_grams
+
     n_frames = len(rot)
-    joints = [i for i in tree.joints if np.isfinite(axes[i]).all()]
-    if not joints:
+    joints = np.array([i for i in tree.joints if np.isfinite(axes[i]).all()], dtype=np.int64)
+    if not len(joints):
         trans = _rigid_base_translations(rot, solved, ref, rays, track_link == 0)
         return None if trans is None else (trans, np.zeros((len(tree), 3)))
     basis = across_basis(np.where(np.isfinite(axes), axes, [0.0, 0.0, 1.0]))
-    frames = [f for f in range(n_frames) if solved[f] and f != ref]
-    col_frame = {f: 3 * k for k, f in enumerate(frames)}
-    col_joint = {i: 3 * len(frames) + 2 * k for k, i in enumerate(joints)}
-    n_cols = 3 * len(frames) + 2 * len(joints)
-    safe_axes = np.nan_to_num(axes)
-    moves = tree.moved_by()
-    known = _known_links(tree, axes)
-    rows, cols, vals = [], [], []
-    n_rows = 0
-    for f in frames:
-        base = se3.make(rot[f], np.zeros(3))
-        g = forward_kinematics(tree, base, safe_axes, np.zeros((len(tree), 3)), np.nan_to_num(angles[f]))
-        parent_rot = g[[max(p, 0) for p in tree.parents], :3, :3]  # (L, 3, 3)
-        seen = np.isfinite(rays[ref, :, 0]) & np.isfinite(rays[f, :, 0]) & (track_link >= 0)
-        seen &= known[np.maximum(track_link, 0)]
-        link = track_link[seen]
-        a = np.cross(np.einsum("nij,nj->ni", g[link, :3, :3], rays[ref, seen]), rays[f, seen])
-        a /= np.maximum(np.linalg.norm(a, axis=1, keepdims=True), 1e-12)
-        m = len(a)
-        idx = n_rows + np.arange(m)
-        rows.append(np.repeat(idx, 3))
-        cols.append(np.tile(col_frame[f] + np.arange(3), m))
-        vals.append(a.ravel())
-        for i in joints:
-            # joint i moves a point of link l by R_parent(i) (I - R_i) q_i in this frame
-            on = moves[link, i]
-            if not on.any():
-                continue
-            rot_i = so3.exp(axes[i] * angles[f, i])
-            m_i = parent_rot[i] @ (np.eye(3) - rot_i) @ basis[i]  # (3, 2)
-            coef = a[on] @ m_i
-            rows.append(np.repeat(idx[on], 2))
-            cols.append(np.tile(col_joint[i] + np.arange(2), on.sum()))
-            vals.append(coef.ravel())
-        n_rows += m
-    if not frames or n_rows < n_cols:
+    frames = np.nonzero(solved & (np.arange(n_frames) != ref))[0]
+    if not len(frames):
         return None
-    mat = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n_rows, n_cols))
-    normal = (mat.T @ mat).toarray()
-    null = np.linalg.eigh(normal)[1][:, 0]
+    n_cols = 3 * len(frames) + 2 * len(joints)
+    # every frame's link rotations (the translations are the unknowns), all frames at once
+    base = se3.make(rot[frames], np.zeros(3))
+    g = forward_kinematics(tree, base, np.nan_to_num(axes), np.zeros((len(tree), 3)), np.nan_to_num(angles[frames]))
+    known = _known_links(tree, axes)
+    seen = np.isfinite(rays[ref, :, 0])[None, :] & np.isfinite(rays[frames, :, 0]) & (track_link >= 0)[None, :]
+    seen &= known[np.maximum(track_link, 0)][None, :]
+    k, track = np.nonzero(seen)  # by frame, as _frame_grams wants
+    link = track_link[track]
+    # one row per observation: the epipolar constraint of its ray in the reference and in its frame
+    a = so3.cross(np.einsum("nij,nj->ni", g[k, link, :3, :3], rays[ref, track]), rays[frames[k], track])
+    a /= np.maximum(np.linalg.norm(a, axis=1, keepdims=True), 1e-12)
+    if len(a) < n_cols:
+        return None
+    # joint i moves a point of link l by R_parent(i) (I - R_i) q_i in each frame, q_i = B_i b_i
+    parent_rot = g[:, np.array(tree.parents)[joints], :3, :3]  # (F', K, 3, 3)
+    rot_joint = so3.exp(axes[joints][None] * angles[frames][:, joints, None])
+    m = parent_rot @ (np.eye(3) - rot_joint) @ basis[joints][None]  # (F', K, 3, 2)
+    coef = np.einsum("ni,nkij->nkj", a, m[k]) * tree.moved_by()[link][:, joints, None]
+    row = np.concatenate([a, coef.reshape(len(a), -1)], axis=1)[:, None, :]
+    # the normal matrix: each frame's 3 columns meet only themselves and the joints'
+    grams = _frame_grams(k, row, len(frames))  # (F', 3 + 2 K, 3 + 2 K)
+    n3 = 3 * len(frames)
+    normal = np.zeros((n_cols, n_cols))
+    block = 3 * np.arange(len(frames))[:, None] + np.arange(3)
+    normal[block[:, :, None], block[:, None, :]] = grams[:, :3, :3]
+    normal[:n3, n3:] = grams[:, :3, 3:].reshape(n3, -1)
+    normal[n3:, :n3] = normal[:n3, n3:].T
+    normal[n3:, n3:] = grams[:, 3:, 3:].sum(axis=0)
+    # only the null vector is wanted: the eigenvector of the smallest eigenvalue alone
+    null = sla.eigh(normal, subset_by_index=[0, 0], check_finite=False)[1][:, 0]
     trans = np.zeros((n_frames, 3))
-    for f in frames:
-        trans[f] = null[col_frame[f]:col_frame[f] + 3]
+    trans[frames] = null[:n3].reshape(-1, 3)
     points = np.zeros((len(tree), 3))
-    for i in joints:
-        points[i] = basis[i] @ null[col_joint[i]:col_joint[i] + 2]
+    points[joints] = np.einsum("kij,kj->ki", basis[joints], null[n3:].reshape(-1, 2))
     return trans, points
 
 
