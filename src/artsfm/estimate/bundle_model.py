@@ -50,10 +50,9 @@ def across_basis(axes) -> np.ndarray:
     """(L, 3, 2) orthonormal bases of the planes across the axes (L, 3)."""
     axes = np.asarray(axes, dtype=np.float64)
     helper = np.where(np.abs(axes[:, [0]]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
-    e1 = np.cross(axes, helper)
+    e1 = so3.cross(axes, helper)
     e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
-    e2 = np.cross(axes, e1)
-    return np.stack([e1, e2], axis=-1)
+    return np.stack([e1, so3.cross(axes, e1)], axis=-1)
 
 
 def frame_pivots(state: State, layout: "Layout") -> np.ndarray:
@@ -118,29 +117,68 @@ class Layout:
         return np.where(self.free_points, np.cumsum(self.free_points) - 1, -1)
 
 
+@dataclass(frozen=True)
+class Projection:
+    """The observations at one state: y (n, 3) their points in the camera, x (n, 2) their
+    normalized images (NaN behind the camera), r (n, 2) pixel residuals; g (F, L, 4, 4) the
+    link poses and pose (n, 4, 4) each observation's link pose."""
+
+    y: np.ndarray
+    x: np.ndarray
+    r: np.ndarray
+    g: np.ndarray
+    pose: np.ndarray
+
+
+def projection(state: State, tree, obs, whiten) -> Projection:
+    """:class:`Projection` of the observations obs (frame row (n,), track (n,), link (n,),
+    normalized observation (n, 2)); whiten: (n, 2, 2)."""
+    frame, track, link, x_obs = obs
+    g = state.cam_from_ref_link(tree)
+    pose = np.take(g.reshape(-1, 4, 4), frame * len(tree) + link, axis=0)  # whole matrices: one gather
+    y = np.einsum("nij,nj->ni", pose[:, :3, :3], state.xyz[track]) + pose[:, :3, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = np.where(y[:, 2:3] > 0.0, y[:, :2] / y[:, 2:3], np.nan)  # behind the camera: no image
+    e = x - x_obs
+    r = whiten[:, :, 0] * e[:, None, 0] + whiten[:, :, 1] * e[:, None, 1]
+    return Projection(y, x, r, g, pose)
+
+
 def project(state: State, tree, obs_frame, obs_track, obs_link):
     """Camera-frame points Y (n, 3) of the observations and the link poses (F, L, 4, 4)."""
     g = state.cam_from_ref_link(tree)
-    pose = g[obs_frame, obs_link]
-    return (pose[:, :3, :3] @ state.xyz[obs_track][:, :, None])[:, :, 0] + pose[:, :3, 3], g
+    pose = np.take(g.reshape(-1, 4, 4), obs_frame * len(tree) + obs_link, axis=0)
+    return np.einsum("nij,nj->ni", pose[:, :3, :3], state.xyz[obs_track]) + pose[:, :3, 3], g
 
 
 def residuals(state: State, tree, obs, whiten) -> np.ndarray:
-    """Pixel residuals (n, 2) of the observations.
+    """Pixel residuals (n, 2) of the observations (NaN behind the camera).
 
     obs: (frame row (n,), track (n,), link (n,), normalized observation (n, 2)); whiten: (n, 2, 2)
     """
-    frame, track, link, x_obs = obs
-    y, _ = project(state, tree, frame, track, link)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        x = np.where(y[:, 2:3] > 0.0, y[:, :2] / y[:, 2:3], np.nan)  # behind the camera: no image
-    return (whiten @ (x - x_obs)[:, :, None])[:, :, 0]
+    return projection(state, tree, obs, whiten).r
 
 
 def depths(state: State, tree, obs) -> np.ndarray:
     """(n,) depth of every observed point in its frame's camera."""
     frame, track, link, _ = obs
     return project(state, tree, frame, track, link)[0][:, 2]
+
+
+class SortedRows:
+    """What the Jacobian rows of observations sorted by frame share over the states of a
+    problem: bounds (F + 1,) the first row (2 per observation) of each frame, frames the frames
+    with observations, mask (n, 1, N + 4 K) whether each joint column moves each observation.
+
+    frame, link: (n,) of the observations, ``frame`` sorted; n_frames: F; joints: (K,) joint
+    indices (1..N) whose lines get columns
+    """
+
+    def __init__(self, tree, frame, link, n_frames: int, joints):
+        self.joints = np.asarray(joints, dtype=np.int64)
+        self.bounds = 2 * np.searchsorted(frame, np.arange(n_frames + 1))
+        self.frames = np.nonzero(self.bounds[1:] > self.bounds[:-1])[0]
+        self.mask = _column_mask(tree, self.joints)[link][:, None, :]
 
 
 def jacobian_blocks(state: State, layout: Layout, obs, whiten):
@@ -152,28 +190,22 @@ def jacobian_blocks(state: State, layout: Layout, obs, whiten):
     frame, track, link, x_obs = obs
     order = np.argsort(frame, kind="stable")  # parameter_jacobians wants the frames sorted
     obs_sorted = (frame[order], track[order], link[order], x_obs[order])
-    r, j_y, y, g = projection_jacobian(state, layout.tree, obs_sorted, whiten[order])
-    blocks = parameter_jacobians(state, layout, obs_sorted[0], obs_sorted[2], j_y, y, g,
-                                 np.arange(1, len(layout.tree)))
+    p = projection(state, layout.tree, obs_sorted, whiten[order])
+    rows = SortedRows(layout.tree, obs_sorted[0], obs_sorted[2], len(state.rot), np.arange(1, len(layout.tree)))
+    blocks = parameter_jacobians(state, layout, rows, point_jacobian(p, whiten[order]), p)
     back = np.argsort(order)
-    return (r[back],) + tuple(b[back] for b in blocks)
+    return (p.r[back],) + tuple(b[back] for b in blocks)
 
 
-def projection_jacobian(state: State, tree, obs, whiten):
-    """Residuals and their derivative by the camera-frame point.
-
-    returns: r (n, 2), j_y (n, 2, 3) = dr/dY, Y (n, 3), link poses g (F, L, 4, 4)
-    """
-    frame, track, link, x_obs = obs
-    y, g = project(state, tree, frame, track, link)
-    inv_z = 1.0 / y[:, 2]
-    x = y[:, :2] * inv_z[:, None]
-    r = (whiten @ (x - x_obs)[:, :, None])[:, :, 0]
+def point_jacobian(p: Projection, whiten, row_scale=None) -> np.ndarray:
+    """dr/dY (n, 2, 3) at the projection p, each observation's rows times row_scale (n,) where
+    given (the square roots of robust weights)."""
     # d pi / dY = [I | -x] / z, so W d pi = [W | -W x] / z
-    j_y = np.empty((len(y), 2, 3))
-    j_y[:, :, :2] = whiten * inv_z[:, None, None]
-    j_y[:, :, 2] = -(whiten @ x[:, :, None])[:, :, 0] * inv_z[:, None]
-    return r, j_y, y, g
+    scale = 1.0 / p.y[:, 2] if row_scale is None else row_scale / p.y[:, 2]
+    j_y = np.empty((len(p.y), 2, 3))
+    j_y[:, :, :2] = whiten * scale[:, None, None]
+    j_y[:, :, 2] = -(whiten[:, :, 0] * p.x[:, None, 0] + whiten[:, :, 1] * p.x[:, None, 1]) * scale[:, None]
+    return j_y
 
 
 def _joint_lines(state: State, tree, g):
@@ -197,8 +229,9 @@ def _line_motions(state: State, tree, g, joints):
     w = axes[None] * angles[:, :, None]  # (F, K, 3)
     # n <- exp(B a) n: dn = -[n]x B a turns the joint rotation by J_l(theta n) theta dn, so
     # dY = -[Y - q']x R_parent J_l theta dn; q <- q + B b: dY = R_parent (I - R_joint) B b
-    m_axis = r_parent @ so3.left_jacobian(w) @ (-so3.skew(axes) @ basis)[None] * angles[:, :, None, None]
-    m_point = r_parent @ (np.eye(3) - so3.exp(w)) @ basis[None]
+    rot, left = so3.exp_and_left_jacobian(w)
+    m_axis = r_parent @ left @ (-so3.skew(axes) @ basis)[None] * angles[:, :, None, None]
+    m_point = r_parent @ (np.eye(3) - rot) @ basis[None]
     return np.swapaxes(m_axis, -1, -2), np.swapaxes(m_point, -1, -2)
 
 
@@ -226,37 +259,46 @@ def _column_mask(tree, joints) -> np.ndarray:
     return np.concatenate([moves[:, 1:], np.repeat(moves[:, joints], 4, axis=1)], axis=1).astype(np.float64)
 
 
-def parameter_jacobians(state: State, layout: Layout, frame, link, j_y, y, g, joints, out=None):
-    """Jacobian blocks from dr/dY (:func:`projection_jacobian`), by the chain rule.
+def _frame_twists(state: State, layout: Layout, g, joints) -> np.ndarray:
+    """(F, 6, 6 + N + 4 K) twists ``(omega, v)`` of every parameter of a frame and of the joint
+    lines, ``dY = omega x Y + v``: the rotation about the frame's pivot c (``omega x (Y - c)``,
+    so ``v = c x omega``), the translation, then :func:`_joint_twists`."""
+    n_frames = len(g)
+    twists = np.zeros((n_frames, 6, 6 + len(layout.tree) - 1 + 4 * len(joints)))
+    twists[:, :3, :3] = np.eye(3)
+    twists[:, 3:, :3] = so3.skew(frame_pivots(state, layout))  # its columns are c x e_i
+    twists[:, 3:, 3:6] = np.eye(3)
+    twists[:, :, 6:] = _joint_twists(state, layout.tree, g, joints)
+    return twists
 
-    frame, link: (n,) of the observations, ``frame`` sorted; joints: (K,) joint indices (1..N)
-    whose lines get columns; out: optional (n, 2, W) array to write into, ``W >= 6 + N + 4 K + 3``:
-    columns ``[0, 6 + N)`` j_frame, then ``4 K`` j_joint, the last 3 j_point (the ones between
-    are the caller's). returns views: j_frame (n, 2, 6 + N); j_joint (n, 2, 4 K), per joint the
-    columns (a_1, a_2, b_1, b_2); j_point (n, 2, 3)
+
+def parameter_jacobians(state: State, layout: Layout, rows: SortedRows, j_y, p: Projection, out=None):
+    """Jacobian blocks from dr/dY (:func:`point_jacobian`), by the chain rule.
+
+    rows: the observations' :class:`SortedRows` (sorted by frame); p: their projection; out:
+    optional (n, 2, W) array to write into, ``W >= 6 + N + 4 K + 3``: columns ``[0, 6 + N)``
+    j_frame, then ``4 K`` j_joint, the last 3 j_point (the ones between are the caller's).
+    returns views: j_frame (n, 2, 6 + N); j_joint (n, 2, 4 K), per joint the columns (a_1, a_2,
+    b_1, b_2); j_point (n, 2, 3)
     """
-    tree = layout.tree
-    n, n_joints = len(y), len(tree) - 1
-    joints = np.asarray(joints, dtype=np.int64)
-    fs, nj = 6 + n_joints, 4 * len(joints)
+    n, fs, nj = len(p.y), layout.frame_size, 4 * len(rows.joints)
     if out is None:
         out = np.empty((n, 2, fs + nj + 3))
-    j_frame, j_joint, j_point = out[:, :, :fs], out[:, :, fs:fs + nj], out[:, :, -3:]
-    # R <- exp(omega) R about the pivot c: dY = omega x (Y - c), and u.(omega x l) = omega.(l x u)
-    j_frame[:, :, 0:3] = so3.cross((y - frame_pivots(state, layout)[frame])[:, None, :], j_y)
-    j_frame[:, :, 3:6] = j_y
-    # Each joint parameter moves every point of a frame by one twist, dY = omega x Y + v, so
-    # its column is u.(omega x Y + v) = (Y x u).omega + u.v with u a row of dr/dY: one
+    # Each frame or joint parameter moves every point of a frame by one twist, dY = omega x Y + v,
+    # so its column is u.(omega x Y + v) = (Y x u).omega + u.v with u a row of dr/dY: one
     # (2 n_f, 6) x (6, columns) product per frame instead of per-observation cross products.
-    wu = np.concatenate([so3.cross(y[:, None, :], j_y), j_y], axis=2).reshape(2 * n, 6)
-    twists = _joint_twists(state, tree, g, joints)
-    rows = out.reshape(2 * n, -1)
-    bounds = 2 * np.searchsorted(frame, np.arange(len(g) + 1))
-    for f in np.nonzero(bounds[1:] > bounds[:-1])[0]:
-        np.matmul(wu[bounds[f]:bounds[f + 1]], twists[f], out=rows[bounds[f]:bounds[f + 1], 6:fs + nj])
-    out[:, :, 6:fs + nj] *= _column_mask(tree, joints)[link][:, None, :]
-    np.matmul(j_y, g[frame, link, :3, :3], out=j_point)
-    return j_frame, j_joint, j_point
+    wu = np.empty((n, 2, 6))
+    wu[:, :, :3] = so3.cross(p.y[:, None, :], j_y)
+    wu[:, :, 3:] = j_y
+    wu = wu.reshape(2 * n, 6)
+    twists = _frame_twists(state, layout, p.g, rows.joints)
+    flat = out.reshape(2 * n, -1)
+    bounds = rows.bounds
+    for f in rows.frames:
+        np.matmul(wu[bounds[f]:bounds[f + 1]], twists[f], out=flat[bounds[f]:bounds[f + 1], :fs + nj])
+    out[:, :, 6:fs + nj] *= rows.mask
+    np.matmul(j_y, p.pose[:, :3, :3], out=out[:, :, -3:])
+    return out[:, :, :fs], out[:, :, fs:fs + nj], out[:, :, -3:]
 
 
 def retract(state: State, layout: Layout, delta) -> State:

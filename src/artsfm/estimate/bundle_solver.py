@@ -15,7 +15,7 @@ import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
 
-from .bundle_model import Layout, State, parameter_jacobians, projection_jacobian, residuals, retract
+from .bundle_model import Layout, SortedRows, State, parameter_jacobians, point_jacobian, projection, retract
 from .robust import cauchy
 
 
@@ -124,7 +124,8 @@ class Problem:
         self._sorted = observed.subset(order)
         self.frame_slot = layout.frame_slot()[self._sorted.frame]
         self.point_slot = layout.point_slot()[self._sorted.track]
-        self.free_joints = np.nonzero(layout.free_joints[1:])[0] + 1
+        self._rows = SortedRows(layout.tree, self._sorted.frame, self._sorted.link, len(layout.free_frames),
+                                np.nonzero(layout.free_joints[1:])[0] + 1)
         fs, nj = layout.frame_size, layout.n_joint_params
         self._width = fs + nj + 1 + 3  # the row array of normal_equations: [jf | jj | r | jp]
         self._point_rows = _PointRows(self.point_slot, layout.n_points, self._width)
@@ -135,6 +136,13 @@ class Problem:
         f = np.where(scratch, layout.n_frames, self.frame_slot)[:, None, None]
         p = np.where(scratch, 0, self.point_slot)[:, None, None]
         self._b_index = ((f * fs + np.arange(fs)[:, None]) * size + nj + 3 * p + np.arange(3)).ravel()
+        # where each point's (3, 3) block and the depth prior's (P, P) outer product go in c, flattened
+        cols = nj + 3 * np.arange(layout.n_points)[:, None] + np.arange(3)
+        self._point_index = (cols[:, :, None] * size + cols[:, None, :]).ravel()
+        self._depth_index = (cols[:, 2, None] * size + cols[None, :, 2]).ravel()
+        # the projection of the last state whose cost was asked (Levenberg-Marquardt linearizes
+        # next at an accepted one): (state, Projection) or None
+        self._projected = None
 
     def _robust(self, r):
         s = np.einsum("ni,ni->n", r, r)
@@ -155,25 +163,35 @@ class Problem:
 
     def cost(self, state: State) -> float:
         obs = self._sorted
-        r = residuals(state, self.layout.tree, obs.tuple, obs.whiten)
-        if not np.isfinite(r).all():
+        p = projection(state, self.layout.tree, obs.tuple, obs.whiten)
+        if not np.isfinite(p.r).all():
             return np.inf
-        rho, _ = self._robust(r)
+        self._projected = (state, p)
+        rho, _ = self._robust(p.r)
         prior, _ = self._prior(state)
         return 0.5 * float(rho.sum() + prior**2)
 
+    def forget(self):
+        """Drop the projection kept by :meth:`cost` (a caller may change a state's arrays)."""
+        self._projected = None
+
     def normal_equations(self, state: State) -> NormalEquations:
         lay, obs = self.layout, self._sorted
-        r, j_y, y, g = projection_jacobian(state, lay.tree, obs.tuple, obs.whiten)
-        rho, w = self._robust(r)
-        if w is not None:  # iteratively reweighted: the Jacobian and residual rows scaled by sqrt(w)
-            sw = np.sqrt(w)
-            r, j_y = r * sw[:, None], j_y * sw[:, None, None]
+        if self._projected is not None and self._projected[0] is state:
+            p = self._projected[1]
+        else:
+            p = projection(state, lay.tree, obs.tuple, obs.whiten)
+        self._projected = None
+        rho, w = self._robust(p.r)
+        # iteratively reweighted: the Jacobian and residual rows scaled by sqrt(w)
+        sw = None if w is None else np.sqrt(w)
+        j_y = point_jacobian(p, obs.whiten, sw)
+        r = p.r if sw is None else p.r * sw[:, None]
         nf, fs, nj, npt = lay.n_frames, lay.frame_size, lay.n_joint_params, lay.n_points
         size = nj + 3 * npt
         # one array per observation row: [jf | jj | r | jp], column ranges as sliced below
         rows = np.empty((len(r), 2, self._width))
-        parameter_jacobians(state, lay, obs.frame, obs.link, j_y, y, g, self.free_joints, out=rows)
+        parameter_jacobians(state, lay, self._rows, j_y, p, out=rows)
         rows[:, :, fs + nj] = r
         # frames and joints: one Gram matrix of [jf | jj | r] per frame holds a, the frame-joint
         # coupling, the frame gradient and (summed over frames) the joint block and gradient
@@ -191,17 +209,15 @@ class Problem:
 
         c = np.zeros((size, size))
         c[:nj, :nj] = total[fs:fs + nj, fs:fs + nj]
-        idx = nj + 3 * np.arange(npt)[:, None] + np.arange(3)
-        c[idx[:, :, None], idx[:, None, :]] = by_point[:, :, -3:]
+        c.reshape(-1)[self._point_index] = by_point[:, :, -3:].ravel()
         c[nj:, :nj] = by_point[:, :, :nj].reshape(3 * npt, nj)
         c[:nj, nj:] = c[nj:, :nj].T
         g_struct = np.zeros(size)
         g_struct[:nj] = total[fs:fs + nj, -1]
         g_struct[nj:] = by_point[:, :, nj].ravel()
         prior, dprior = self._prior(state)
-        z_cols = nj + 3 * np.arange(npt) + 2
-        c[np.ix_(z_cols, z_cols)] += np.outer(dprior, dprior)
-        g_struct[z_cols] += dprior * prior
+        c.reshape(-1)[self._depth_index] += np.outer(dprior, dprior).ravel()
+        g_struct[nj + 2::3] += dprior * prior
         return NormalEquations(np.ascontiguousarray(a), b, c, np.ascontiguousarray(g_frame), g_struct,
                                0.5 * float(rho.sum() + prior**2))
 
@@ -296,6 +312,14 @@ def levenberg_marquardt(problem: Problem, state: State, max_iterations: int = 10
     gain ratio rho (actual over predicted decrease), so it settles where the model holds
     instead of cycling down by 3 and back up by rejected steps.
     """
+    try:
+        return _levenberg_marquardt(problem, state, max_iterations, tolerance, resume)
+    finally:
+        problem.forget()  # the caller owns the states now
+
+
+def _levenberg_marquardt(problem: Problem, state: State, max_iterations: int, tolerance: float,
+                         resume: Solution | None) -> Solution:
     if resume is not None and resume.ne is not None:
         state, cost, damping, nu, ne = resume.state, resume.cost, resume.damping, resume.nu, resume.ne
     else:

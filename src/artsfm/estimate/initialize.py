@@ -173,8 +173,13 @@ def _translations_and_joint_points(tree, rot, axes, angles, solved, ref, rays, t
     parent_rot = g[:, np.array(tree.parents)[joints], :3, :3]  # (F', K, 3, 3)
     rot_joint = so3.exp(axes[joints][None] * angles[frames][:, joints, None])
     m = parent_rot @ (np.eye(3) - rot_joint) @ basis[joints][None]  # (F', K, 3, 2)
-    coef = np.einsum("ni,nkij->nkj", a, m[k]) * tree.moved_by()[link][:, joints, None]
-    row = np.concatenate([a, coef.reshape(len(a), -1)], axis=1)[:, None, :]
+    m = np.swapaxes(m, 1, 2).reshape(len(frames), 3, -1)  # (F', 3, 2 K)
+    row = np.empty((len(a), 1, 3 + m.shape[2]))  # [a | its joint coefficients]
+    row[:, 0, :3] = a
+    bounds = np.searchsorted(k, np.arange(len(frames) + 1))
+    for f in np.nonzero(bounds[1:] > bounds[:-1])[0]:  # one product per frame
+        np.matmul(a[bounds[f]:bounds[f + 1]], m[f], out=row[bounds[f]:bounds[f + 1], 0, 3:])
+    row[:, 0, 3:] *= np.repeat(tree.moved_by()[link][:, joints], 2, axis=1)
     # the normal matrix: each frame's 3 columns meet only themselves and the joints'
     grams = _frame_grams(k, row, len(frames))  # (F', 3 + 2 K, 3 + 2 K)
     n3 = 3 * len(frames)

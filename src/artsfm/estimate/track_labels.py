@@ -46,22 +46,35 @@ def _dense(frame, track, values, shape, fill=np.nan):
     return out
 
 
-def _project(cam_from_link, xyz, x, whiten):
-    """Pixel residuals (F, P, 2) of points xyz (P, 3) of one link, carried by its poses
-    cam_from_link (F, 4, 4), and their Jacobians (F, P, 2, 3) by the point; NaN where unobserved
-    or behind the camera. x: (F, P, 2) normalized observations; whiten: (F, P, 2, 2)."""
-    rot = cam_from_link[:, :3, :3]
-    y = xyz[None] @ np.swapaxes(rot, 1, 2) + cam_from_link[:, None, :3, 3]
+def _images(cam_from_link, xyz):
+    """Normalized images (F, P, 2) of points xyz (P, 3) of one link carried by its poses
+    cam_from_link (F, 4, 4), and their inverse depths (F, P); NaN behind the camera."""
+    y = xyz[None] @ np.swapaxes(cam_from_link[:, :3, :3], 1, 2) + cam_from_link[:, None, :3, 3]
     z = y[..., 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         inv = np.where(z > 0, 1.0 / z, np.nan)
-        proj = y[..., :2] * inv[..., None]
-        # d proj / d xyz = (R[:2] - proj R[2]) / z, row by row
-        d_proj = (rot[:, None, :2, :] - proj[..., :, None] * rot[:, None, 2:3, :]) * inv[..., None, None]
-    e = proj - x
-    r = whiten[..., 0] * e[..., 0, None] + whiten[..., 1] * e[..., 1, None]
-    jac = whiten[..., :, 0, None] * d_proj[..., 0, None, :] + whiten[..., :, 1, None] * d_proj[..., 1, None, :]
-    return r, jac
+    return y[..., :2] * inv[..., None], inv
+
+
+def _point_jacobian(cam_from_link, proj, scale, whiten):
+    """(F, P, 2, 3) Jacobians by the point of the pixel residuals of images proj (F, P, 2), each
+    times scale (F, P) (the inverse depth, times any weight): d proj / dY = [I | -proj] / z, so
+    the rows are ``[W | -W proj] R / z``, the product by R one (2 P, 3) x (3, 3) per frame."""
+    j_y = np.empty(proj.shape[:-1] + (2, 3))
+    j_y[..., :2] = whiten * scale[..., None, None]
+    j_y[..., 2] = -np.einsum("fpij,fpj->fpi", whiten, proj) * scale[..., None]
+    rot = cam_from_link[:, :3, :3]
+    return (j_y.reshape(len(rot), -1, 3) @ rot).reshape(j_y.shape)
+
+
+def _project(cam_from_link, xyz, x, whiten, jacobian: bool = True):
+    """Pixel residuals (F, P, 2) of points xyz (P, 3) of one link, carried by its poses
+    cam_from_link (F, 4, 4), and (where ``jacobian``, else None) their Jacobians (F, P, 2, 3) by
+    the point; NaN where unobserved or behind the camera. x: (F, P, 2) normalized observations;
+    whiten: (F, P, 2, 2)."""
+    proj, inv = _images(cam_from_link, xyz)
+    r = np.einsum("fpij,fpj->fpi", whiten, proj - x)
+    return r, (_point_jacobian(cam_from_link, proj, inv, whiten) if jacobian else None)
 
 
 def _median_over_frames(values, ok):
@@ -80,7 +93,8 @@ def robust_points(cam_from_link, xyz, x, whiten, scale: float, steps: int = _GAU
     ``xyz``.
 
     cam_from_link: (F, 4, 4) the link's pose in each frame; x: (F, P, 2) normalized
-    observations (NaN where unobserved); whiten: (F, P, 2, 2) pixels per normalized unit;
+    observations (NaN where unobserved); whiten: (F, P, 2, 2) pixels per normalized unit (finite,
+    also where unobserved);
     scale: noise sigma, px. The loss scale of a track starts at its median residual (a start
     off by tens of pixels would otherwise give every observation the weight of an outlier) and
     never goes below ``scale``.
@@ -88,15 +102,17 @@ def robust_points(cam_from_link, xyz, x, whiten, scale: float, steps: int = _GAU
     xyz = xyz.copy()
     n_frames, n_tracks = x.shape[:2]
     for _ in range(steps):
-        r, jac = _project(cam_from_link, xyz, x, whiten)
+        proj, inv = _images(cam_from_link, xyz)
+        r = np.einsum("fpij,fpj->fpi", whiten, proj - x)
         sq = np.einsum("fpi,fpi->fp", r, r)
         ok = np.isfinite(sq)
         median = _median_over_frames(np.sqrt(np.where(ok, sq, 0.0)), ok)
         median = np.where(np.isfinite(median), median, scale * robust.RAYLEIGH_MEDIAN)
         track_scale = np.fmax(median / robust.RAYLEIGH_MEDIAN, scale)
         sw = np.where(ok, 1.0 / np.sqrt(1.0 + np.where(ok, sq, 0.0) / (robust.CAUCHY_C * track_scale) ** 2), 0.0)
-        # each track's weighted rows (2 F, 3) and residuals (2 F): batched BLAS products
-        jw = np.where(ok[..., None, None], jac * sw[..., None, None], 0.0)
+        # each track's weighted rows (2 F, 3) and residuals (2 F): batched BLAS products; the
+        # rows of observations left out (unobserved, behind the camera) are zero
+        jw = _point_jacobian(cam_from_link, np.where(ok[..., None], proj, 0.0), np.where(ok, sw * inv, 0.0), whiten)
         jw = np.ascontiguousarray(np.swapaxes(jw, 0, 1)).reshape(n_tracks, 2 * n_frames, 3)
         rw = np.where(ok[..., None], r * sw[..., None], 0.0)
         rw = np.ascontiguousarray(np.swapaxes(rw, 0, 1)).reshape(n_tracks, 2 * n_frames, 1)
@@ -118,7 +134,7 @@ def robust_points(cam_from_link, xyz, x, whiten, scale: float, steps: int = _GAU
 def _truncated(cam_from_link, xyz, x, whiten, scale):
     """Truncated cost (P,) and inlier count (P,) of points xyz (P, 3) of one link with poses
     (F, 4, 4); inf where a point has no image in a frame that observes it (behind the camera)."""
-    r, _ = _project(cam_from_link, xyz, x, whiten)
+    r, _ = _project(cam_from_link, xyz, x, whiten, jacobian=False)
     observed = np.isfinite(x[..., 0])
     sq = np.einsum("fpi,fpi->fp", r, r) / max(scale, robust.MIN_SCALE_PX) ** 2
     limit = robust.CHI_2DOF_999**2

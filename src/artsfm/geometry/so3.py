@@ -41,15 +41,31 @@ def vee(m) -> np.ndarray:
     )
 
 
-def _coefficients(theta: np.ndarray):
-    """A = sin(t)/t, B = (1-cos t)/t^2, C = (t - sin t)/t^3 with series for small t."""
+def _sin_coefficients(theta: np.ndarray):
+    """A = sin(t)/t and B = (1 - cos t)/t^2 = (sin(t/2) / (t/2))^2 / 2: neither form cancels at
+    any t, so no series is needed (these run in the solvers' inner loops, on small arrays)."""
+    half = 0.5 * theta
+    sinc_half = np.sinc(half / np.pi)  # sin(t/2) / (t/2), 1 at 0
+    return sinc_half * np.cos(half), 0.5 * sinc_half * sinc_half
+
+
+def _third_coefficient(theta: np.ndarray):
+    """C = (t - sin t)/t^3, its series where t is small (the closed form cancels there)."""
     t2 = theta * theta
     small = theta < _SMALL
+    if small.all():
+        return 1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0
     safe = np.where(small, 1.0, theta)
-    a = np.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, np.sin(safe) / safe)
-    b = np.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, (1.0 - np.cos(safe)) / (safe * safe))
-    c = np.where(small, 1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0, (safe - np.sin(safe)) / safe**3)
-    return a, b, c
+    return np.where(small, 1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0, (safe - np.sin(safe)) / safe**3)
+
+
+def _rodrigues(w, t2, p, q) -> np.ndarray:
+    """``I + p [w]x + q [w]x^2`` (..., 3, 3) for w (..., 3), t2 = |w|^2, p and q (...), with
+    ``[w]x^2 = w w^T - |w|^2 I`` (an outer product, not a batched matrix product)."""
+    out = p[..., None, None] * skew(w) + q[..., None, None] * (w[..., :, None] * w[..., None, :])
+    diagonal = out.reshape(out.shape[:-2] + (9,))[..., ::4]  # a view: out is contiguous
+    diagonal += (1.0 - q * t2)[..., None]
+    return out
 
 
 def exp(w) -> np.ndarray:
@@ -62,10 +78,9 @@ def exp(w) -> np.ndarray:
     array([0., 1., 0.])
     """
     w = as_batch(w, (3,), "w")
-    theta = np.linalg.norm(w, axis=-1)
-    a, b, _ = _coefficients(theta)
-    k = skew(w)
-    return np.eye(3) + a[..., None, None] * k + b[..., None, None] * (k @ k)
+    t2 = np.einsum("...i,...i->...", w, w)
+    a, b = _sin_coefficients(np.sqrt(t2))
+    return _rodrigues(w, t2, a, b)
 
 
 def left_jacobian(w) -> np.ndarray:
@@ -74,10 +89,18 @@ def left_jacobian(w) -> np.ndarray:
     w: (..., 3) -> (..., 3, 3)
     """
     w = as_batch(w, (3,), "w")
-    theta = np.linalg.norm(w, axis=-1)
-    _, b, c = _coefficients(theta)
-    k = skew(w)
-    return np.eye(3) + b[..., None, None] * k + c[..., None, None] * (k @ k)
+    t2 = np.einsum("...i,...i->...", w, w)
+    theta = np.sqrt(t2)
+    return _rodrigues(w, t2, _sin_coefficients(theta)[1], _third_coefficient(theta))
+
+
+def exp_and_left_jacobian(w) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`exp` and :func:`left_jacobian` of the same w (..., 3), sharing their coefficients."""
+    w = as_batch(w, (3,), "w")
+    t2 = np.einsum("...i,...i->...", w, w)
+    theta = np.sqrt(t2)
+    a, b = _sin_coefficients(theta)
+    return _rodrigues(w, t2, a, b), _rodrigues(w, t2, b, _third_coefficient(theta))
 
 
 def log(r) -> np.ndarray:
