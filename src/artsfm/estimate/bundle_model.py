@@ -66,8 +66,10 @@ def frame_pivots(state: State, layout: "Layout") -> np.ndarray:
     iteration limit). About the object's centre that turn is ``omega`` alone.
     """
     xyz = state.xyz[layout.free_points]
-    xyz = xyz[np.isfinite(xyz).all(axis=1)]
-    centre = xyz.mean(axis=0) if len(xyz) else np.zeros(3)
+    finite = np.isfinite(xyz).all(axis=1)
+    if not finite.all():
+        xyz = xyz[finite]
+    centre = xyz.sum(axis=0) / len(xyz) if len(xyz) else np.zeros(3)
     return np.einsum("fij,j->fi", state.rot, centre) + state.trans
 
 
@@ -91,15 +93,15 @@ class Layout:
 
     @property
     def n_frames(self) -> int:
-        return int(self.free_frames.sum())
+        return int(np.count_nonzero(self.free_frames))
 
     @property
     def n_joint_params(self) -> int:
-        return 4 * int(self.free_joints.sum())
+        return 4 * int(np.count_nonzero(self.free_joints))
 
     @property
     def n_points(self) -> int:
-        return int(self.free_points.sum())
+        return int(np.count_nonzero(self.free_points))
 
     @property
     def n_params(self) -> int:
@@ -235,22 +237,26 @@ def _line_motions(state: State, tree, g, joints):
     return np.swapaxes(m_axis, -1, -2), np.swapaxes(m_point, -1, -2)
 
 
-def _joint_twists(state: State, tree, g, joints) -> np.ndarray:
-    """(F, 6, N + 4 K) twists ``(omega, v)`` of the joint parameters, ``dY = omega x Y + v``:
-    the N angles, then per joint of ``joints`` (K,) its line's (a_1, a_2, b_1, b_2)."""
-    axis_now, point_now = _joint_lines(state, tree, g)
-    m_axis, m_point = _line_motions(state, tree, g, joints)
+def _joint_twists(state: State, tree, g, joints, out) -> None:
+    """Twists ``(omega, v)`` of the joint parameters, ``dY = omega x Y + v``, written into out
+    (F, N + 4 K, 6): the N angles, then per joint of ``joints`` (K,) its line's (a_1, a_2, b_1,
+    b_2)."""
     n_frames, n_joints, k = len(g), len(tree) - 1, len(joints)
-    twists = np.zeros((n_frames, n_joints + 4 * k, 6))
+    if not n_joints:
+        return
+    axis_now, point_now = _joint_lines(state, tree, g)
     # a turn about the line (axis n, point q): dY = n x (Y - q) = n x Y + q x n
-    twists[:, :n_joints, :3] = axis_now
-    twists[:, :n_joints, 3:] = so3.cross(point_now, axis_now)
-    line = twists[:, n_joints:].reshape(n_frames, k, 4, 6)
+    out[:, :n_joints, :3] = axis_now
+    so3.cross(point_now, axis_now, out=out[:, :n_joints, 3:])
+    if not k:
+        return
+    m_axis, m_point = _line_motions(state, tree, g, joints)
+    line = out[:, n_joints:].reshape(n_frames, k, 4, 6)
     q = point_now[:, joints - 1, None, :]  # (F, K, 1, 3)
     line[:, :, :2, :3] = m_axis
-    line[:, :, :2, 3:] = so3.cross(q, m_axis)
+    so3.cross(q, m_axis, out=line[:, :, :2, 3:])
+    line[:, :, 2:, :3] = 0.0
     line[:, :, 2:, 3:] = m_point
-    return np.swapaxes(twists, 1, 2)
 
 
 def _column_mask(tree, joints) -> np.ndarray:
@@ -264,12 +270,12 @@ def _frame_twists(state: State, layout: Layout, g, joints) -> np.ndarray:
     lines, ``dY = omega x Y + v``: the rotation about the frame's pivot c (``omega x (Y - c)``,
     so ``v = c x omega``), the translation, then :func:`_joint_twists`."""
     n_frames = len(g)
-    twists = np.zeros((n_frames, 6, 6 + len(layout.tree) - 1 + 4 * len(joints)))
+    twists = np.zeros((n_frames, 6 + len(layout.tree) - 1 + 4 * len(joints), 6))  # by parameter
     twists[:, :3, :3] = np.eye(3)
-    twists[:, 3:, :3] = so3.skew(frame_pivots(state, layout))  # its columns are c x e_i
-    twists[:, 3:, 3:6] = np.eye(3)
-    twists[:, :, 6:] = _joint_twists(state, layout.tree, g, joints)
-    return twists
+    twists[:, :3, 3:] = so3.skew(-frame_pivots(state, layout))  # row i: c x e_i
+    twists[:, 3:6, 3:] = np.eye(3)
+    _joint_twists(state, layout.tree, g, joints, twists[:, 6:])
+    return np.swapaxes(twists, 1, 2)  # a view: BLAS takes the transposed blocks as they are
 
 
 def parameter_jacobians(state: State, layout: Layout, rows: SortedRows, j_y, p: Projection, out=None):
@@ -288,7 +294,7 @@ def parameter_jacobians(state: State, layout: Layout, rows: SortedRows, j_y, p: 
     # so its column is u.(omega x Y + v) = (Y x u).omega + u.v with u a row of dr/dY: one
     # (2 n_f, 6) x (6, columns) product per frame instead of per-observation cross products.
     wu = np.empty((n, 2, 6))
-    wu[:, :, :3] = so3.cross(p.y[:, None, :], j_y)
+    so3.cross(p.y[:, None, :], j_y, out=wu[:, :, :3])
     wu[:, :, 3:] = j_y
     wu = wu.reshape(2 * n, 6)
     twists = _frame_twists(state, layout, p.g, rows.joints)

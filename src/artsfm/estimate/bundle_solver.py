@@ -85,14 +85,15 @@ class _PointRows:
         pos = (6 * start[slot] + 2 * rank)[:, None, None] + 2 * count[slot][:, None, None] * j + k
         order = np.argsort(pos.ravel())
         self.gather = ((2 * obs[:, None, None] + k) * width + width - 3 + j).ravel()[order]
-        self.indices = (2 * obs[:, None, None] + k + 0 * j).ravel()[order]
-        row_len = np.repeat(2 * count, 3)
-        self.indptr = np.concatenate([[0], np.cumsum(row_len)])
-        self.shape = (3 * n_points, 2 * n)
+        indices = (2 * obs[:, None, None] + k + 0 * j).ravel()[order]
+        indptr = np.concatenate([[0], np.cumsum(np.repeat(2 * count, 3))])
+        # built (and checked) once; each product only puts in the values
+        self._matrix = sp.csr_matrix((np.zeros(len(indices)), indices, indptr), shape=(3 * n_points, 2 * n))
 
     def matrix(self, rows) -> sp.csr_matrix:
-        """JP^T with the values of ``rows`` (n, 2, width)."""
-        return sp.csr_matrix((rows.reshape(-1)[self.gather], self.indices, self.indptr), shape=self.shape)
+        """JP^T with the values of ``rows`` (n, 2, width) (the same matrix object each call)."""
+        self._matrix.data = np.take(rows.reshape(-1), self.gather)
+        return self._matrix
 
 
 def _frame_grams(frame, z, n_frames) -> np.ndarray:
@@ -124,6 +125,7 @@ class Problem:
         self._sorted = observed.subset(order)
         self.frame_slot = layout.frame_slot()[self._sorted.frame]
         self.point_slot = layout.point_slot()[self._sorted.track]
+        self._free_points = np.nonzero(layout.free_points)[0]
         self._rows = SortedRows(layout.tree, self._sorted.frame, self._sorted.link, len(layout.free_frames),
                                 np.nonzero(layout.free_joints[1:])[0] + 1)
         fs, nj = layout.frame_size, layout.n_joint_params
@@ -155,9 +157,9 @@ class Problem:
 
         A mean of depths would let most points collapse onto the camera while one recedes.
         """
-        z = state.xyz[self.layout.free_points, 2]
+        z = state.xyz[self._free_points, 2]
         with np.errstate(invalid="ignore", divide="ignore"):  # a point at the camera: an infinite cost
-            value = self.prior_weight * (np.mean(np.log(z)) - np.log(self.depth_target))
+            value = self.prior_weight * (np.log(z).sum() / len(z) - np.log(self.depth_target))
             slope = self.prior_weight / (len(z) * z)
         return (value if np.isfinite(value) else np.inf), slope
 
@@ -228,8 +230,12 @@ class Problem:
         ``M = L^-1 b`` stacked over the frames: one symmetric rank-k update (half a product).
         """
         fs, size = ne.a.shape[1], ne.b.shape[2]
-        a = ne.a + damping * np.einsum("fii->fi", ne.a)[:, :, None] * np.eye(fs) + 1e-12 * np.eye(fs)
-        c = ne.c + damping * np.diag(np.diag(ne.c)) + 1e-12 * np.eye(size)
+        a = ne.a.copy()
+        diagonal = a.reshape(len(a), -1)[:, ::fs + 1]  # views of the diagonals
+        diagonal += damping * diagonal + 1e-12
+        c = np.array(ne.c, order="F")  # as BLAS wants it
+        diagonal = c.reshape(-1, order="F")[::size + 1]
+        diagonal += damping * diagonal + 1e-12
         try:
             l_inv = np.linalg.inv(np.linalg.cholesky(a))  # (nF, fs, fs), lower triangular
         except np.linalg.LinAlgError:
@@ -237,13 +243,13 @@ class Problem:
         m = (l_inv @ ne.b).reshape(-1, size)  # (nF fs, S)
         m_g = (l_inv @ ne.g_frame[..., None]).reshape(-1)
         # upper triangle of c - m^T m; m.T is Fortran-ordered, as BLAS wants, without a copy
-        reduced = sla.blas.dsyrk(-1.0, m.T, beta=1.0, c=np.asfortranarray(c), trans=0, lower=0)
+        reduced = sla.blas.dsyrk(-1.0, m.T, beta=1.0, c=c, trans=0, lower=0, overwrite_c=True)
         rhs = -ne.g_struct + m.T @ m_g
-        try:
-            chol = sla.cho_factor(reduced, lower=False, overwrite_a=True, check_finite=False)
-        except np.linalg.LinAlgError:
+        # LAPACK directly: scipy's cho_factor/cho_solve wrappers cost more than a small factorization
+        chol, info = sla.lapack.dpotrf(reduced, lower=False, overwrite_a=True, clean=False)
+        if info != 0:
             return None
-        d_struct = sla.cho_solve(chol, rhs, check_finite=False)
+        d_struct, _ = sla.lapack.dpotrs(chol, rhs, lower=False)
         d_frame = -np.swapaxes(l_inv, 1, 2) @ (m_g + m @ d_struct).reshape(-1, fs, 1)
         return np.concatenate([d_frame.ravel(), d_struct])
 

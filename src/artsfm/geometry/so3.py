@@ -162,9 +162,14 @@ def project_to_rotation(m) -> np.ndarray:
     return u @ vt
 
 
-def cross(a, b) -> np.ndarray:
-    """cross(a, b) over broadcast leading axes (..., 3); np.cross costs more than the products
-    on small arrays, which the solvers' inner loops are."""
+def cross(a, b, out=None) -> np.ndarray:
+    """cross(a, b) over broadcast leading axes (..., 3), written into ``out`` where given;
+    np.cross costs more than the products on small arrays, which the solvers' inner loops are."""
     a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
     b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+    if out is None:
+        out = np.empty(np.broadcast_shapes(np.shape(a), np.shape(b)))
+    np.subtract(a1 * b2, a2 * b1, out=out[..., 0])
+    np.subtract(a2 * b0, a0 * b2, out=out[..., 1])
+    np.subtract(a0 * b1, a1 * b0, out=out[..., 2])
+    return out
