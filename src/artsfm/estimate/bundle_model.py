@@ -169,8 +169,9 @@ def depths(state: State, tree, obs) -> np.ndarray:
 
 class SortedRows:
     """What the Jacobian rows of observations sorted by frame share over the states of a
-    problem: bounds (F + 1,) the first row (2 per observation) of each frame, frames the frames
-    with observations, mask (n, 1, N + 4 K) whether each joint column moves each observation.
+    problem: frame (n,), bounds (F + 1,) the first row (2 per observation) of each frame, frames
+    the frames with observations, mask (n, 1, N + 4 K) whether each joint column moves each
+    observation.
 
     frame, link: (n,) of the observations, ``frame`` sorted; n_frames: F; joints: (K,) joint
     indices (1..N) whose lines get columns
@@ -178,6 +179,7 @@ class SortedRows:
 
     def __init__(self, tree, frame, link, n_frames: int, joints):
         self.joints = np.asarray(joints, dtype=np.int64)
+        self.frame = frame
         self.bounds = 2 * np.searchsorted(frame, np.arange(n_frames + 1))
         self.frames = np.nonzero(self.bounds[1:] > self.bounds[:-1])[0]
         self.mask = _column_mask(tree, self.joints)[link][:, None, :]
@@ -228,12 +230,12 @@ def _line_motions(state: State, tree, g, joints):
     axes = state.axes[joints]
     basis = across_basis(np.where(np.isfinite(axes), axes, [0.0, 0.0, 1.0]))  # (K, 3, 2)
     angles = state.angles[:, joints]
-    w = axes[None] * angles[:, :, None]  # (F, K, 3)
     # n <- exp(B a) n: dn = -[n]x B a turns the joint rotation by J_l(theta n) theta dn, so
-    # dY = -[Y - q']x R_parent J_l theta dn; q <- q + B b: dY = R_parent (I - R_joint) B b
-    rot, left = so3.exp_and_left_jacobian(w)
-    m_axis = r_parent @ left @ (-so3.skew(axes) @ basis)[None] * angles[:, :, None, None]
-    m_point = r_parent @ (np.eye(3) - rot) @ basis[None]
+    # dY = -[Y - q']x R_parent J_l theta dn, where -[n]x B = (-e2, e1) for B = (e1, e2 = n x e1);
+    # q <- q + B b: dY = R_parent (I - R_joint) B b = (R_parent - R_child) B b
+    turned = np.stack([-basis[..., 1], basis[..., 0]], axis=-1)
+    m_axis = r_parent @ so3.left_jacobian(axes[None] * angles[:, :, None]) @ turned[None] * angles[:, :, None, None]
+    m_point = (r_parent - g[:, joints, :3, :3]) @ basis[None]
     return np.swapaxes(m_axis, -1, -2), np.swapaxes(m_point, -1, -2)
 
 
@@ -290,6 +292,11 @@ def parameter_jacobians(state: State, layout: Layout, rows: SortedRows, j_y, p: 
     n, fs, nj = len(p.y), layout.frame_size, 4 * len(rows.joints)
     if out is None:
         out = np.empty((n, 2, fs + nj + 3))
+    np.matmul(j_y, p.pose[:, :3, :3], out=out[:, :, -3:])
+    if fs + nj == 6:  # a rigid object: R <- exp(omega) R about the pivot c, dY = omega x (Y - c)
+        so3.cross((p.y - frame_pivots(state, layout)[rows.frame])[:, None, :], j_y, out=out[:, :, :3])
+        out[:, :, 3:6] = j_y
+        return out[:, :, :6], out[:, :, 6:6], out[:, :, -3:]
     # Each frame or joint parameter moves every point of a frame by one twist, dY = omega x Y + v,
     # so its column is u.(omega x Y + v) = (Y x u).omega + u.v with u a row of dr/dY: one
     # (2 n_f, 6) x (6, columns) product per frame instead of per-observation cross products.
@@ -303,7 +310,6 @@ def parameter_jacobians(state: State, layout: Layout, rows: SortedRows, j_y, p: 
     for f in rows.frames:
         np.matmul(wu[bounds[f]:bounds[f + 1]], twists[f], out=flat[bounds[f]:bounds[f + 1], :fs + nj])
     out[:, :, 6:fs + nj] *= rows.mask
-    np.matmul(j_y, p.pose[:, :3, :3], out=out[:, :, -3:])
     return out[:, :, :fs], out[:, :, fs:fs + nj], out[:, :, -3:]
 
 

@@ -56,15 +56,23 @@ def _images(cam_from_link, xyz):
     return y[..., :2] * inv[..., None], inv
 
 
-def _point_jacobian(cam_from_link, proj, scale, whiten):
-    """(F, P, 2, 3) Jacobians by the point of the pixel residuals of images proj (F, P, 2), each
-    times scale (F, P) (the inverse depth, times any weight): d proj / dY = [I | -proj] / z, so
-    the rows are ``[W | -W proj] R / z``, the product by R one (2 P, 3) x (3, 3) per frame."""
-    j_y = np.empty(proj.shape[:-1] + (2, 3))
-    j_y[..., :2] = whiten * scale[..., None, None]
-    j_y[..., 2] = -np.einsum("fpij,fpj->fpi", whiten, proj) * scale[..., None]
+def _rotated_whitening(cam_from_link, whiten):
+    """(F, P, 2, 3) ``W R[:2]`` of every observation (R its frame's rotation): the part of the
+    point Jacobian :func:`_point_jacobian` that does not move with the point."""
     rot = cam_from_link[:, :3, :3]
-    return (j_y.reshape(len(rot), -1, 3) @ rot).reshape(j_y.shape)
+    return (whiten.reshape(len(rot), -1, 2) @ rot[:, :2]).reshape(whiten.shape[:2] + (2, 3))
+
+
+def _point_jacobian(cam_from_link, w_rot, w_proj, scale):
+    """(F, P, 2, 3) Jacobians by the point of pixel residuals ``W (proj - x)``: d proj / dY =
+    [I | -proj] / z, so the rows are ``(W R[:2] - (W proj) R[2]) / z``; here times ``scale``
+    (F, P) (the inverse depth, times any weight). w_rot: :func:`_rotated_whitening`; w_proj
+    (F, P, 2): ``W proj``. The outer product is one (2 P, 1) x (1, 3) product per frame."""
+    rot = cam_from_link[:, :3, :3]
+    jac = (w_proj.reshape(len(rot), -1, 1) @ rot[:, None, 2]).reshape(w_rot.shape)
+    np.subtract(w_rot, jac, out=jac)
+    jac *= scale[..., None, None]
+    return jac
 
 
 def _project(cam_from_link, xyz, x, whiten, jacobian: bool = True):
@@ -74,7 +82,10 @@ def _project(cam_from_link, xyz, x, whiten, jacobian: bool = True):
     whiten: (F, P, 2, 2)."""
     proj, inv = _images(cam_from_link, xyz)
     r = np.einsum("fpij,fpj->fpi", whiten, proj - x)
-    return r, (_point_jacobian(cam_from_link, proj, inv, whiten) if jacobian else None)
+    if not jacobian:
+        return r, None
+    w_proj = np.einsum("fpij,fpj->fpi", whiten, proj)
+    return r, _point_jacobian(cam_from_link, _rotated_whitening(cam_from_link, whiten), w_proj, inv)
 
 
 def _median_over_frames(values, ok):
@@ -101,6 +112,7 @@ def robust_points(cam_from_link, xyz, x, whiten, scale: float, steps: int = _GAU
     """
     xyz = xyz.copy()
     n_frames, n_tracks = x.shape[:2]
+    w_rot = _rotated_whitening(cam_from_link, whiten)  # the poses do not move here
     for _ in range(steps):
         proj, inv = _images(cam_from_link, xyz)
         r = np.einsum("fpij,fpj->fpi", whiten, proj - x)
@@ -112,7 +124,8 @@ def robust_points(cam_from_link, xyz, x, whiten, scale: float, steps: int = _GAU
         sw = np.where(ok, 1.0 / np.sqrt(1.0 + np.where(ok, sq, 0.0) / (robust.CAUCHY_C * track_scale) ** 2), 0.0)
         # each track's weighted rows (2 F, 3) and residuals (2 F): batched BLAS products; the
         # rows of observations left out (unobserved, behind the camera) are zero
-        jw = _point_jacobian(cam_from_link, np.where(ok[..., None], proj, 0.0), np.where(ok, sw * inv, 0.0), whiten)
+        w_proj = np.einsum("fpij,fpj->fpi", whiten, np.where(ok[..., None], proj, 0.0))
+        jw = _point_jacobian(cam_from_link, w_rot, w_proj, np.where(ok, sw * inv, 0.0))
         jw = np.ascontiguousarray(np.swapaxes(jw, 0, 1)).reshape(n_tracks, 2 * n_frames, 3)
         rw = np.where(ok[..., None], r * sw[..., None], 0.0)
         rw = np.ascontiguousarray(np.swapaxes(rw, 0, 1)).reshape(n_tracks, 2 * n_frames, 1)

@@ -94,15 +94,6 @@ def left_jacobian(w) -> np.ndarray:
     return _rodrigues(w, t2, _sin_coefficients(theta)[1], _third_coefficient(theta))
 
 
-def exp_and_left_jacobian(w) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`exp` and :func:`left_jacobian` of the same w (..., 3), sharing their coefficients."""
-    w = as_batch(w, (3,), "w")
-    t2 = np.einsum("...i,...i->...", w, w)
-    theta = np.sqrt(t2)
-    a, b = _sin_coefficients(theta)
-    return _rodrigues(w, t2, a, b), _rodrigues(w, t2, b, _third_coefficient(theta))
-
-
 def log(r) -> np.ndarray:
     """Rotation vector of the rotation matrix ``r``, with angle in [0, pi].
 
