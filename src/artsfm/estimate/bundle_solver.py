@@ -83,7 +83,8 @@ class _PointRows:
         # 6 start_p + 2 count_p j + 2 t + k; it holds jp[obs, k, j]
         j, k = np.meshgrid(np.arange(3), np.arange(2), indexing="ij")
         pos = (6 * start[slot] + 2 * rank)[:, None, None] + 2 * count[slot][:, None, None] * j + k
-        order = np.argsort(pos.ravel())
+        order = np.empty(pos.size, np.int64)
+        order[pos.ravel()] = np.arange(pos.size)  # pos is a permutation: its inverse is its sort
         self.gather = ((2 * obs[:, None, None] + k) * width + width - 3 + j).ravel()[order]
         indices = (2 * obs[:, None, None] + k + 0 * j).ravel()[order]
         indptr = np.concatenate([[0], np.cumsum(np.repeat(2 * count, 3))])
