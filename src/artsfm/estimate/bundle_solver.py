@@ -165,6 +165,8 @@ class Problem:
         return (value if np.isfinite(value) else np.inf), slope
 
     def cost(self, state: State) -> float:
+        """Robust cost at ``state``; its projection is kept for :meth:`normal_equations` of the
+        same state object (a State is not changed in place), until :meth:`forget`."""
         obs = self._sorted
         p = projection(state, self.layout.tree, obs.tuple, obs.whiten)
         if not np.isfinite(p.r).all():
