@@ -144,6 +144,9 @@ def _translations_and_joint_points(tree, rot, axes, angles, solved, ref, rays, t
     of the tracks on links whose motion is known (:func:`_known_links`)."""
     import scipy.linalg as sla  # (local: the module's imports are edited elsewhere)
 
+    # inverse iteration's stop: the null vector (unit) changes by less than this in a step
+    NULL_ITERATIONS, NULL_TOLERANCE = 300, 1e-14
+
     from .bundle_solver import _frame_grams
 
     n_frames = len(rot)
@@ -183,14 +186,37 @@ def _translations_and_joint_points(tree, rot, axes, angles, solved, ref, rays, t
     # the normal matrix: each frame's 3 columns meet only themselves and the joints'
     grams = _frame_grams(k, row, len(frames))  # (F', 3 + 2 K, 3 + 2 K)
     n3 = 3 * len(frames)
-    normal = np.zeros((n_cols, n_cols))
-    block = 3 * np.arange(len(frames))[:, None] + np.arange(3)
-    normal[block[:, :, None], block[:, None, :]] = grams[:, :3, :3]
-    normal[:n3, n3:] = grams[:, :3, 3:].reshape(n3, -1)
-    normal[n3:, :n3] = normal[:n3, n3:].T
-    normal[n3:, n3:] = grams[:, 3:, 3:].sum(axis=0)
-    # only the null vector is wanted: the eigenvector of the smallest eigenvalue alone
-    null = sla.eigh(normal, subset_by_index=[0, 0], check_finite=False)[1][:, 0]
+    d, e, c = grams[:, :3, :3], grams[:, :3, 3:], grams[:, 3:, 3:].sum(axis=0)
+    # Only its null vector is wanted, the eigenvector of the smallest eigenvalue: by inverse
+    # iteration, each solve eliminating the frames' 3 x 3 blocks (a 2 K system left); it
+    # converges in a few steps where the noise's eigenvalue is well below the next one, else
+    # (or where a frame's block is singular) from the eigenvalues of the assembled matrix.
+    null = None
+    try:
+        d_inv = np.linalg.inv(d)
+        d_inv_e = d_inv @ e  # (F', 3, 2 K)
+        schur = c - np.einsum("fij,fik->jk", e, d_inv_e)
+        x, y = np.ones((len(frames), 3)), np.ones(e.shape[2])
+        for _ in range(NULL_ITERATIONS):
+            y_next = np.linalg.solve(schur, y - np.einsum("fij,fi->j", d_inv_e, x))
+            x_next = np.einsum("fij,fj->fi", d_inv, x) - d_inv_e @ y_next
+            norm = np.sqrt(np.sum(x_next**2) + np.sum(y_next**2))
+            x_next, y_next = x_next / norm, y_next / norm
+            change = max(np.abs(x_next - x).max(), np.abs(y_next - y).max())
+            x, y = x_next, y_next
+            if change < NULL_TOLERANCE:
+                null = np.concatenate([x.ravel(), y])
+                break
+    except np.linalg.LinAlgError:
+        pass
+    if null is None or not np.isfinite(null).all():
+        normal = np.zeros((n_cols, n_cols))
+        block = 3 * np.arange(len(frames))[:, None] + np.arange(3)
+        normal[block[:, :, None], block[:, None, :]] = d
+        normal[:n3, n3:] = e.reshape(n3, -1)
+        normal[n3:, :n3] = normal[:n3, n3:].T
+        normal[n3:, n3:] = c
+        null = sla.eigh(normal, subset_by_index=[0, 0], check_finite=False)[1][:, 0]
     trans = np.zeros((n_frames, 3))
     trans[frames] = null[:n3].reshape(-1, 3)
     points = np.zeros((len(tree), 3))
