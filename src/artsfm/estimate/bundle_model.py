@@ -41,9 +41,13 @@ class State:
     points_on_axis: np.ndarray
     xyz: np.ndarray
 
-    def cam_from_ref_link(self, tree: KinematicTree) -> np.ndarray:
-        """(F, L, 4, 4) pose of every link in every frame."""
-        return forward_kinematics(tree, se3.make(self.rot, self.trans), self.axes, self.points_on_axis, self.angles)
+    def cam_from_ref_link(self, tree: KinematicTree, frames=None) -> np.ndarray:
+        """(F, L, 4, 4) pose of every link in every frame, or (F', L, 4, 4) in ``frames`` (F',)."""
+        if frames is None:
+            return forward_kinematics(tree, se3.make(self.rot, self.trans), self.axes, self.points_on_axis,
+                                      self.angles)
+        return forward_kinematics(tree, se3.make(self.rot[frames], self.trans[frames]), self.axes, self.points_on_axis,
+                                  self.angles[frames])
 
 
 def across_basis(axes) -> np.ndarray:
@@ -123,7 +127,8 @@ class Layout:
 class Projection:
     """The observations at one state: y (n, 3) their points in the camera, x (n, 2) their
     normalized images (NaN behind the camera), r (n, 2) pixel residuals; g (F, L, 4, 4) the
-    link poses and pose (n, 4, 4) each observation's link pose."""
+    link poses (F' frames: those of the :class:`SortedRows` it was made with) and pose (n, 4, 4)
+    each observation's link pose."""
 
     y: np.ndarray
     x: np.ndarray
@@ -132,12 +137,16 @@ class Projection:
     pose: np.ndarray
 
 
-def projection(state: State, tree, obs, whiten) -> Projection:
+def projection(state: State, tree, obs, whiten, rows: "SortedRows | None" = None) -> Projection:
     """:class:`Projection` of the observations obs (frame row (n,), track (n,), link (n,),
-    normalized observation (n, 2)); whiten: (n, 2, 2)."""
+    normalized observation (n, 2)); whiten: (n, 2, 2); rows: their :class:`SortedRows` where
+    sorted, to pose only the frames observed (a screen holds a few of a long sequence's)."""
     frame, track, link, x_obs = obs
-    g = state.cam_from_ref_link(tree)
-    pose = np.take(g.reshape(-1, 4, 4), frame * len(tree) + link, axis=0)  # whole matrices: one gather
+    if rows is None:
+        g, at = state.cam_from_ref_link(tree), frame
+    else:
+        g, at = state.cam_from_ref_link(tree, rows.frames), rows.position
+    pose = np.take(g.reshape(-1, 4, 4), at * len(tree) + link, axis=0)  # whole matrices: one gather
     y = np.einsum("nij,nj->ni", pose[:, :3, :3], state.xyz[track]) + pose[:, :3, 3]
     with np.errstate(divide="ignore", invalid="ignore"):
         x = np.where(y[:, 2:3] > 0.0, y[:, :2] / y[:, 2:3], np.nan)  # behind the camera: no image
@@ -170,8 +179,8 @@ def depths(state: State, tree, obs) -> np.ndarray:
 class SortedRows:
     """What the Jacobian rows of observations sorted by frame share over the states of a
     problem: frame (n,), bounds (F + 1,) the first row (2 per observation) of each frame, frames
-    the frames with observations, mask (n, 1, N + 4 K) whether each joint column moves each
-    observation.
+    (F',) the frames with observations and position (n,) each observation's among them, mask
+    (n, 1, N + 4 K) whether each joint column moves each observation.
 
     frame, link: (n,) of the observations, ``frame`` sorted; n_frames: F; joints: (K,) joint
     indices (1..N) whose lines get columns
@@ -182,6 +191,7 @@ class SortedRows:
         self.frame = frame
         self.bounds = 2 * np.searchsorted(frame, np.arange(n_frames + 1))
         self.frames = np.nonzero(self.bounds[1:] > self.bounds[:-1])[0]
+        self.position = np.searchsorted(self.frames, frame)
         self.mask = _column_mask(tree, self.joints)[link][:, None, :]
 
 
@@ -194,8 +204,8 @@ def jacobian_blocks(state: State, layout: Layout, obs, whiten):
     frame, track, link, x_obs = obs
     order = np.argsort(frame, kind="stable")  # parameter_jacobians wants the frames sorted
     obs_sorted = (frame[order], track[order], link[order], x_obs[order])
-    p = projection(state, layout.tree, obs_sorted, whiten[order])
     rows = SortedRows(layout.tree, obs_sorted[0], obs_sorted[2], len(state.rot), np.arange(1, len(layout.tree)))
+    p = projection(state, layout.tree, obs_sorted, whiten[order], rows)
     blocks = parameter_jacobians(state, layout, rows, point_jacobian(p, whiten[order]), p)
     back = np.argsort(order)
     return (p.r[back],) + tuple(b[back] for b in blocks)
@@ -213,7 +223,8 @@ def point_jacobian(p: Projection, whiten, row_scale=None) -> np.ndarray:
 
 
 def _joint_lines(state: State, tree, g):
-    """(F, N, 3) axis and (F, N, 3) point of every joint's line in every frame's camera."""
+    """(F, N, 3) axis and (F, N, 3) point of every joint's line in the camera of every frame of
+    the poses g (F, L, 4, 4)."""
     joints = np.arange(1, len(tree))
     g_parent = g[:, np.array(tree.parents)[joints]]  # (F, N, 4, 4): each joint's parent link
     r_parent = g_parent[..., :3, :3]
@@ -222,14 +233,14 @@ def _joint_lines(state: State, tree, g):
     return axis_now, point_now
 
 
-def _line_motions(state: State, tree, g, joints):
-    """How the points move with the lines of ``joints`` (K,), per frame: m_axis (F, K, 2, 3)
-    and m_point (F, K, 2, 3) with ``dY = m_axis[j] x (Y - point_now) da_j`` and
-    ``dY = m_point[j] db_j``."""
+def _line_motions(state: State, tree, g, frames, joints):
+    """How the points move with the lines of ``joints`` (K,), per frame of ``frames`` (F,) (g:
+    their poses (F, L, 4, 4)): m_axis (F, K, 2, 3) and m_point (F, K, 2, 3) with
+    ``dY = m_axis[j] x (Y - point_now) da_j`` and ``dY = m_point[j] db_j``."""
     r_parent = g[:, np.array(tree.parents)[joints], :3, :3]  # (F, K, 3, 3)
     axes = state.axes[joints]
     basis = across_basis(np.where(np.isfinite(axes), axes, [0.0, 0.0, 1.0]))  # (K, 3, 2)
-    angles = state.angles[:, joints]
+    angles = state.angles[frames][:, joints]
     # n <- exp(B a) n: dn = -[n]x B a turns the joint rotation by J_l(theta n) theta dn, so
     # dY = -[Y - q']x R_parent J_l theta dn, where -[n]x B = (-e2, e1) for B = (e1, e2 = n x e1);
     # q <- q + B b: dY = R_parent (I - R_joint) B b = (R_parent - R_child) B b
@@ -239,10 +250,10 @@ def _line_motions(state: State, tree, g, joints):
     return np.swapaxes(m_axis, -1, -2), np.swapaxes(m_point, -1, -2)
 
 
-def _joint_twists(state: State, tree, g, joints, out) -> None:
-    """Twists ``(omega, v)`` of the joint parameters, ``dY = omega x Y + v``, written into out
-    (F, N + 4 K, 6): the N angles, then per joint of ``joints`` (K,) its line's (a_1, a_2, b_1,
-    b_2)."""
+def _joint_twists(state: State, tree, g, frames, joints, out) -> None:
+    """Twists ``(omega, v)`` of the joint parameters, ``dY = omega x Y + v``, in the frames
+    ``frames`` (F,) (g: their poses), written into out (F, N + 4 K, 6): the N angles, then per
+    joint of ``joints`` (K,) its line's (a_1, a_2, b_1, b_2)."""
     n_frames, n_joints, k = len(g), len(tree) - 1, len(joints)
     if not n_joints:
         return
@@ -252,7 +263,7 @@ def _joint_twists(state: State, tree, g, joints, out) -> None:
     so3.cross(point_now, axis_now, out=out[:, :n_joints, 3:])
     if not k:
         return
-    m_axis, m_point = _line_motions(state, tree, g, joints)
+    m_axis, m_point = _line_motions(state, tree, g, frames, joints)
     line = out[:, n_joints:].reshape(n_frames, k, 4, 6)
     q = point_now[:, joints - 1, None, :]  # (F, K, 1, 3)
     line[:, :, :2, :3] = m_axis
@@ -267,23 +278,25 @@ def _column_mask(tree, joints) -> np.ndarray:
     return np.concatenate([moves[:, 1:], np.repeat(moves[:, joints], 4, axis=1)], axis=1).astype(np.float64)
 
 
-def _frame_twists(state: State, layout: Layout, g, joints) -> np.ndarray:
-    """(F, 6, 6 + N + 4 K) twists ``(omega, v)`` of every parameter of a frame and of the joint
-    lines, ``dY = omega x Y + v``: the rotation about the frame's pivot c (``omega x (Y - c)``,
-    so ``v = c x omega``), the translation, then :func:`_joint_twists`."""
+def _frame_twists(state: State, layout: Layout, g, frames, joints) -> np.ndarray:
+    """(F, 6, 6 + N + 4 K) twists ``(omega, v)`` of every parameter of a frame of ``frames``
+    (F,) (g: their poses) and of the joint lines, ``dY = omega x Y + v``: the rotation about the
+    frame's pivot c (``omega x (Y - c)``, so ``v = c x omega``), the translation, then
+    :func:`_joint_twists`."""
     n_frames = len(g)
     twists = np.zeros((n_frames, 6 + len(layout.tree) - 1 + 4 * len(joints), 6))  # by parameter
     twists[:, :3, :3] = np.eye(3)
-    twists[:, :3, 3:] = so3.skew(-frame_pivots(state, layout))  # row i: c x e_i
+    twists[:, :3, 3:] = so3.skew(-frame_pivots(state, layout)[frames])  # row i: c x e_i
     twists[:, 3:6, 3:] = np.eye(3)
-    _joint_twists(state, layout.tree, g, joints, twists[:, 6:])
+    _joint_twists(state, layout.tree, g, frames, joints, twists[:, 6:])
     return np.swapaxes(twists, 1, 2)  # a view: BLAS takes the transposed blocks as they are
 
 
 def parameter_jacobians(state: State, layout: Layout, rows: SortedRows, j_y, p: Projection, out=None):
     """Jacobian blocks from dr/dY (:func:`point_jacobian`), by the chain rule.
 
-    rows: the observations' :class:`SortedRows` (sorted by frame); p: their projection; out:
+    rows: the observations' :class:`SortedRows` (sorted by frame); p: their projection (made
+    with rows); out:
     optional (n, 2, W) array to write into, ``W >= 6 + N + 4 K + 3``: columns ``[0, 6 + N)``
     j_frame, then ``4 K`` j_joint, the last 3 j_point (the ones between are the caller's).
     returns views: j_frame (n, 2, 6 + N); j_joint (n, 2, 4 K), per joint the columns (a_1, a_2,
@@ -304,11 +317,11 @@ def parameter_jacobians(state: State, layout: Layout, rows: SortedRows, j_y, p: 
     so3.cross(p.y[:, None, :], j_y, out=wu[:, :, :3])
     wu[:, :, 3:] = j_y
     wu = wu.reshape(2 * n, 6)
-    twists = _frame_twists(state, layout, p.g, rows.joints)
+    twists = _frame_twists(state, layout, p.g, rows.frames, rows.joints)
     flat = out.reshape(2 * n, -1)
     bounds = rows.bounds
-    for f in rows.frames:
-        np.matmul(wu[bounds[f]:bounds[f + 1]], twists[f], out=flat[bounds[f]:bounds[f + 1], :fs + nj])
+    for i, f in enumerate(rows.frames):
+        np.matmul(wu[bounds[f]:bounds[f + 1]], twists[i], out=flat[bounds[f]:bounds[f + 1], :fs + nj])
     out[:, :, 6:fs + nj] *= rows.mask
     return out[:, :, :fs], out[:, :, fs:fs + nj], out[:, :, -3:]
 

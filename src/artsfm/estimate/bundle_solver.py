@@ -168,7 +168,7 @@ class Problem:
         """Robust cost at ``state``; its projection is kept for :meth:`normal_equations` of the
         same state object (a State is not changed in place), until :meth:`forget`."""
         obs = self._sorted
-        p = projection(state, self.layout.tree, obs.tuple, obs.whiten)
+        p = projection(state, self.layout.tree, obs.tuple, obs.whiten, self._rows)
         if not np.isfinite(p.r).all():
             return np.inf
         self._projected = (state, p)
@@ -185,7 +185,7 @@ class Problem:
         if self._projected is not None and self._projected[0] is state:
             p = self._projected[1]
         else:
-            p = projection(state, lay.tree, obs.tuple, obs.whiten)
+            p = projection(state, lay.tree, obs.tuple, obs.whiten, self._rows)
         self._projected = None
         rho, w = self._robust(p.r)
         # iteratively reweighted: the Jacobian and residual rows scaled by sqrt(w)
