@@ -201,6 +201,8 @@ def _translations_and_joint_points(tree, rot, axes, angles, solved, ref, rays, t
             y_next = np.linalg.solve(schur, y - np.einsum("fij,fi->j", d_inv_e, x))
             x_next = np.einsum("fij,fj->fi", d_inv, x) - d_inv_e @ y_next
             norm = np.sqrt(np.sum(x_next**2) + np.sum(y_next**2))
+            if not 0.0 < norm < np.inf:
+                break
             x_next, y_next = x_next / norm, y_next / norm
             change = max(np.abs(x_next - x).max(), np.abs(y_next - y).max())
             x, y = x_next, y_next
