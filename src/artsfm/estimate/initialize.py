@@ -144,8 +144,12 @@ def _translations_and_joint_points(tree, rot, axes, angles, solved, ref, rays, t
     of the tracks on links whose motion is known (:func:`_known_links`)."""
     import scipy.linalg as sla  # (local: the module's imports are edited elsewhere)
 
-    # inverse iteration's stop: the null vector (unit) changes by less than this in a step
-    NULL_ITERATIONS, NULL_TOLERANCE = 300, 1e-14
+    # inverse iteration's stop: the null vector (unit) changes by less than this in a step; a
+    # slower one (a second eigenvalue near the smallest: a start with a frame or joint the tracks
+    # barely hold) is left to the eigenvalues of the assembled matrix, as the null vector the
+    # iteration would reach differs from theirs by more than rounding there (the other
+    # components decay to nothing instead of to rounding noise)
+    NULL_ITERATIONS, NULL_TOLERANCE = 30, 1e-14
 
     from .bundle_solver import _frame_grams
 

@@ -112,7 +112,9 @@ def robust_points(cam_from_link, xyz, x, whiten, scale: float, steps: int = _GAU
     """
     xyz = xyz.copy()
     n_frames, n_tracks = x.shape[:2]
-    w_rot = _rotated_whitening(cam_from_link, whiten)  # the poses do not move here
+    # what does not move with the points: W R[:2] and W x, so that W proj = r + W x
+    w_rot = _rotated_whitening(cam_from_link, whiten)
+    w_x = np.einsum("fpij,fpj->fpi", whiten, x)
     for _ in range(steps):
         proj, inv = _images(cam_from_link, xyz)
         r = np.einsum("fpij,fpj->fpi", whiten, proj - x)
@@ -124,10 +126,10 @@ def robust_points(cam_from_link, xyz, x, whiten, scale: float, steps: int = _GAU
         sw = np.where(ok, 1.0 / np.sqrt(1.0 + np.where(ok, sq, 0.0) / (robust.CAUCHY_C * track_scale) ** 2), 0.0)
         # each track's weighted rows (2 F, 3) and residuals (2 F): batched BLAS products; the
         # rows of observations left out (unobserved, behind the camera) are zero
-        w_proj = np.einsum("fpij,fpj->fpi", whiten, np.where(ok[..., None], proj, 0.0))
+        w_proj = np.where(ok[..., None], r + w_x, 0.0)
         jw = _point_jacobian(cam_from_link, w_rot, w_proj, np.where(ok, sw * inv, 0.0))
         jw = np.ascontiguousarray(np.swapaxes(jw, 0, 1)).reshape(n_tracks, 2 * n_frames, 3)
-        rw = np.where(ok[..., None], r * sw[..., None], 0.0)
+        rw = np.multiply(r, sw[..., None], out=np.zeros_like(r), where=ok[..., None])
         rw = np.ascontiguousarray(np.swapaxes(rw, 0, 1)).reshape(n_tracks, 2 * n_frames, 1)
         with np.errstate(all="ignore"):
             h = np.swapaxes(jw, 1, 2) @ jw
