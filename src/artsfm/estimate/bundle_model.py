@@ -41,19 +41,22 @@ class State:
     points_on_axis: np.ndarray
     xyz: np.ndarray
 
-    def cam_from_ref_link(self, tree: KinematicTree) -> np.ndarray:
-        """(F, L, 4, 4) pose of every link in every frame."""
-        return forward_kinematics(tree, se3.make(self.rot, self.trans), self.axes, self.points_on_axis, self.angles)
+    def cam_from_ref_link(self, tree: KinematicTree, frames=None) -> np.ndarray:
+        """(F, L, 4, 4) pose of every link in every frame, or (F', L, 4, 4) in ``frames`` (F',)."""
+        if frames is None:
+            return forward_kinematics(tree, se3.make(self.rot, self.trans), self.axes, self.points_on_axis,
+                                      self.angles)
+        return forward_kinematics(tree, se3.make(self.rot[frames], self.trans[frames]), self.axes, self.points_on_axis,
+                                  self.angles[frames])
 
 
 def across_basis(axes) -> np.ndarray:
     """(L, 3, 2) orthonormal bases of the planes across the axes (L, 3)."""
     axes = np.asarray(axes, dtype=np.float64)
     helper = np.where(np.abs(axes[:, [0]]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
-    e1 = np.cross(axes, helper)
+    e1 = so3.cross(axes, helper)
     e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
-    e2 = np.cross(axes, e1)
-    return np.stack([e1, e2], axis=-1)
+    return np.stack([e1, so3.cross(axes, e1)], axis=-1)
 
 
 def frame_pivots(state: State, layout: "Layout") -> np.ndarray:
@@ -67,8 +70,10 @@ def frame_pivots(state: State, layout: "Layout") -> np.ndarray:
     iteration limit). About the object's centre that turn is ``omega`` alone.
     """
     xyz = state.xyz[layout.free_points]
-    xyz = xyz[np.isfinite(xyz).all(axis=1)]
-    centre = xyz.mean(axis=0) if len(xyz) else np.zeros(3)
+    finite = np.isfinite(xyz).all(axis=1)
+    if not finite.all():
+        xyz = xyz[finite]
+    centre = xyz.sum(axis=0) / len(xyz) if len(xyz) else np.zeros(3)
     return np.einsum("fij,j->fi", state.rot, centre) + state.trans
 
 
@@ -92,15 +97,15 @@ class Layout:
 
     @property
     def n_frames(self) -> int:
-        return int(self.free_frames.sum())
+        return int(np.count_nonzero(self.free_frames))
 
     @property
     def n_joint_params(self) -> int:
-        return 4 * int(self.free_joints.sum())
+        return 4 * int(np.count_nonzero(self.free_joints))
 
     @property
     def n_points(self) -> int:
-        return int(self.free_points.sum())
+        return int(np.count_nonzero(self.free_points))
 
     @property
     def n_params(self) -> int:
@@ -118,29 +123,76 @@ class Layout:
         return np.where(self.free_points, np.cumsum(self.free_points) - 1, -1)
 
 
+@dataclass(frozen=True)
+class Projection:
+    """The observations at one state: y (n, 3) their points in the camera, x (n, 2) their
+    normalized images (NaN behind the camera), r (n, 2) pixel residuals; g (F, L, 4, 4) the
+    link poses (F' frames: those of the :class:`SortedRows` it was made with) and pose (n, 4, 4)
+    each observation's link pose."""
+
+    y: np.ndarray
+    x: np.ndarray
+    r: np.ndarray
+    g: np.ndarray
+    pose: np.ndarray
+
+
+def projection(state: State, tree, obs, whiten, rows: "SortedRows | None" = None) -> Projection:
+    """:class:`Projection` of the observations obs (frame row (n,), track (n,), link (n,),
+    normalized observation (n, 2)); whiten: (n, 2, 2); rows: their :class:`SortedRows` where
+    sorted, to pose only the frames observed (a screen holds a few of a long sequence's)."""
+    frame, track, link, x_obs = obs
+    if rows is None:
+        g, at = state.cam_from_ref_link(tree), frame
+    else:
+        g, at = state.cam_from_ref_link(tree, rows.frames), rows.position
+    pose = np.take(g.reshape(-1, 4, 4), at * len(tree) + link, axis=0)  # whole matrices: one gather
+    y = np.einsum("nij,nj->ni", pose[:, :3, :3], state.xyz[track]) + pose[:, :3, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = np.where(y[:, 2:3] > 0.0, y[:, :2] / y[:, 2:3], np.nan)  # behind the camera: no image
+    e = x - x_obs
+    r = whiten[:, :, 0] * e[:, None, 0] + whiten[:, :, 1] * e[:, None, 1]
+    return Projection(y, x, r, g, pose)
+
+
 def project(state: State, tree, obs_frame, obs_track, obs_link):
     """Camera-frame points Y (n, 3) of the observations and the link poses (F, L, 4, 4)."""
     g = state.cam_from_ref_link(tree)
-    pose = g[obs_frame, obs_link]
-    return (pose[:, :3, :3] @ state.xyz[obs_track][:, :, None])[:, :, 0] + pose[:, :3, 3], g
+    pose = np.take(g.reshape(-1, 4, 4), obs_frame * len(tree) + obs_link, axis=0)
+    return np.einsum("nij,nj->ni", pose[:, :3, :3], state.xyz[obs_track]) + pose[:, :3, 3], g
 
 
 def residuals(state: State, tree, obs, whiten) -> np.ndarray:
-    """Pixel residuals (n, 2) of the observations.
+    """Pixel residuals (n, 2) of the observations (NaN behind the camera).
 
     obs: (frame row (n,), track (n,), link (n,), normalized observation (n, 2)); whiten: (n, 2, 2)
     """
-    frame, track, link, x_obs = obs
-    y, _ = project(state, tree, frame, track, link)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        x = np.where(y[:, 2:3] > 0.0, y[:, :2] / y[:, 2:3], np.nan)  # behind the camera: no image
-    return (whiten @ (x - x_obs)[:, :, None])[:, :, 0]
+    return projection(state, tree, obs, whiten).r
 
 
 def depths(state: State, tree, obs) -> np.ndarray:
     """(n,) depth of every observed point in its frame's camera."""
     frame, track, link, _ = obs
     return project(state, tree, frame, track, link)[0][:, 2]
+
+
+class SortedRows:
+    """What the Jacobian rows of observations sorted by frame share over the states of a
+    problem: frame (n,), bounds (F + 1,) the first row (2 per observation) of each frame, frames
+    (F',) the frames with observations and position (n,) each observation's among them, mask
+    (n, 1, N + 4 K) whether each joint column moves each observation.
+
+    frame, link: (n,) of the observations, ``frame`` sorted; n_frames: F; joints: (K,) joint
+    indices (1..N) whose lines get columns
+    """
+
+    def __init__(self, tree, frame, link, n_frames: int, joints):
+        self.joints = np.asarray(joints, dtype=np.int64)
+        self.frame = frame
+        self.bounds = 2 * np.searchsorted(frame, np.arange(n_frames + 1))
+        self.frames = np.nonzero(self.bounds[1:] > self.bounds[:-1])[0]
+        self.position = np.searchsorted(self.frames, frame)
+        self.mask = _column_mask(tree, self.joints)[link][:, None, :]
 
 
 def jacobian_blocks(state: State, layout: Layout, obs, whiten):
@@ -152,32 +204,27 @@ def jacobian_blocks(state: State, layout: Layout, obs, whiten):
     frame, track, link, x_obs = obs
     order = np.argsort(frame, kind="stable")  # parameter_jacobians wants the frames sorted
     obs_sorted = (frame[order], track[order], link[order], x_obs[order])
-    r, j_y, y, g = projection_jacobian(state, layout.tree, obs_sorted, whiten[order])
-    blocks = parameter_jacobians(state, layout, obs_sorted[0], obs_sorted[2], j_y, y, g,
-                                 np.arange(1, len(layout.tree)))
+    rows = SortedRows(layout.tree, obs_sorted[0], obs_sorted[2], len(state.rot), np.arange(1, len(layout.tree)))
+    p = projection(state, layout.tree, obs_sorted, whiten[order], rows)
+    blocks = parameter_jacobians(state, layout, rows, point_jacobian(p, whiten[order]), p)
     back = np.argsort(order)
-    return (r[back],) + tuple(b[back] for b in blocks)
+    return (p.r[back],) + tuple(b[back] for b in blocks)
 
 
-def projection_jacobian(state: State, tree, obs, whiten):
-    """Residuals and their derivative by the camera-frame point.
-
-    returns: r (n, 2), j_y (n, 2, 3) = dr/dY, Y (n, 3), link poses g (F, L, 4, 4)
-    """
-    frame, track, link, x_obs = obs
-    y, g = project(state, tree, frame, track, link)
-    inv_z = 1.0 / y[:, 2]
-    x = y[:, :2] * inv_z[:, None]
-    r = (whiten @ (x - x_obs)[:, :, None])[:, :, 0]
+def point_jacobian(p: Projection, whiten, row_scale=None) -> np.ndarray:
+    """dr/dY (n, 2, 3) at the projection p, each observation's rows times row_scale (n,) where
+    given (the square roots of robust weights)."""
     # d pi / dY = [I | -x] / z, so W d pi = [W | -W x] / z
-    j_y = np.empty((len(y), 2, 3))
-    j_y[:, :, :2] = whiten * inv_z[:, None, None]
-    j_y[:, :, 2] = -(whiten @ x[:, :, None])[:, :, 0] * inv_z[:, None]
-    return r, j_y, y, g
+    scale = 1.0 / p.y[:, 2] if row_scale is None else row_scale / p.y[:, 2]
+    j_y = np.empty((len(p.y), 2, 3))
+    j_y[:, :, :2] = whiten * scale[:, None, None]
+    j_y[:, :, 2] = -(whiten[:, :, 0] * p.x[:, None, 0] + whiten[:, :, 1] * p.x[:, None, 1]) * scale[:, None]
+    return j_y
 
 
 def _joint_lines(state: State, tree, g):
-    """(F, N, 3) axis and (F, N, 3) point of every joint's line in every frame's camera."""
+    """(F, N, 3) axis and (F, N, 3) point of every joint's line in the camera of every frame of
+    the poses g (F, L, 4, 4)."""
     joints = np.arange(1, len(tree))
     g_parent = g[:, np.array(tree.parents)[joints]]  # (F, N, 4, 4): each joint's parent link
     r_parent = g_parent[..., :3, :3]
@@ -186,38 +233,43 @@ def _joint_lines(state: State, tree, g):
     return axis_now, point_now
 
 
-def _line_motions(state: State, tree, g, joints):
-    """How the points move with the lines of ``joints`` (K,), per frame: m_axis (F, K, 2, 3)
-    and m_point (F, K, 2, 3) with ``dY = m_axis[j] x (Y - point_now) da_j`` and
-    ``dY = m_point[j] db_j``."""
+def _line_motions(state: State, tree, g, frames, joints):
+    """How the points move with the lines of ``joints`` (K,), per frame of ``frames`` (F,) (g:
+    their poses (F, L, 4, 4)): m_axis (F, K, 2, 3) and m_point (F, K, 2, 3) with
+    ``dY = m_axis[j] x (Y - point_now) da_j`` and ``dY = m_point[j] db_j``."""
     r_parent = g[:, np.array(tree.parents)[joints], :3, :3]  # (F, K, 3, 3)
     axes = state.axes[joints]
     basis = across_basis(np.where(np.isfinite(axes), axes, [0.0, 0.0, 1.0]))  # (K, 3, 2)
-    angles = state.angles[:, joints]
-    w = axes[None] * angles[:, :, None]  # (F, K, 3)
+    angles = state.angles[frames][:, joints]
     # n <- exp(B a) n: dn = -[n]x B a turns the joint rotation by J_l(theta n) theta dn, so
-    # dY = -[Y - q']x R_parent J_l theta dn; q <- q + B b: dY = R_parent (I - R_joint) B b
-    m_axis = r_parent @ so3.left_jacobian(w) @ (-so3.skew(axes) @ basis)[None] * angles[:, :, None, None]
-    m_point = r_parent @ (np.eye(3) - so3.exp(w)) @ basis[None]
+    # dY = -[Y - q']x R_parent J_l theta dn, where -[n]x B = (-e2, e1) for B = (e1, e2 = n x e1);
+    # q <- q + B b: dY = R_parent (I - R_joint) B b = (R_parent - R_child) B b
+    turned = np.stack([-basis[..., 1], basis[..., 0]], axis=-1)
+    m_axis = r_parent @ so3.left_jacobian(axes[None] * angles[:, :, None]) @ turned[None] * angles[:, :, None, None]
+    m_point = (r_parent - g[:, joints, :3, :3]) @ basis[None]
     return np.swapaxes(m_axis, -1, -2), np.swapaxes(m_point, -1, -2)
 
 
-def _joint_twists(state: State, tree, g, joints) -> np.ndarray:
-    """(F, 6, N + 4 K) twists ``(omega, v)`` of the joint parameters, ``dY = omega x Y + v``:
-    the N angles, then per joint of ``joints`` (K,) its line's (a_1, a_2, b_1, b_2)."""
-    axis_now, point_now = _joint_lines(state, tree, g)
-    m_axis, m_point = _line_motions(state, tree, g, joints)
+def _joint_twists(state: State, tree, g, frames, joints, out) -> None:
+    """Twists ``(omega, v)`` of the joint parameters, ``dY = omega x Y + v``, in the frames
+    ``frames`` (F,) (g: their poses), written into out (F, N + 4 K, 6): the N angles, then per
+    joint of ``joints`` (K,) its line's (a_1, a_2, b_1, b_2)."""
     n_frames, n_joints, k = len(g), len(tree) - 1, len(joints)
-    twists = np.zeros((n_frames, n_joints + 4 * k, 6))
+    if not n_joints:
+        return
+    axis_now, point_now = _joint_lines(state, tree, g)
     # a turn about the line (axis n, point q): dY = n x (Y - q) = n x Y + q x n
-    twists[:, :n_joints, :3] = axis_now
-    twists[:, :n_joints, 3:] = so3.cross(point_now, axis_now)
-    line = twists[:, n_joints:].reshape(n_frames, k, 4, 6)
+    out[:, :n_joints, :3] = axis_now
+    so3.cross(point_now, axis_now, out=out[:, :n_joints, 3:])
+    if not k:
+        return
+    m_axis, m_point = _line_motions(state, tree, g, frames, joints)
+    line = out[:, n_joints:].reshape(n_frames, k, 4, 6)
     q = point_now[:, joints - 1, None, :]  # (F, K, 1, 3)
     line[:, :, :2, :3] = m_axis
-    line[:, :, :2, 3:] = so3.cross(q, m_axis)
+    so3.cross(q, m_axis, out=line[:, :, :2, 3:])
+    line[:, :, 2:, :3] = 0.0
     line[:, :, 2:, 3:] = m_point
-    return np.swapaxes(twists, 1, 2)
 
 
 def _column_mask(tree, joints) -> np.ndarray:
@@ -226,37 +278,52 @@ def _column_mask(tree, joints) -> np.ndarray:
     return np.concatenate([moves[:, 1:], np.repeat(moves[:, joints], 4, axis=1)], axis=1).astype(np.float64)
 
 
-def parameter_jacobians(state: State, layout: Layout, frame, link, j_y, y, g, joints, out=None):
-    """Jacobian blocks from dr/dY (:func:`projection_jacobian`), by the chain rule.
+def _frame_twists(state: State, layout: Layout, g, frames, joints) -> np.ndarray:
+    """(F, 6, 6 + N + 4 K) twists ``(omega, v)`` of every parameter of a frame of ``frames``
+    (F,) (g: their poses) and of the joint lines, ``dY = omega x Y + v``: the rotation about the
+    frame's pivot c (``omega x (Y - c)``, so ``v = c x omega``), the translation, then
+    :func:`_joint_twists`."""
+    n_frames = len(g)
+    twists = np.zeros((n_frames, 6 + len(layout.tree) - 1 + 4 * len(joints), 6))  # by parameter
+    twists[:, :3, :3] = np.eye(3)
+    twists[:, :3, 3:] = so3.skew(-frame_pivots(state, layout)[frames])  # row i: c x e_i
+    twists[:, 3:6, 3:] = np.eye(3)
+    _joint_twists(state, layout.tree, g, frames, joints, twists[:, 6:])
+    return np.swapaxes(twists, 1, 2)  # a view: BLAS takes the transposed blocks as they are
 
-    frame, link: (n,) of the observations, ``frame`` sorted; joints: (K,) joint indices (1..N)
-    whose lines get columns; out: optional (n, 2, W) array to write into, ``W >= 6 + N + 4 K + 3``:
-    columns ``[0, 6 + N)`` j_frame, then ``4 K`` j_joint, the last 3 j_point (the ones between
-    are the caller's). returns views: j_frame (n, 2, 6 + N); j_joint (n, 2, 4 K), per joint the
-    columns (a_1, a_2, b_1, b_2); j_point (n, 2, 3)
+
+def parameter_jacobians(state: State, layout: Layout, rows: SortedRows, j_y, p: Projection, out=None):
+    """Jacobian blocks from dr/dY (:func:`point_jacobian`), by the chain rule.
+
+    rows: the observations' :class:`SortedRows` (sorted by frame); p: their projection (made
+    with rows); out:
+    optional (n, 2, W) array to write into, ``W >= 6 + N + 4 K + 3``: columns ``[0, 6 + N)``
+    j_frame, then ``4 K`` j_joint, the last 3 j_point (the ones between are the caller's).
+    returns views: j_frame (n, 2, 6 + N); j_joint (n, 2, 4 K), per joint the columns (a_1, a_2,
+    b_1, b_2); j_point (n, 2, 3)
     """
-    tree = layout.tree
-    n, n_joints = len(y), len(tree) - 1
-    joints = np.asarray(joints, dtype=np.int64)
-    fs, nj = 6 + n_joints, 4 * len(joints)
+    n, fs, nj = len(p.y), layout.frame_size, 4 * len(rows.joints)
     if out is None:
         out = np.empty((n, 2, fs + nj + 3))
-    j_frame, j_joint, j_point = out[:, :, :fs], out[:, :, fs:fs + nj], out[:, :, -3:]
-    # R <- exp(omega) R about the pivot c: dY = omega x (Y - c), and u.(omega x l) = omega.(l x u)
-    j_frame[:, :, 0:3] = so3.cross((y - frame_pivots(state, layout)[frame])[:, None, :], j_y)
-    j_frame[:, :, 3:6] = j_y
-    # Each joint parameter moves every point of a frame by one twist, dY = omega x Y + v, so
-    # its column is u.(omega x Y + v) = (Y x u).omega + u.v with u a row of dr/dY: one
+    np.matmul(j_y, p.pose[:, :3, :3], out=out[:, :, -3:])
+    if fs + nj == 6:  # a rigid object: R <- exp(omega) R about the pivot c, dY = omega x (Y - c)
+        so3.cross((p.y - frame_pivots(state, layout)[rows.frame])[:, None, :], j_y, out=out[:, :, :3])
+        out[:, :, 3:6] = j_y
+        return out[:, :, :6], out[:, :, 6:6], out[:, :, -3:]
+    # Each frame or joint parameter moves every point of a frame by one twist, dY = omega x Y + v,
+    # so its column is u.(omega x Y + v) = (Y x u).omega + u.v with u a row of dr/dY: one
     # (2 n_f, 6) x (6, columns) product per frame instead of per-observation cross products.
-    wu = np.concatenate([so3.cross(y[:, None, :], j_y), j_y], axis=2).reshape(2 * n, 6)
-    twists = _joint_twists(state, tree, g, joints)
-    rows = out.reshape(2 * n, -1)
-    bounds = 2 * np.searchsorted(frame, np.arange(len(g) + 1))
-    for f in np.nonzero(bounds[1:] > bounds[:-1])[0]:
-        np.matmul(wu[bounds[f]:bounds[f + 1]], twists[f], out=rows[bounds[f]:bounds[f + 1], 6:fs + nj])
-    out[:, :, 6:fs + nj] *= _column_mask(tree, joints)[link][:, None, :]
-    np.matmul(j_y, g[frame, link, :3, :3], out=j_point)
-    return j_frame, j_joint, j_point
+    wu = np.empty((n, 2, 6))
+    so3.cross(p.y[:, None, :], j_y, out=wu[:, :, :3])
+    wu[:, :, 3:] = j_y
+    wu = wu.reshape(2 * n, 6)
+    twists = _frame_twists(state, layout, p.g, rows.frames, rows.joints)
+    flat = out.reshape(2 * n, -1)
+    bounds = rows.bounds
+    for i, f in enumerate(rows.frames):
+        np.matmul(wu[bounds[f]:bounds[f + 1]], twists[i], out=flat[bounds[f]:bounds[f + 1], :fs + nj])
+    out[:, :, 6:fs + nj] *= rows.mask
+    return out[:, :, :fs], out[:, :, fs:fs + nj], out[:, :, -3:]
 
 
 def retract(state: State, layout: Layout, delta) -> State:

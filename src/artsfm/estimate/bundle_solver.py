@@ -15,7 +15,7 @@ import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
 
-from .bundle_model import Layout, State, parameter_jacobians, projection_jacobian, residuals, retract
+from .bundle_model import Layout, SortedRows, State, parameter_jacobians, point_jacobian, projection, retract
 from .robust import cauchy
 
 
@@ -83,24 +83,27 @@ class _PointRows:
         # 6 start_p + 2 count_p j + 2 t + k; it holds jp[obs, k, j]
         j, k = np.meshgrid(np.arange(3), np.arange(2), indexing="ij")
         pos = (6 * start[slot] + 2 * rank)[:, None, None] + 2 * count[slot][:, None, None] * j + k
-        order = np.argsort(pos.ravel())
+        order = np.empty(pos.size, np.int64)
+        order[pos.ravel()] = np.arange(pos.size)  # pos is a permutation: its inverse is its sort
         self.gather = ((2 * obs[:, None, None] + k) * width + width - 3 + j).ravel()[order]
-        self.indices = (2 * obs[:, None, None] + k + 0 * j).ravel()[order]
-        row_len = np.repeat(2 * count, 3)
-        self.indptr = np.concatenate([[0], np.cumsum(row_len)])
-        self.shape = (3 * n_points, 2 * n)
+        indices = (2 * obs[:, None, None] + k + 0 * j).ravel()[order]
+        indptr = np.concatenate([[0], np.cumsum(np.repeat(2 * count, 3))])
+        # built (and checked) once; each product only puts in the values
+        self._matrix = sp.csr_matrix((np.zeros(len(indices)), indices, indptr), shape=(3 * n_points, 2 * n))
 
     def matrix(self, rows) -> sp.csr_matrix:
-        """JP^T with the values of ``rows`` (n, 2, width)."""
-        return sp.csr_matrix((rows.reshape(-1)[self.gather], self.indices, self.indptr), shape=self.shape)
+        """JP^T with the values of ``rows`` (n, 2, width) (the same matrix object each call)."""
+        self._matrix.data = np.take(rows.reshape(-1), self.gather)
+        return self._matrix
 
 
 def _frame_grams(frame, z, n_frames) -> np.ndarray:
-    """(n_frames, K, K) ``z_f^T z_f`` of each frame's rows of z (n, 2, K), ``frame`` (n,) sorted.
+    """(n_frames, K, K) ``z_f^T z_f`` of each frame's rows of z (n, r, K) (r rows per
+    observation), ``frame`` (n,) sorted.
 
     One BLAS product per frame: a loop over the frames, not over the observations."""
     rows = z.reshape(-1, z.shape[2])
-    bounds = 2 * np.searchsorted(frame, np.arange(n_frames + 1))
+    bounds = z.shape[1] * np.searchsorted(frame, np.arange(n_frames + 1))
     grams = np.zeros((n_frames, z.shape[2], z.shape[2]))
     for f in np.nonzero(bounds[1:] > bounds[:-1])[0]:
         block = rows[bounds[f]:bounds[f + 1]]
@@ -123,7 +126,9 @@ class Problem:
         self._sorted = observed.subset(order)
         self.frame_slot = layout.frame_slot()[self._sorted.frame]
         self.point_slot = layout.point_slot()[self._sorted.track]
-        self.free_joints = np.nonzero(layout.free_joints[1:])[0] + 1
+        self._free_points = np.nonzero(layout.free_points)[0]
+        self._rows = SortedRows(layout.tree, self._sorted.frame, self._sorted.link, len(layout.free_frames),
+                                np.nonzero(layout.free_joints[1:])[0] + 1)
         fs, nj = layout.frame_size, layout.n_joint_params
         self._width = fs + nj + 1 + 3  # the row array of normal_equations: [jf | jj | r | jp]
         self._point_rows = _PointRows(self.point_slot, layout.n_points, self._width)
@@ -134,6 +139,13 @@ class Problem:
         f = np.where(scratch, layout.n_frames, self.frame_slot)[:, None, None]
         p = np.where(scratch, 0, self.point_slot)[:, None, None]
         self._b_index = ((f * fs + np.arange(fs)[:, None]) * size + nj + 3 * p + np.arange(3)).ravel()
+        # where each point's (3, 3) block and the depth prior's (P, P) outer product go in c, flattened
+        cols = nj + 3 * np.arange(layout.n_points)[:, None] + np.arange(3)
+        self._point_index = (cols[:, :, None] * size + cols[:, None, :]).ravel()
+        self._depth_index = (cols[:, 2, None] * size + cols[None, :, 2]).ravel()
+        # the projection of the last state whose cost was asked (Levenberg-Marquardt linearizes
+        # next at an accepted one): (state, Projection) or None
+        self._projected = None
 
     def _robust(self, r):
         s = np.einsum("ni,ni->n", r, r)
@@ -146,33 +158,45 @@ class Problem:
 
         A mean of depths would let most points collapse onto the camera while one recedes.
         """
-        z = state.xyz[self.layout.free_points, 2]
+        z = state.xyz[self._free_points, 2]
         with np.errstate(invalid="ignore", divide="ignore"):  # a point at the camera: an infinite cost
-            value = self.prior_weight * (np.mean(np.log(z)) - np.log(self.depth_target))
+            value = self.prior_weight * (np.log(z).sum() / len(z) - np.log(self.depth_target))
             slope = self.prior_weight / (len(z) * z)
         return (value if np.isfinite(value) else np.inf), slope
 
     def cost(self, state: State) -> float:
+        """Robust cost at ``state``; its projection is kept for :meth:`normal_equations` of the
+        same state object (a State is not changed in place), until :meth:`forget`."""
         obs = self._sorted
-        r = residuals(state, self.layout.tree, obs.tuple, obs.whiten)
-        if not np.isfinite(r).all():
+        p = projection(state, self.layout.tree, obs.tuple, obs.whiten, self._rows)
+        if not np.isfinite(p.r).all():
             return np.inf
-        rho, _ = self._robust(r)
+        self._projected = (state, p)
+        rho, _ = self._robust(p.r)
         prior, _ = self._prior(state)
         return 0.5 * float(rho.sum() + prior**2)
 
+    def forget(self):
+        """Drop the projection kept by :meth:`cost` (a caller may change a state's arrays)."""
+        self._projected = None
+
     def normal_equations(self, state: State) -> NormalEquations:
         lay, obs = self.layout, self._sorted
-        r, j_y, y, g = projection_jacobian(state, lay.tree, obs.tuple, obs.whiten)
-        rho, w = self._robust(r)
-        if w is not None:  # iteratively reweighted: the Jacobian and residual rows scaled by sqrt(w)
-            sw = np.sqrt(w)
-            r, j_y = r * sw[:, None], j_y * sw[:, None, None]
+        if self._projected is not None and self._projected[0] is state:
+            p = self._projected[1]
+        else:
+            p = projection(state, lay.tree, obs.tuple, obs.whiten, self._rows)
+        self._projected = None
+        rho, w = self._robust(p.r)
+        # iteratively reweighted: the Jacobian and residual rows scaled by sqrt(w)
+        sw = None if w is None else np.sqrt(w)
+        j_y = point_jacobian(p, obs.whiten, sw)
+        r = p.r if sw is None else p.r * sw[:, None]
         nf, fs, nj, npt = lay.n_frames, lay.frame_size, lay.n_joint_params, lay.n_points
         size = nj + 3 * npt
         # one array per observation row: [jf | jj | r | jp], column ranges as sliced below
         rows = np.empty((len(r), 2, self._width))
-        parameter_jacobians(state, lay, obs.frame, obs.link, j_y, y, g, self.free_joints, out=rows)
+        parameter_jacobians(state, lay, self._rows, j_y, p, out=rows)
         rows[:, :, fs + nj] = r
         # frames and joints: one Gram matrix of [jf | jj | r] per frame holds a, the frame-joint
         # coupling, the frame gradient and (summed over frames) the joint block and gradient
@@ -190,17 +214,15 @@ class Problem:
 
         c = np.zeros((size, size))
         c[:nj, :nj] = total[fs:fs + nj, fs:fs + nj]
-        idx = nj + 3 * np.arange(npt)[:, None] + np.arange(3)
-        c[idx[:, :, None], idx[:, None, :]] = by_point[:, :, -3:]
+        c.reshape(-1)[self._point_index] = by_point[:, :, -3:].ravel()
         c[nj:, :nj] = by_point[:, :, :nj].reshape(3 * npt, nj)
         c[:nj, nj:] = c[nj:, :nj].T
         g_struct = np.zeros(size)
         g_struct[:nj] = total[fs:fs + nj, -1]
         g_struct[nj:] = by_point[:, :, nj].ravel()
         prior, dprior = self._prior(state)
-        z_cols = nj + 3 * np.arange(npt) + 2
-        c[np.ix_(z_cols, z_cols)] += np.outer(dprior, dprior)
-        g_struct[z_cols] += dprior * prior
+        c.reshape(-1)[self._depth_index] += np.outer(dprior, dprior).ravel()
+        g_struct[nj + 2::3] += dprior * prior
         return NormalEquations(np.ascontiguousarray(a), b, c, np.ascontiguousarray(g_frame), g_struct,
                                0.5 * float(rho.sum() + prior**2))
 
@@ -211,8 +233,12 @@ class Problem:
         ``M = L^-1 b`` stacked over the frames: one symmetric rank-k update (half a product).
         """
         fs, size = ne.a.shape[1], ne.b.shape[2]
-        a = ne.a + damping * np.einsum("fii->fi", ne.a)[:, :, None] * np.eye(fs) + 1e-12 * np.eye(fs)
-        c = ne.c + damping * np.diag(np.diag(ne.c)) + 1e-12 * np.eye(size)
+        a = ne.a.copy()
+        diagonal = a.reshape(len(a), -1)[:, ::fs + 1]  # views of the diagonals
+        diagonal += damping * diagonal + 1e-12
+        c = np.array(ne.c, order="F")  # as BLAS wants it
+        diagonal = c.reshape(-1, order="F")[::size + 1]
+        diagonal += damping * diagonal + 1e-12
         try:
             l_inv = np.linalg.inv(np.linalg.cholesky(a))  # (nF, fs, fs), lower triangular
         except np.linalg.LinAlgError:
@@ -220,13 +246,13 @@ class Problem:
         m = (l_inv @ ne.b).reshape(-1, size)  # (nF fs, S)
         m_g = (l_inv @ ne.g_frame[..., None]).reshape(-1)
         # upper triangle of c - m^T m; m.T is Fortran-ordered, as BLAS wants, without a copy
-        reduced = sla.blas.dsyrk(-1.0, m.T, beta=1.0, c=np.asfortranarray(c), trans=0, lower=0)
+        reduced = sla.blas.dsyrk(-1.0, m.T, beta=1.0, c=c, trans=0, lower=0, overwrite_c=True)
         rhs = -ne.g_struct + m.T @ m_g
-        try:
-            chol = sla.cho_factor(reduced, lower=False, overwrite_a=True, check_finite=False)
-        except np.linalg.LinAlgError:
+        # LAPACK directly: scipy's cho_factor/cho_solve wrappers cost more than a small factorization
+        chol, info = sla.lapack.dpotrf(reduced, lower=False, overwrite_a=True, clean=False)
+        if info != 0:
             return None
-        d_struct = sla.cho_solve(chol, rhs, check_finite=False)
+        d_struct, _ = sla.lapack.dpotrs(chol, rhs, lower=False)
         d_frame = -np.swapaxes(l_inv, 1, 2) @ (m_g + m @ d_struct).reshape(-1, fs, 1)
         return np.concatenate([d_frame.ravel(), d_struct])
 
@@ -295,6 +321,14 @@ def levenberg_marquardt(problem: Problem, state: State, max_iterations: int = 10
     gain ratio rho (actual over predicted decrease), so it settles where the model holds
     instead of cycling down by 3 and back up by rejected steps.
     """
+    try:
+        return _levenberg_marquardt(problem, state, max_iterations, tolerance, resume)
+    finally:
+        problem.forget()  # the caller owns the states now
+
+
+def _levenberg_marquardt(problem: Problem, state: State, max_iterations: int, tolerance: float,
+                         resume: Solution | None) -> Solution:
     if resume is not None and resume.ne is not None:
         state, cost, damping, nu, ne = resume.state, resume.cost, resume.damping, resume.nu, resume.ne
     else:
