@@ -17,7 +17,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..result import Result
+from ..result import SCALE_GAUGE, Result
 
 # Rounds of moving to the best neighbour: each costs one closed form and one short adjustment
 # per link and per joint.
@@ -76,3 +76,137 @@ def _scored(groups: list[list[Result]], score) -> list[float]:
     """The lowest cost of each group of starts (inf where empty), all scored in one batch."""
     costs = iter(score([r for results in groups for r in results]) if groups else [])
     return [min((next(costs) for _ in results), default=np.inf) for results in groups]
+
+
+# Joint refits (:func:`refit_choices`): answers closer than this in every joint angle (rad) are
+# one answer (two starts adjusted into one minimum), refitted once.
+SAME_ANSWER_RAD = 1e-3
+
+
+def joint_refit_starts(starts, answers: list[tuple[str, Result]]) -> list[Result]:
+    """Starts from finished fits with the links fitted through their joints fitted again, from
+    the fits' own poses of their parents.
+
+    A link with fewer than ``MIN_OWN_TRACKS`` tracks is fitted through its joint from its
+    parent's poses before any adjustment (:mod:`.initialize`, step 6), and those poses come from
+    the parent's rigid reconstruction alone, degrees off on a small link (bas-relief): from
+    them the joint fit can favour a wrong axis, and the adjustment keeps it (its few tracks fit
+    a wrong turn about as well), or hold a turning joint rigid. The adjusted fit's poses of the
+    parent are better (every track and the joints held them). So for every such link, each
+    answer is kept outside the subtree the link's joint moves, and the subtree is fitted again
+    through its joints, parents first (:func:`.initialize._fit_through_joints`, the parents'
+    poses held: they are the adjusted ones), with the answer's link labels.
+
+    starts: :class:`.initialize.MirrorStarts` of the sequence; answers: (name, adjusted Result) each
+    returns: the closed-form starts (Result each, "failed" with the reason where a refit
+    triangulated nothing), the first answer's first; method "joint refit of <link> (<name><label>)"
+    """
+    from .initialize import MIN_OWN_TRACKS, _fit_through_joints
+
+    tree = starts.tree
+    n_frames, n_links = len(starts.frames), len(tree)
+    counts = np.bincount(starts.track_link[starts.track_link >= 0], minlength=n_links)
+    sparse = [i for i in tree.joints if counts[i] < MIN_OWN_TRACKS]
+    moves = tree.moved_by()  # (L, L): moves[l, j] joint j moves link l
+    index = {t: k for k, t in enumerate(starts.track_ids)}
+    out = []
+    for name, answer in answers:
+        if not answer.ok or not sparse:
+            continue
+        rows = np.searchsorted(starts.frames, answer.frames)
+        solved = np.zeros(n_frames, bool)
+        solved[rows] = True
+        rot, trans = np.full((n_frames, 3, 3), np.nan), np.full((n_frames, 3), np.nan)
+        angles = np.full((n_frames, n_links), np.nan)
+        rot[rows], trans[rows], angles[rows] = answer.base_rotation, answer.base_translation, answer.angles
+        # the answer's labels where it kept a point (it may have moved a wrongly labelled track)
+        track_link = starts.track_link.copy()
+        xyz_all = np.full((len(starts.track_ids), 3), np.nan)
+        mine = np.array([index[t] for t in answer.point_tracks], dtype=np.int64)
+        track_link[mine], xyz_all[mine] = answer.point_links, answer.points
+        for i in sparse:
+            known = ~moves[:, i]
+            xyz = np.where(known[np.maximum(track_link, 0)][:, None] & (track_link >= 0)[:, None], xyz_all, np.nan)
+            refit_angles = np.where(known[None, :], angles, np.nan)
+            refit_angles[:, 0] = 0.0
+            reasons = [r if known[k] else None for k, r in enumerate(answer.joint_reason)]
+            outcomes = _fit_through_joints(
+                tree, known, reasons, rot, trans, refit_angles, np.where(known[:, None], answer.joint_axis, np.nan),
+                np.where(known[:, None], answer.joint_point, np.nan), xyz, solved, starts.ref, starts.fit_rays,
+                track_link, starts.pixel_scale, starts.noise, REFIT_ADJUSTS, {})
+            out += [_refit_result(starts, f"joint refit of {tree.names[i]} ({name}"
+                                          f"{label})", solved, track_link, outcome)
+                    for *outcome, label in outcomes]
+    return out
+
+
+# The refits hold the parents' poses (the adjusted ones) in the joint fits: the short
+# adjustments of the fits from unadjusted parents (initialize.JOINT_FIT_MODES) are not needed.
+REFIT_ADJUSTS = False
+
+
+def _refit_result(starts, name, solved, track_link, outcome) -> Result:
+    """One outcome of :func:`.initialize._fit_through_joints` as a start (a Result at median
+    depth 1)."""
+    rot, trans, angles, axes, points, xyz, ok, reasons = outcome
+    tree, ref_frame = starts.tree, int(starts.frames[starts.ref])
+    if not ok.any():
+        return Result.failure(tree, ref_frame, "no track could be triangulated")
+    rescale = 1.0 / np.median(xyz[ok, 2])
+    determined = np.isfinite(axes).all(axis=1)
+    return Result(
+        tree=tree, reference_frame=ref_frame, scale_gauge=SCALE_GAUGE,
+        joint_axis=axes, joint_point=np.where(determined[:, None], points * rescale, np.nan),
+        joint_reason=tuple(reasons), frames=starts.frames[solved], base_rotation=rot[solved],
+        base_translation=trans[solved] * rescale, angles=np.nan_to_num(angles)[solved],
+        point_tracks=tuple(t for t, k in zip(starts.track_ids, ok) if k), point_links=track_link[ok],
+        points=xyz[ok] * rescale, diagnostics={"method": name, "per_link_noise_px": starts.noise})
+
+
+def distinct_answers(answers: list[tuple[str, Result]], most: int) -> list[tuple[str, Result]]:
+    """At most ``most`` of the ``answers`` ((name, Result) each, best first), each differing from
+    every earlier one in some joint's angle by more than SAME_ANSWER_RAD (a wrong basin differs
+    by degrees) or in its frames."""
+    out = []
+    for name, answer in answers:
+        if not answer.ok:
+            continue
+        if all(len(answer.frames) != len(other.frames) or not np.allclose(
+                np.nan_to_num(answer.angles), np.nan_to_num(other.angles), atol=SAME_ANSWER_RAD, rtol=0.0)
+               for _, other in out):
+            out.append((name, answer))
+        if len(out) == most:
+            break
+    return out
+
+
+def refit_choices(starts, attempts: list, score, screened, most: int) -> list:
+    """The joint refits (:func:`joint_refit_starts`) of the best distinct answers worth a
+    full adjustment: those whose screened cost is below every answer's own (screened as a
+    start), at most ``most``, of distinct costs (two refits that screen to one cost reached one
+    minimum).
+
+    attempts: the bundle adjustment's [(name, Result or None, robust cost), ...]; score: the
+    screened costs of a list of starts (as ``search_mirrors`` takes it); screened: [(screened cost, start), ...] of a list of
+    starts, lowest first, the unusable ones left out (both from the bundle adjustment)
+    returns: the screened starts to adjust, [(cost, start), ...]
+    """
+    done = sorted((cost, k) for k, (_, result, cost) in enumerate(attempts) if result is not None)
+    sources = distinct_answers([attempts[k][:2] for _, k in done], most)
+    refits = [r for r in joint_refit_starts(starts, sources) if r.ok]
+    if not refits:
+        return []
+    own = min(score([answer for _, answer in sources]))
+    chosen = []
+    for cost, start in screened(refits):
+        if cost >= own * (1.0 - SAME_COST):
+            break
+        if all(abs(cost - other) > SAME_COST * other for other, _ in chosen):
+            chosen.append((cost, start))
+        if len(chosen) == most:
+            break
+    return chosen
+
+
+# Screened costs within this fraction of each other are one minimum.
+SAME_COST = 1e-3

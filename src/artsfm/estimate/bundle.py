@@ -36,6 +36,7 @@ from ..result import SCALE_GAUGE, Result
 from . import robust, track_labels
 from .bundle_model import Layout, State, depths, residuals
 from .bundle_solver import Observed, Problem, levenberg_marquardt
+from .basins import refit_choices
 from .grow import with_new_tracks
 from .initialize import MirrorStarts, initializations
 from .model_check import free_links_test
@@ -185,6 +186,10 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
         for _, start in screened(mirror.top_down_starts())[:options.adjusted_starts]:
             _run(*start, observations, options, attempts)
         _, name, result = _best(attempts)
+    # links fitted through their joints got them from unadjusted parents: again from the adjusted ones
+    for _, start in refit_choices(mirror, attempts, score, screened, options.adjusted_starts):
+        _run(*start, observations, options, attempts, _best_cost(attempts))
+    _, name, result = _best(attempts)
     result = _grow(result, observations, camera, tree, options)
     result.diagnostics["initialization"] = name
     result.diagnostics["initializations_tried"] = [n for n, r, _ in attempts if r is not None]

@@ -1,0 +1,123 @@
+"""Links fitted through their joints, fitted again from an adjusted answer's poses of their
+parents (artsfm.estimate.basins.joint_refit_starts, refit_choices; called by bundle.reconstruct_ba)."""
+
+from dataclasses import replace
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from artsfm.estimate import bundle
+from artsfm.estimate.basins import distinct_answers, joint_refit_starts, refit_choices
+from artsfm.estimate.crb import cramer_rao
+from artsfm.estimate.initialize import MirrorStarts, initializations
+from artsfm.evaluate import evaluate, rereference
+from artsfm.simulate import SceneConfig, simulate_scene
+
+SPARSE3 = SceneConfig(n_links=3, noise_px=1.0, points_per_link=(12, 3, 3))
+
+
+def _ratio(result, scene) -> float:
+    """Joint-angle RMSE over every joint and non-reference frame / the Cramer-Rao bound (a joint
+    the result holds rigid counts with angle 0)."""
+    ev = evaluate(result, scene.truth)
+    errors = []
+    for j in scene.tree.joints:
+        joint = ev.joint(scene.tree.names[j])
+        sign = -1.0 if joint.flipped else 1.0
+        angles = np.nan_to_num(result.angles[1:, j]) if joint.status == "ok" else np.zeros(len(result.angles) - 1)
+        errors.append(sign * angles - scene.truth.angles[1:, j])
+    bound = cramer_rao(scene.truth, scene.observations, scene.camera, scene.tree, 1.0)
+    return float(np.degrees(np.sqrt(np.mean(np.concatenate(errors) ** 2)))) / bound.angle_rmse_deg
+
+
+def _screening(scene):
+    """score and screened as the bundle adjustment gives them to refit_choices."""
+    obs, camera, tree = scene.observations, scene.camera, scene.tree
+
+    def prepared(inits):
+        return [bundle._usable_start(init.diagnostics.get("method", "x"), init, obs, camera, tree, []) for init in inits]
+
+    def score(inits):
+        return [np.inf if p is None else bundle._screen([p[1]], bundle.BundleOptions())[0]
+                for p in prepared(inits)]
+
+    def screened(inits):
+        usable = [p for p in prepared(inits) if p is not None]
+        return sorted(zip(bundle._screen([p[1] for p in usable], bundle.BundleOptions()), usable), key=lambda c: c[0])
+
+    return score, screened
+
+
+@pytest.fixture(scope="module")
+def wrong_basin():
+    """sparse3 seed 17 adjusted from a closed-form start of the second mirror images (the
+    links' rigid reconstructions, the sparse links fitted through their joints): joint 1 near
+    the truth, but joint 2 held rigid (its fit from the unadjusted poses of link1 did not beat
+    the link held rigid), at a robust cost 100 above the truth's; and the truth's answer."""
+    scene = simulate_scene(SPARSE3, seed=17)
+    starts = MirrorStarts(scene.observations, scene.camera, scene.tree)
+    init = next(r for r in initializations(scene.observations, scene.camera, scene.tree, starts=starts)
+                if r.diagnostics["method"] == "closed-form, rigid links (mirror images 2 of 2), link1 joint fit 3")
+    wrong, wrong_cost = bundle.adjust(init, scene.observations, scene.camera, scene.tree)
+    truth = replace(rereference(scene.truth, 0), diagnostics={"per_link_noise_px": starts.noise})
+    right, right_cost = bundle.adjust(truth, scene.observations, scene.camera, scene.tree)
+    return scene, starts, wrong, wrong_cost, right, right_cost
+
+
+def test_the_case_is_a_wrong_basin(wrong_basin):
+    scene, _, wrong, wrong_cost, right, right_cost = wrong_basin
+    assert wrong.ok and right.ok
+    assert wrong.joint_reason[2] is not None and right.joint_reason[2] is None  # held rigid, turning 40 deg
+    assert _ratio(wrong, scene) > 2.5 and _ratio(right, scene) < 2.0  # (3.1: the rigid joint turns 40 deg)
+    assert wrong_cost > 1.1 * right_cost
+
+
+def test_a_refit_from_the_wrong_basin_reaches_the_truths(wrong_basin):
+    scene, starts, wrong, wrong_cost, _, right_cost = wrong_basin
+    refits = joint_refit_starts(starts, [("wrong", wrong)])
+    # one subtree per sparse link: link1 (with link2 below it) and link2 alone
+    labels = {r.diagnostics["method"].split(" (")[0] for r in refits}
+    assert labels == {"joint refit of link1", "joint refit of link2"}
+    # outside the refitted subtree every refit keeps the answer: link2's refits keep joint 1
+    for r in refits:
+        if r.diagnostics["method"].startswith("joint refit of link2"):
+            np.testing.assert_allclose(r.joint_axis[1], wrong.joint_axis[1])
+    score, screened = _screening(scene)
+    chosen = refit_choices(starts, [("wrong", wrong, wrong_cost)], score, screened, 2)
+    assert chosen, "no refit screened below the answer"
+    result, cost = bundle._adjust(chosen[0][1][1], scene.observations, bundle.BundleOptions())
+    # (377 against the truth's 354 and the answer's 456: the angles are the truth's, within 1.6x
+    # the bound; what is left is elsewhere, e.g. the outliers the robust rounds chose)
+    assert cost < 0.9 * wrong_cost and cost < 1.1 * right_cost
+    assert _ratio(result, scene) < 2.0
+
+
+def test_no_refit_of_an_answer_in_the_truths_basin_is_adjusted():
+    scene = simulate_scene(SPARSE3, seed=0)
+    starts = MirrorStarts(scene.observations, scene.camera, scene.tree)
+    truth = replace(rereference(scene.truth, 0), diagnostics={"per_link_noise_px": starts.noise})
+    right, cost = bundle.adjust(truth, scene.observations, scene.camera, scene.tree)
+    score, screened = _screening(scene)
+    # the same answer twice is refitted once
+    assert len(distinct_answers([("a", right), ("b", right)], 2)) == 1
+    assert refit_choices(starts, [("a", right, cost), ("b", right, cost)], score, screened, 2) == []
+
+
+def test_distinct_answers_differ_in_some_angle():
+    def answer(shift):
+        return SimpleNamespace(ok=True, frames=np.arange(4), angles=np.full((4, 3), shift))
+
+    got = distinct_answers([("a", answer(0.0)), ("b", answer(1e-4)), ("c", answer(0.1)), ("d", answer(0.2))], 2)
+    assert [name for name, _ in got] == ["a", "c"]
+
+
+def test_reconstruct_ba_refits_the_sparse_links():
+    # seed 17: every start ended in a wrong basin (8.65x the bound, or joint 2 held rigid at a
+    # cost 100 above the truth's); the refit of link2 from the latter reaches the truth's
+    scene = simulate_scene(SPARSE3, seed=17)
+    result = bundle.reconstruct_ba(scene.observations, scene.camera, scene.tree)
+    assert result.ok, result.message
+    assert result.diagnostics["initialization"].startswith("joint refit of")
+    assert all(reason is None for reason in result.joint_reason)
+    assert _ratio(result, scene) < 2.5
