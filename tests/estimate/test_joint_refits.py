@@ -79,9 +79,10 @@ def test_a_refit_from_the_wrong_basin_reaches_the_truths(wrong_basin):
     # one subtree per sparse link: link1 (with link2 below it) and link2 alone
     labels = {r.diagnostics["method"].split(" (")[0] for r in refits}
     assert labels == {"joint refit of link1", "joint refit of link2"}
-    # outside the refitted subtree every refit keeps the answer: link2's refits keep joint 1
+    # outside the refitted subtree the refits with the parents held keep the answer: link2's
+    # keep joint 1 (the other mode adjusts it with link2)
     for r in refits:
-        if r.diagnostics["method"].startswith("joint refit of link2"):
+        if r.diagnostics["method"].startswith("joint refit of link2") and "parents fixed" in r.diagnostics["method"]:
             np.testing.assert_allclose(r.joint_axis[1], wrong.joint_axis[1])
     score, screened = _screening(scene)
     chosen = refit_choices(starts, [("wrong", wrong, wrong_cost)], score, screened, 2)

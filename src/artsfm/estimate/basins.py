@@ -94,8 +94,8 @@ def joint_refit_starts(starts, answers: list[tuple[str, Result]]) -> list[Result
     a wrong turn about as well), or hold a turning joint rigid. The adjusted fit's poses of the
     parent are better (every track and the joints held them). So for every such link, each
     answer is kept outside the subtree the link's joint moves, and the subtree is fitted again
-    through its joints, parents first (:func:`.initialize._fit_through_joints`, the parents'
-    poses held: they are the adjusted ones), with the answer's link labels.
+    through its joints, parents first (:func:`.initialize._fit_through_joints`, in the modes
+    REFIT_MODES), with the answer's link labels.
 
     starts: :class:`.initialize.MirrorStarts` of the sequence; answers: (name, adjusted Result) each
     returns: the closed-form starts (Result each, "failed" with the reason where a refit
@@ -130,19 +130,21 @@ def joint_refit_starts(starts, answers: list[tuple[str, Result]]) -> list[Result
             refit_angles = np.where(known[None, :], angles, np.nan)
             refit_angles[:, 0] = 0.0
             reasons = [r if known[k] else None for k, r in enumerate(answer.joint_reason)]
-            outcomes = _fit_through_joints(
+            fits = {}  # the modes share the fits from identical parent poses
+            outcomes = [outcome for adjust in REFIT_MODES for outcome in _fit_through_joints(
                 tree, known, reasons, rot, trans, refit_angles, np.where(known[:, None], answer.joint_axis, np.nan),
                 np.where(known[:, None], answer.joint_point, np.nan), xyz, solved, starts.ref, starts.fit_rays,
-                track_link, starts.pixel_scale, starts.noise, REFIT_ADJUSTS, {})
+                track_link, starts.pixel_scale, starts.noise, adjust, fits)]
             out += [_refit_result(starts, f"joint refit of {tree.names[i]} ({name}"
                                           f"{label})", solved, track_link, outcome)
                     for *outcome, label in outcomes]
     return out
 
 
-# The refits hold the parents' poses (the adjusted ones) in the joint fits: the short
-# adjustments of the fits from unadjusted parents (initialize.JOINT_FIT_MODES) are not needed.
-REFIT_ADJUSTS = False
+# The joint fits' modes of the refits (as initialize.JOINT_FIT_MODES): the parents' poses held
+# (they are the adjusted ones), and each candidate adjusted with the links fitted before it
+# (a link of a chain below a sparse link needs its parent's angles moved with it).
+REFIT_MODES = (False, True)
 
 
 def _refit_result(starts, name, solved, track_link, outcome) -> Result:
