@@ -9,6 +9,13 @@ once the joints hold the links together. So from the best of the greedy choices,
 one link, or of all links below one joint, is flipped at a time, each such start is ranked by
 the short adjustment that ranks all starts (``score``, given a round's starts together so that
 it can stop the poor ones early), and the search moves to the best one while the cost drops.
+
+Links with too few tracks for a motion of their own are fitted through their joints from their
+parents' poses (:mod:`.sparse_links`), which before any adjustment come from the parents' rigid
+reconstructions alone, degrees off on a small base: the fit can then favour a wrong axis, or hold
+a turning joint rigid, and the adjustment keeps it. Once adjusted, the parents' poses are better,
+so those links are fitted again from the answers (:func:`joint_refit_starts`), and the refits
+whose short adjustment ends below the answers' own are adjusted in full (:func:`refit_choices`).
 """
 
 from __future__ import annotations
