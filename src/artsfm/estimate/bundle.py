@@ -41,6 +41,7 @@ from ..result import SCALE_GAUGE, Result
 from . import robust, track_labels
 from .bundle_model import Layout, State, depths, residuals
 from .bundle_solver import Observed, Problem, levenberg_marquardt
+from .basins import refit_choices
 from .grow import with_new_tracks
 from .initialize import MirrorStarts, initializations
 from .keyframes import in_frames, interpolated, select_keyframes
@@ -192,7 +193,10 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
         # each runs to its end, the cost of a wrong basin being no measure to leave one by
         for _, start in screened(mirror.top_down_starts())[:options.adjusted_starts]:
             _run(*start, observations, options, attempts, fits=fits)
-        name, result = _accepted(attempts, fits)
+    # links fitted through their joints got them from unadjusted parents: again from the adjusted ones
+    for _, start in refit_choices(mirror, attempts, score, screened, options.adjusted_starts):
+        _run(*start, observations, options, attempts, _best_cost(attempts), fits)
+    name, result = _accepted(attempts, fits)
     result = _grow(result, observations, camera, tree, options)
     result.diagnostics["initialization"] = name
     result.diagnostics["initializations_tried"] = [n for n, r, _ in attempts if r is not None]
