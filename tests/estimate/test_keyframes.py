@@ -13,6 +13,7 @@ from artsfm.estimate.keyframes import in_frames, interpolated, select_keyframes
 from artsfm.evaluate import evaluate
 from artsfm.geometry import so3
 from artsfm.model import KinematicTree
+from artsfm.observations import Observations
 from artsfm.result import SCALE_GAUGE, Result
 from artsfm.simulate import SceneConfig, simulate_scene
 
@@ -93,3 +94,16 @@ def test_a_long_sequence_solved_on_keyframes_reaches_the_all_frame_minimum(seed)
     shift = np.abs(keyed.angles[:, 1:] - whole.angles[:, 1:])[moving] / keyed.angles_std[:, 1:][moving]
     assert shift.max() < 0.05
     assert evaluate(keyed, sc.truth).angle_rmse_deg < 3 * np.sqrt(np.mean(keyed.angles_std[:, 1:][moving] ** 2)) * 180 / np.pi
+
+
+def test_where_the_keyframes_alone_have_no_solution_every_frame_is_solved_from_the_start():
+    sc = simulate_scene(SceneConfig(n_links=3, n_frames=30, noise_px=1.0), 3)
+    obs = sc.observations
+    keys = obs.frames[select_keyframes(obs.frames, 0, 10)][1:]
+    # the keyframes but the reference see two tracks each: on them alone there is nothing to solve
+    first_two = np.isin(obs.track, [0, 1])
+    keep = ~np.isin(obs.frame, keys) | first_two
+    blind = Observations(obs.frame[keep], obs.track[keep], obs.uv[keep], obs.track_ids, obs.track_links)
+    result = reconstruct_ba(blind, sc.camera, sc.tree, options=BundleOptions(keyframes=10))
+    assert result.ok and "keyframes" not in result.diagnostics
+    assert set(result.frames) == set(obs.frames) - set(keys)

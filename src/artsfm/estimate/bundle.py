@@ -3,12 +3,14 @@
 1. Initial values in closed form over all frames (:mod:`.initialize`): the mirror-image
    hypotheses of the links' rigid reconstructions, those the local search over them finds
    (:mod:`.basins`) and the two-view start each get a short robust adjustment (on at most
-   SCREEN_FRAMES frames), the best two a full one; the paper's method (:mod:`.paper`) is the start
-   tried where none of them lands near the tracks. The lowest robust cost wins. A later start
-   whose first robust run leaves it far above the best one is left there. Where the winner
-   fails the test against free links (:mod:`.model_check`), the top-down starts, which take
-   the children's motions from their joints rather than from their own rigid fits, are
-   screened and adjusted too.
+   SCREEN_FRAMES frames and SCREEN_TRACKS tracks per link), the best two a full one; the
+   paper's method (:mod:`.paper`) is the start tried where none of them lands near the tracks.
+   A later start whose first robust run leaves it far above the best one is left there. Where
+   the cheapest fails the test against free links (:mod:`.model_check`), the top-down starts,
+   which take the children's motions from their joints rather than from their own rigid fits,
+   are screened and adjusted too; links with too few tracks for a motion of their own are
+   fitted again through their joints from the adjusted parents (:func:`.basins.refit_choices`).
+   The lowest robust cost among the fits the test accepts wins (else the lowest).
 2. Robust refinement: Levenberg-Marquardt on the reprojection error in pixels with a Cauchy loss
    whose scale, the noise of the inliers (:func:`.robust.inlier_scale`), shrinks round by round;
    after each round every track is scored on every link (:mod:`.track_labels`): wrong labels
@@ -209,7 +211,8 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
 def _from_keyframes(observations: Observations, camera: Camera, tree: KinematicTree, reference_frame: int | None,
                     options: BundleOptions) -> Result | None:
     """The solution on ``options.keyframes`` keyframes (:func:`reconstruct_ba` on them), carried
-    to every frame and adjusted over all of them; None where the keyframes have no solution.
+    to every frame and adjusted over all of them; None where the keyframes have no solution or
+    its adjustment over all frames breaks down.
 
     The keyframes' decisions on the tracks (links, tracks no link explains, points whose depth
     is not observed) stand: the adjustment over all frames re-weights and rejects observations,
@@ -227,7 +230,10 @@ def _from_keyframes(observations: Observations, camera: Camera, tree: KinematicT
     index = {t: i for i, t in enumerate(observations.track_ids)}
     labels[[index[t] for t in keyed.point_tracks]] = keyed.point_links
     start = _prepare(interpolated(keyed, frames), observations, camera, tree, labels)
-    result, _, _ = _adjust(start, observations, options, relabel=False)
+    try:
+        result, _, _ = _adjust(start, observations, options, relabel=False)
+    except (ValueError, np.linalg.LinAlgError):
+        return None  # as a start that breaks down (:func:`_run`)
     d, k = result.diagnostics, keyed.diagnostics
     for key in ("outlier_tracks", "depth_not_observable", "relabelled_tracks"):
         d[key] = k[key] + [t for t in d[key] if t not in k[key]]
