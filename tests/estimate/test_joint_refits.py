@@ -7,10 +7,11 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from artsfm.estimate import bundle
+from artsfm.estimate import basins, bundle
 from artsfm.estimate.basins import distinct_answers, joint_refit_starts, refit_choices
 from artsfm.estimate.crb import cramer_rao
 from artsfm.estimate.initialize import MirrorStarts, initializations
+from artsfm.estimate.sparse_links import turn_threshold
 from artsfm.evaluate import evaluate, rereference
 from artsfm.simulate import SceneConfig, simulate_scene
 
@@ -36,7 +37,8 @@ def _screening(scene):
     obs, camera, tree = scene.observations, scene.camera, scene.tree
 
     def prepared(inits):
-        return [bundle._usable_start(init.diagnostics.get("method", "x"), init, obs, camera, tree, []) for init in inits]
+        return [bundle._usable_start(init.diagnostics.get("method", "x"), init, obs, camera, tree, [])
+                for init in inits]
 
     def score(inits):
         return [np.inf if p is None else bundle._screen([p[1]], bundle.BundleOptions())[0]
@@ -122,3 +124,23 @@ def test_reconstruct_ba_refits_the_sparse_links():
     assert result.diagnostics["initialization"].startswith("joint refit of")
     assert all(reason is None for reason in result.joint_reason)
     assert _ratio(result, scene) < 2.5
+
+
+def test_a_refit_that_turns_a_joint_held_rigid_must_beat_its_turn_threshold(monkeypatch):
+    # the answer to beat holds joint 2 rigid; a refit that turns it has 4 + 19 more numbers to
+    # fit the noise with, so it must screen below the answer by the turn threshold
+    answer = SimpleNamespace(ok=True, frames=np.arange(20), angles=np.zeros((20, 3)), joint_reason=(None, None, "held"))
+    turning = SimpleNamespace(ok=True, joint_reason=(None, None, None))
+    rigid = SimpleNamespace(ok=True, joint_reason=(None, None, "held"))
+    monkeypatch.setattr(basins, "joint_refit_starts", lambda starts, sources: [turning, rigid])
+    threshold = turn_threshold(19, 1.0)
+
+    def choose(turning_cost):
+        ranked = sorted([(turning_cost, ("turning", SimpleNamespace(init=turning))),
+                         (690.0, ("rigid", SimpleNamespace(init=rigid)))], key=lambda c: c[0])
+        chosen = refit_choices(SimpleNamespace(noise=1.0), [("answer", answer, 700.0)], lambda inits: [700.0],
+                               lambda inits: ranked, 2)
+        return [start[0] for _, start in chosen]
+
+    assert choose(700.0 - 0.5 * threshold) == ["rigid"]
+    assert choose(700.0 - 2.0 * threshold) == ["turning", "rigid"]

@@ -191,25 +191,35 @@ def distinct_answers(answers: list[tuple[str, Result]], most: int) -> list[tuple
 
 def refit_choices(starts, attempts: list, score, screened, most: int) -> list:
     """The joint refits (:func:`joint_refit_starts`) of the best distinct answers worth a
-    full adjustment: those whose screened cost is below every answer's own (screened as a
-    start), at most ``most``, of distinct costs (two refits that screen to one cost reached one
-    minimum).
+    full adjustment: those whose screened cost is below that of the answer of lowest robust
+    cost (the one the adjustment returns, screened as a start), at most ``most``, of distinct
+    costs (two refits that screen to one cost reached one minimum). A refit that turns a joint
+    that answer holds rigid must beat it by the joint's turn threshold
+    (:func:`.sparse_links.turn_threshold`, over the frames): the turn has 4 + one angle per
+    frame more to fit the noise with (and the costs are compared as they are, in the end).
 
     attempts: the bundle adjustment's [(name, Result or None, robust cost), ...]; score: the
-    screened costs of a list of starts (as ``search_mirrors`` takes it); screened: [(screened cost, start), ...] of a list of
-    starts, lowest first, the unusable ones left out (both from the bundle adjustment)
+    screened costs of a list of starts (as ``search_mirrors`` takes it); screened: [(screened
+    cost, start), ...] of a list of starts, lowest first, the unusable ones left out (both from
+    the bundle adjustment; a start is (name, its prepared start with the Result as ``init``))
     returns: the screened starts to adjust, [(cost, start), ...]
     """
+    from .sparse_links import turn_threshold
+
     done = sorted((cost, k) for k, (_, result, cost) in enumerate(attempts) if result is not None)
     sources = distinct_answers([attempts[k][:2] for _, k in done], most)
     refits = [r for r in joint_refit_starts(starts, sources) if r.ok]
     if not refits:
         return []
-    own = min(score([answer for _, answer in sources]))
+    best = sources[0][1]
+    own = score([best])[0]
+    held = np.array([reason is not None for reason in best.joint_reason])
+    threshold = turn_threshold(len(best.frames) - 1, starts.noise)
     chosen = []
     for cost, start in screened(refits):
-        if cost >= own * (1.0 - SAME_COST):
-            break
+        turned = held & np.array([reason is None for reason in start[1].init.joint_reason])
+        if cost + threshold * turned[1:].sum() >= own * (1.0 - SAME_COST):
+            continue
         if all(abs(cost - other) > SAME_COST * other for other, _ in chosen):
             chosen.append((cost, start))
         if len(chosen) == most:
