@@ -445,6 +445,9 @@ def _closed_form(name, motions, tree, frames, ref, rays, track_link, track_ids, 
         if not ok.any():
             results.append(Result.failure(tree, ref_frame, "no track could be triangulated"))
             continue
+        if not np.median(xyz[ok, 2]) > 0:  # a joint fit that put the child's points at the camera
+            results.append(Result.failure(tree, ref_frame, "the joint fits put the points at or behind the camera"))
+            continue
         rescale = 1.0 / np.median(xyz[ok, 2])
         angles = np.nan_to_num(angles)
         determined = np.isfinite(axes).all(axis=1)
