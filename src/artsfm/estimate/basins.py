@@ -24,7 +24,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..result import SCALE_GAUGE, Result
+from ..result import Result
 
 # Rounds of moving to the best neighbour: each costs one closed form and one short adjustment
 # per link and per joint.
@@ -157,19 +157,10 @@ REFIT_MODES = (False, True)
 def _refit_result(starts, name, solved, track_link, outcome) -> Result:
     """One outcome of :func:`.initialize._fit_through_joints` as a start (a Result at median
     depth 1)."""
-    rot, trans, angles, axes, points, xyz, ok, reasons = outcome
-    tree, ref_frame = starts.tree, int(starts.frames[starts.ref])
-    if not ok.any():
-        return Result.failure(tree, ref_frame, "no track could be triangulated")
-    rescale = 1.0 / np.median(xyz[ok, 2])
-    determined = np.isfinite(axes).all(axis=1)
-    return Result(
-        tree=tree, reference_frame=ref_frame, scale_gauge=SCALE_GAUGE,
-        joint_axis=axes, joint_point=np.where(determined[:, None], points * rescale, np.nan),
-        joint_reason=tuple(reasons), frames=starts.frames[solved], base_rotation=rot[solved],
-        base_translation=trans[solved] * rescale, angles=np.nan_to_num(angles)[solved],
-        point_tracks=tuple(t for t, k in zip(starts.track_ids, ok) if k), point_links=track_link[ok],
-        points=xyz[ok] * rescale, diagnostics={"method": name, "per_link_noise_px": starts.noise})
+    from .initialize import fitted_start
+
+    return fitted_start(starts.tree, int(starts.frames[starts.ref]), starts.frames, solved, starts.track_ids,
+                        track_link, *outcome, {"method": name, "per_link_noise_px": starts.noise})
 
 
 def distinct_answers(answers: list[tuple[str, Result]], most: int) -> list[tuple[str, Result]]:

@@ -440,31 +440,35 @@ def _closed_form(name, motions, tree, frames, ref, rays, track_link, track_ids, 
         outcomes = [outcome for adjust in JOINT_FIT_MODES
                     for outcome in _fit_through_joints(tree, known, reasons, rot, trans, angles, axes, points, xyz,
                                                        solved, ref, rays, track_link, pixel_scale, noise, adjust, fits)]
-    results = []
-    for rot, trans, angles, axes, points, xyz, ok, reasons, label in outcomes:
-        if not ok.any():
-            results.append(Result.failure(tree, ref_frame, "no track could be triangulated"))
-            continue
-        if not np.median(xyz[ok, 2]) > 0:  # a joint fit that put the child's points at the camera
-            results.append(Result.failure(tree, ref_frame, "the joint fits put the points at or behind the camera"))
-            continue
-        rescale = 1.0 / np.median(xyz[ok, 2])
-        angles = np.nan_to_num(angles)
-        determined = np.isfinite(axes).all(axis=1)
-        results.append(Result(
-            tree=tree, reference_frame=ref_frame, scale_gauge=SCALE_GAUGE,
-            joint_axis=axes, joint_point=np.where(determined[:, None], points * rescale, np.nan),
-            joint_reason=tuple(reasons),
-            frames=frames[solved], base_rotation=rot[solved], base_translation=trans[solved] * rescale,
-            angles=angles[solved], point_tracks=tuple(t for t, k in zip(track_ids, ok) if k),
-            point_links=track_link[ok], points=xyz[ok] * rescale,
-            diagnostics={"method": name + label, "per_link_noise_px": noise,
-                         "guessed_angles": int(guessed_angle.sum()),
-                         "joint_fits": [tree.names[i] for i in tree.joints if not known[i]],
-                         "failed_frames": [{"frame": int(frames[f]), "reason": "a link's motion is not known"}
-                                           for f in np.nonzero(~solved)[0]]},
-        ))
-    return results
+    diagnostics = {"per_link_noise_px": noise, "guessed_angles": int(guessed_angle.sum()),
+                   "joint_fits": [tree.names[i] for i in tree.joints if not known[i]],
+                   "failed_frames": [{"frame": int(frames[f]), "reason": "a link's motion is not known"}
+                                     for f in np.nonzero(~solved)[0]]}
+    return [fitted_start(tree, ref_frame, frames, solved, track_ids, track_link, *outcome[:-1],
+                         dict(diagnostics, method=name + outcome[-1])) for outcome in outcomes]
+
+
+def fitted_start(tree, ref_frame: int, frames, solved, track_ids, track_link, rot, trans, angles, axes, points, xyz,
+                 ok, reasons, diagnostics: dict) -> Result:
+    """A start (Result) from the closed form's or a joint fit's values over all frames (F,)
+    ``frames``: rot (F, 3, 3), trans (F, 3), angles (F, L) of the ``solved`` frames, joint
+    lines axes, points (L, 3) (NaN axis: undetermined, with ``reasons``), the points xyz (P, 3)
+    of the tracks ``ok`` (P,), all rescaled to median point depth 1; a failure where no point
+    is triangulated or their median depth is not in front of the camera (a joint fit that put
+    a child's points at the camera)."""
+    if not ok.any():
+        return Result.failure(tree, ref_frame, "no track could be triangulated")
+    if not np.median(xyz[ok, 2]) > 0:
+        return Result.failure(tree, ref_frame, "the fits put the points at or behind the camera")
+    rescale = 1.0 / np.median(xyz[ok, 2])
+    determined = np.isfinite(axes).all(axis=1)
+    return Result(
+        tree=tree, reference_frame=ref_frame, scale_gauge=SCALE_GAUGE,
+        joint_axis=axes, joint_point=np.where(determined[:, None], points * rescale, np.nan),
+        joint_reason=tuple(reasons), frames=frames[solved], base_rotation=rot[solved],
+        base_translation=trans[solved] * rescale, angles=np.nan_to_num(angles)[solved],
+        point_tracks=tuple(t for t, k in zip(track_ids, ok) if k), point_links=track_link[ok],
+        points=xyz[ok] * rescale, diagnostics=diagnostics)
 
 
 def _fit_through_joints(tree, known, reasons, rot, trans, angles, axes, points, xyz, solved, ref, rays, track_link,
