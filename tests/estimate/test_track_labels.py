@@ -60,13 +60,13 @@ def _one_link_problem(rng, n_frames=5, n_tracks=4):
 
 def test_point_jacobian_matches_central_differences():
     poses, xyz, x, whiten = _one_link_problem(np.random.default_rng(11))
-    _, jac = track_labels._project(poses, xyz, x, whiten)
+    _, jac = track_labels.point_residuals(poses, xyz, x, whiten)
     h = 1e-6
     for k in range(3):
         step = np.zeros(3)
         step[k] = h
-        plus, _ = track_labels._project(poses, xyz + step, x, whiten)
-        minus, _ = track_labels._project(poses, xyz - step, x, whiten)
+        plus, _ = track_labels.point_residuals(poses, xyz + step, x, whiten)
+        minus, _ = track_labels.point_residuals(poses, xyz - step, x, whiten)
         np.testing.assert_allclose(jac[..., k], (plus - minus) / (2 * h), rtol=1e-6, atol=1e-6)
 
 
@@ -75,7 +75,7 @@ def test_median_over_frames_is_the_nanmedian(n_frames, n_tracks, seed):
     rng = np.random.default_rng(seed)
     values = rng.normal(size=(n_frames, n_tracks))
     ok = rng.random((n_frames, n_tracks)) < 0.6
-    got = track_labels._median_over_frames(values, ok)
+    got = track_labels.median_over_frames(values, ok)
     with np.errstate(all="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         want = np.nanmedian(np.where(ok, values, np.nan), axis=0)

@@ -101,14 +101,14 @@ def joint_refit_starts(starts, answers: list[tuple[str, Result]]) -> list[Result
     a wrong turn about as well), or hold a turning joint rigid. The adjusted fit's poses of the
     parent are better (every track and the joints held them). So for every such link, each
     answer is kept outside the subtree the link's joint moves, and the subtree is fitted again
-    through its joints, parents first (:func:`.initialize._fit_through_joints`, in the modes
+    through its joints, parents first (:func:`.initialize.fit_through_joints`, in the modes
     REFIT_MODES), with the answer's link labels.
 
     starts: :class:`.initialize.MirrorStarts` of the sequence; answers: (name, adjusted Result) each
     returns: the closed-form starts (Result each, "failed" with the reason where a refit
     triangulated nothing), the first answer's first; method "joint refit of <link> (<name><label>)"
     """
-    from .initialize import MIN_OWN_TRACKS, _fit_through_joints
+    from .initialize import MIN_OWN_TRACKS, fit_through_joints
 
     tree = starts.tree
     n_frames, n_links = len(starts.frames), len(tree)
@@ -138,7 +138,7 @@ def joint_refit_starts(starts, answers: list[tuple[str, Result]]) -> list[Result
             refit_angles[:, 0] = 0.0
             reasons = [r if known[k] else None for k, r in enumerate(answer.joint_reason)]
             fits = {}  # the modes share the fits from identical parent poses
-            outcomes = [outcome for adjust in REFIT_MODES for outcome in _fit_through_joints(
+            outcomes = [outcome for adjust in REFIT_MODES for outcome in fit_through_joints(
                 tree, known, reasons, rot, trans, refit_angles, np.where(known[:, None], answer.joint_axis, np.nan),
                 np.where(known[:, None], answer.joint_point, np.nan), xyz, solved, starts.ref, starts.fit_rays,
                 track_link, starts.pixel_scale, starts.noise, adjust, fits)]
@@ -155,7 +155,7 @@ REFIT_MODES = (False, True)
 
 
 def _refit_result(starts, name, solved, track_link, outcome) -> Result:
-    """One outcome of :func:`.initialize._fit_through_joints` as a start (a Result at median
+    """One outcome of :func:`.initialize.fit_through_joints` as a start (a Result at median
     depth 1)."""
     from .initialize import fitted_start
 

@@ -97,7 +97,7 @@ class _PointRows:
         return self._matrix
 
 
-def _frame_grams(frame, z, n_frames) -> np.ndarray:
+def frame_grams(frame, z, n_frames) -> np.ndarray:
     """(n_frames, K, K) ``z_f^T z_f`` of each frame's rows of z (n, r, K) (r rows per
     observation), ``frame`` (n,) sorted.
 
@@ -200,7 +200,7 @@ class Problem:
         rows[:, :, fs + nj] = r
         # frames and joints: one Gram matrix of [jf | jj | r] per frame holds a, the frame-joint
         # coupling, the frame gradient and (summed over frames) the joint block and gradient
-        grams = _frame_grams(obs.frame, rows[:, :, :fs + nj + 1], len(lay.free_frames))
+        grams = frame_grams(obs.frame, rows[:, :, :fs + nj + 1], len(lay.free_frames))
         free = grams[lay.free_frames]
         a, g_frame = free[:, :fs, :fs], free[:, :fs, -1]
         total = grams.sum(axis=0)

@@ -18,7 +18,7 @@ from ..camera import Camera
 from ..model import KinematicTree
 from ..observations import Observations
 from ..result import Result
-from .track_labels import _project, robust_points
+from .track_labels import point_residuals, robust_points
 from .triangulate import triangulate_tracks
 
 
@@ -58,7 +58,7 @@ def with_new_tracks(result: Result, observations: Observations, camera: Camera, 
         linear, _ = triangulate_tracks(rays[:, on], np.zeros(on.sum(), np.int64), poses[:, None])
         start = np.where(np.isfinite(linear), linear, 0.0)
         xyz = robust_points(poses, start, x[:, on], whiten[:, on], noise_px)
-        r, _ = _project(poses, xyz, x[:, on], whiten[:, on])
+        r, _ = point_residuals(poses, xyz, x[:, on], whiten[:, on])
         seen = np.isfinite(x[:, on, 0])
         error = np.linalg.norm(r, axis=-1)
         behind = seen & ~np.isfinite(error)

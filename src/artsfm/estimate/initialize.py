@@ -151,7 +151,7 @@ def _translations_and_joint_points(tree, rot, axes, angles, solved, ref, rays, t
     # components decay to nothing instead of to rounding noise)
     NULL_ITERATIONS, NULL_TOLERANCE = 30, 1e-14
 
-    from .bundle_solver import _frame_grams
+    from .bundle_solver import frame_grams
 
     n_frames = len(rot)
     joints = np.array([i for i in tree.joints if np.isfinite(axes[i]).all()], dtype=np.int64)
@@ -169,7 +169,7 @@ def _translations_and_joint_points(tree, rot, axes, angles, solved, ref, rays, t
     known = _known_links(tree, axes)
     seen = np.isfinite(rays[ref, :, 0])[None, :] & np.isfinite(rays[frames, :, 0]) & (track_link >= 0)[None, :]
     seen &= known[np.maximum(track_link, 0)][None, :]
-    k, track = np.nonzero(seen)  # by frame, as _frame_grams wants
+    k, track = np.nonzero(seen)  # by frame, as frame_grams wants
     link = track_link[track]
     # one row per observation: the epipolar constraint of its ray in the reference and in its frame
     a = so3.cross(np.einsum("nij,nj->ni", g[k, link, :3, :3], rays[ref, track]), rays[frames[k], track])
@@ -188,7 +188,7 @@ def _translations_and_joint_points(tree, rot, axes, angles, solved, ref, rays, t
         np.matmul(a[bounds[f]:bounds[f + 1]], m[f], out=row[bounds[f]:bounds[f + 1], 0, 3:])
     row[:, 0, 3:] *= np.repeat(tree.moved_by()[link][:, joints], 2, axis=1)
     # the normal matrix: each frame's 3 columns meet only themselves and the joints'
-    grams = _frame_grams(k, row, len(frames))  # (F', 3 + 2 K, 3 + 2 K)
+    grams = frame_grams(k, row, len(frames))  # (F', 3 + 2 K, 3 + 2 K)
     n3 = 3 * len(frames)
     d, e, c = grams[:, :3, :3], grams[:, :3, 3:], grams[:, 3:, 3:].sum(axis=0)
     # Only its null vector is wanted, the eigenvector of the smallest eigenvalue: by inverse
@@ -438,7 +438,7 @@ def _closed_form(name, motions, tree, frames, ref, rays, track_link, track_ids, 
     if not known.all():
         fits = {}  # the modes share the fits from identical parent poses
         outcomes = [outcome for adjust in JOINT_FIT_MODES
-                    for outcome in _fit_through_joints(tree, known, reasons, rot, trans, angles, axes, points, xyz,
+                    for outcome in fit_through_joints(tree, known, reasons, rot, trans, angles, axes, points, xyz,
                                                        solved, ref, rays, track_link, pixel_scale, noise, adjust, fits)]
     diagnostics = {"per_link_noise_px": noise, "guessed_angles": int(guessed_angle.sum()),
                    "joint_fits": [tree.names[i] for i in tree.joints if not known[i]],
@@ -471,7 +471,7 @@ def fitted_start(tree, ref_frame: int, frames, solved, track_ids, track_link, ro
         points=xyz[ok] * rescale, diagnostics=diagnostics)
 
 
-def _fit_through_joints(tree, known, reasons, rot, trans, angles, axes, points, xyz, solved, ref, rays, track_link,
+def fit_through_joints(tree, known, reasons, rot, trans, angles, axes, points, xyz, solved, ref, rays, track_link,
                         pixel_scale, noise, adjust: bool, fits: dict) -> list[tuple]:
     """Step 6: every link not ``known`` from its parent's poses, parents first.
 

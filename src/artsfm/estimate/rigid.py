@@ -23,7 +23,7 @@ from .bundle_solver import Observed, Problem, levenberg_marquardt
 from .factorization import affine_motions, consensus_inliers
 from .init import mean_rotation_axis
 from .robust import CHI_2DOF_999, RAYLEIGH_MEDIAN, inlier_scale
-from .track_labels import _median_over_frames, _project, robust_points
+from .track_labels import median_over_frames, point_residuals, robust_points
 from .triangulate import triangulate_tracks
 
 MIN_OBSERVATIONS = 12
@@ -151,7 +151,7 @@ def _fit_noise(fit, every, usable, pixel_scale) -> float:
     safe = np.where(solved[:, None, None], poses, np.eye(4))
     x = np.where(use[..., None], every[..., :2], np.nan)
     whiten = np.broadcast_to(pixel_scale * np.eye(2), x.shape[:2] + (2, 2))
-    r, _ = _project(safe, np.where(has_point[:, None], xyz, 0.0), x, whiten)
+    r, _ = point_residuals(safe, np.where(has_point[:, None], xyz, 0.0), x, whiten)
     n_res = 2 * int(use.sum())
     n_params = 6 * (int(use.any(axis=1).sum()) - 1) + 3 * int(use.any(axis=0).sum()) - 1
     if n_res <= n_params:
@@ -223,7 +223,7 @@ START_SHAPE_RATIO = 4.0
 def _truncated_cost(poses, xyz, x, whiten, limit):
     """(P,) sum over each track's observations x (F, P, 2) of min(|r|, limit)^2 (pixels) of its
     point xyz (P, 3) under the poses (F, 4, 4); an observation behind the camera costs the limit."""
-    r, _ = _project(poses, xyz, x, whiten)
+    r, _ = point_residuals(poses, xyz, x, whiten)
     error = np.linalg.norm(r, axis=-1)
     observed = np.isfinite(x[..., 0])
     return np.where(observed, np.minimum(np.nan_to_num(error, nan=limit), limit) ** 2, 0.0).sum(axis=0)
@@ -271,7 +271,7 @@ def _judge(fit, every, seen, pixel_scale, noise_px, inlier_px):
     whiten = np.broadcast_to(pixel_scale * np.eye(2), (n_frames, n_tracks, 2, 2))
     linear, _ = triangulate_tracks(every, np.zeros(n_tracks, np.int64), safe[:, None])
     xyz = robust_points(safe, np.nan_to_num(linear), x, whiten, noise_px)
-    r, _ = _project(safe, xyz, x, whiten)
+    r, _ = point_residuals(safe, xyz, x, whiten)
     error = np.where(np.isfinite(linear).all(axis=1)[None, :], np.linalg.norm(r, axis=-1), np.nan)
     cost = float(np.sum(np.where(seen, np.minimum(np.nan_to_num(error, nan=inlier_px), inlier_px) ** 2, 0.0)))
     return error, cost
@@ -290,7 +290,7 @@ def _wrong_tracks(error, noise_px) -> np.ndarray:
         return np.zeros(error.shape[1], bool)
     lengths = error[ok]
     sigma = max(noise_px, inlier_scale(np.column_stack([lengths, np.zeros_like(lengths)])))  # (n, 2): their lengths
-    median = _median_over_frames(np.where(ok, error, 0.0), ok)
+    median = median_over_frames(np.where(ok, error, 0.0), ok)
     return np.isfinite(median) & (median > TRACK_MEDIAN_RATIO * RAYLEIGH_MEDIAN * sigma)
 
 

@@ -75,7 +75,7 @@ def _point_jacobian(cam_from_link, w_rot, w_proj, scale):
     return jac
 
 
-def _project(cam_from_link, xyz, x, whiten, jacobian: bool = True):
+def point_residuals(cam_from_link, xyz, x, whiten, jacobian: bool = True):
     """Pixel residuals (F, P, 2) of points xyz (P, 3) of one link, carried by its poses
     cam_from_link (F, 4, 4), and (where ``jacobian``, else None) their Jacobians (F, P, 2, 3) by
     the point; NaN where unobserved or behind the camera. x: (F, P, 2) normalized observations;
@@ -88,7 +88,7 @@ def _project(cam_from_link, xyz, x, whiten, jacobian: bool = True):
     return r, _point_jacobian(cam_from_link, _rotated_whitening(cam_from_link, whiten), w_proj, inv)
 
 
-def _median_over_frames(values, ok):
+def median_over_frames(values, ok):
     """(P,) median over the frames of values (F, P) where ok (F, P), NaN where none: a sort
     with the missing last, which np.nanmedian does several times slower."""
     n = ok.sum(axis=0)
@@ -120,7 +120,7 @@ def robust_points(cam_from_link, xyz, x, whiten, scale: float, steps: int = _GAU
         r = np.einsum("fpij,fpj->fpi", whiten, proj - x)
         sq = np.einsum("fpi,fpi->fp", r, r)
         ok = np.isfinite(sq)
-        median = _median_over_frames(np.sqrt(np.where(ok, sq, 0.0)), ok)
+        median = median_over_frames(np.sqrt(np.where(ok, sq, 0.0)), ok)
         median = np.where(np.isfinite(median), median, scale * robust.RAYLEIGH_MEDIAN)
         track_scale = np.fmax(median / robust.RAYLEIGH_MEDIAN, scale)
         sw = np.where(ok, 1.0 / np.sqrt(1.0 + np.where(ok, sq, 0.0) / (robust.CAUCHY_C * track_scale) ** 2), 0.0)
@@ -149,7 +149,7 @@ def robust_points(cam_from_link, xyz, x, whiten, scale: float, steps: int = _GAU
 def _truncated(cam_from_link, xyz, x, whiten, scale):
     """Truncated cost (P,) and inlier count (P,) of points xyz (P, 3) of one link with poses
     (F, 4, 4); inf where a point has no image in a frame that observes it (behind the camera)."""
-    r, _ = _project(cam_from_link, xyz, x, whiten, jacobian=False)
+    r, _ = point_residuals(cam_from_link, xyz, x, whiten, jacobian=False)
     observed = np.isfinite(x[..., 0])
     sq = np.einsum("fpi,fpi->fp", r, r) / max(scale, robust.MIN_SCALE_PX) ** 2
     limit = robust.CHI_2DOF_999**2
