@@ -209,7 +209,8 @@ def test_the_cheapest_fit_the_free_links_test_accepts_is_chosen_else_the_cheapes
     attempts = [("wrong", _tested(1e-9), 10.0), ("left", None, "why"), ("right", _tested(0.2), 12.0),
                 ("dearer", _tested(0.5), 15.0)]
     assert bundle._accepted(attempts, {})[0] == "right"
-    # a test that cannot be made (links too sparsely tracked) rejects nothing
-    assert bundle._accepted([("sparse", _tested(None), 11.0)] + attempts, {})[0] == "sparse"
+    # a fit the test cannot be made on (links too sparsely tracked) is not taken for accepted
+    assert bundle._accepted([("untested", _tested(None), 11.0)] + attempts, {})[0] == "right"
+    assert bundle._accepted([("untested", _tested(None), 11.0), ("dearer", _tested(None), 12.0)], {})[0] == "untested"
     rejected = [("wrong", _tested(1e-9), 10.0), ("worse", _tested(1e-12), 9.0)]
     assert bundle._accepted(rejected, {})[0] == "worse"

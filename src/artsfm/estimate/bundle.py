@@ -336,11 +336,14 @@ def _accepted(attempts, fits: dict) -> tuple[str, Result]:
     a fit in the right basin that keeps a wrongly labelled track its short adjustment did not
     move pays for it (outliers seed 10: robust cost 5789 against 5216, the test's p-value 0.16
     against 6e-10, RMSE 0.65 against 2.85 times the bound). The test's verdict on the joints
-    ranks first."""
+    ranks first; a fit it cannot test (a link with too few tracks to fit alone) is not taken
+    for accepted (chain8 seed 51: a top-down fit that left a link too few tracks, robust cost
+    5730 against 2525 and RMSE 15.4 against 2.0 times the bound, won as untested)."""
     done = sorted(((cost, k) for k, (_, result, cost) in enumerate(attempts) if result is not None))
     for _, k in done:
         name, result, _ = attempts[k]
-        if not _wrong_basin(_checked(result, fits.get(id(result)))):
+        p_value = _checked(result, fits.get(id(result))).diagnostics["free_links_test"]["p_value"]
+        if p_value is not None and p_value >= FREE_LINKS_P:
             return name, result
     name, result, _ = attempts[done[0][1]]
     return name, result
