@@ -187,9 +187,8 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
         why = "; ".join(f"{name}: {why}" for name, _, why in attempts)
         ref_frame = observations.frames[0] if reference_frame is None else reference_frame
         return Result.failure(tree, ref_frame, f"no initialization: {why}", {"method": "ba"})
-    _, name, result = _best(attempts)
-    result = _checked(result, fits[id(result)])
-    if _wrong_basin(result):
+    _, _, cheapest = _best(attempts)
+    if _wrong_basin(_checked(cheapest, fits[id(cheapest)])):
         # the joints hold the links where their tracks do not agree: the links' own motions
         # misled every start, so children are fitted through their joints instead (dearer);
         # each runs to its end, the cost of a wrong basin being no measure to leave one by
@@ -342,7 +341,7 @@ def _accepted(attempts, fits: dict) -> tuple[str, Result]:
     done = sorted(((cost, k) for k, (_, result, cost) in enumerate(attempts) if result is not None))
     for _, k in done:
         name, result, _ = attempts[k]
-        p_value = _checked(result, fits.get(id(result))).diagnostics["free_links_test"]["p_value"]
+        p_value = _p_value(_checked(result, fits.get(id(result))))
         if p_value is not None and p_value >= FREE_LINKS_P:
             return name, result
     name, result, _ = attempts[done[0][1]]
@@ -367,8 +366,13 @@ class _Abandoned(Exception):
 
 def _wrong_basin(result: Result) -> bool:
     """The fit fails the test against free links (:mod:`.model_check`) at level FREE_LINKS_P."""
-    p_value = result.diagnostics["free_links_test"]["p_value"]
+    p_value = _p_value(result)
     return p_value is not None and p_value < FREE_LINKS_P
+
+
+def _p_value(result: Result) -> float | None:
+    """The p-value of the result's free-links test, None where it could not be made."""
+    return result.diagnostics["free_links_test"]["p_value"]
 
 
 # A fit whose free-links test has a lower p-value is taken for a wrong basin.
