@@ -182,7 +182,14 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
         paper = reconstruct_paper(observations, camera, tree, reference_frame)
         start = _usable_start("paper", paper, observations, camera, tree, attempts)
         if start is not None:
-            _run(*start, observations, options, attempts, _best_cost(attempts), fits)
+            name, start = start
+            # its two-view noise differs from the rigid fits' the other starts share, and a
+            # robust cost at a smaller scale is lower for the same residuals (static-base seed 48:
+            # the paper's fit won at 794 against 911 at scales 0.64 and 0.96 px, RMSE 7.7 against
+            # 1.07 times the bound)
+            if np.isfinite(mirror.noise):
+                start = replace(start, common_px=mirror.noise)
+            _run(name, start, observations, options, attempts, _best_cost(attempts), fits)
     if _best(attempts) is None:
         why = "; ".join(f"{name}: {why}" for name, _, why in attempts)
         ref_frame = observations.frames[0] if reference_frame is None else reference_frame
