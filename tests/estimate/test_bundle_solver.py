@@ -119,3 +119,18 @@ def test_a_continued_run_is_the_longer_run():
     assert rest.cost == whole.cost and rest.converged == whole.converged
     np.testing.assert_array_equal(rest.state.xyz, whole.state.xyz)
     np.testing.assert_array_equal(rest.state.angles, whole.state.angles)
+
+
+def test_a_problem_without_free_frames_steps_its_structure_alone():
+    """Every frame held (a free link seen in too few frames to free one, as the free-links test
+    can ask): the step is the dense one over the joints and points."""
+    problem, state = _problem(5, None)
+    layout = problem.layout
+    held = Problem(bm.Layout(layout.tree, np.zeros_like(layout.free_frames), layout.free_joints, layout.free_points),
+                   problem.observed, None, depth_target=5.0)
+    jac, res = _dense(held, state)
+    ne = held.normal_equations(state)
+    assert ne.a.shape[0] == 0
+    h, g = jac.T @ jac, jac.T @ res
+    damped = h + 1e-3 * np.diag(np.diag(h)) + 1e-12 * np.eye(len(h))
+    np.testing.assert_allclose(held.solve(ne, 1e-3), np.linalg.solve(damped, -g), rtol=1e-8, atol=1e-12)

@@ -234,7 +234,7 @@ class Problem:
         """
         fs, size = ne.a.shape[1], ne.b.shape[2]
         a = ne.a.copy()
-        diagonal = a.reshape(len(a), -1)[:, ::fs + 1]  # views of the diagonals
+        diagonal = a.reshape(len(a), fs * fs)[:, ::fs + 1]  # views of the diagonals (none without free frames)
         diagonal += damping * diagonal + 1e-12
         c = np.array(ne.c, order="F")  # as BLAS wants it
         diagonal = c.reshape(-1, order="F")[::size + 1]
