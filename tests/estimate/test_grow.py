@@ -53,14 +53,14 @@ def test_excluded_tracks_one_frame_tracks_and_outliers_are_not_added():
 
 def test_tracks_that_end_mid_sequence_are_followed_to_its_end():
     """Each track over a run of half the frames: the start holds only the frames near the
-    reference that its tracks reach (seed 2: 10 of 20); growing adds the rest. How close such
-    solutions come to the bound is measured in the benchmark (scenario tracks-mid), where wrong
-    basins remain."""
-    from artsfm.estimate.bundle import reconstruct_ba
+    reference that its tracks reach (seed 2: 10 of 20); growing adds the rest. (By default such
+    a sequence is solved on a window first, :mod:`artsfm.estimate.windows`; the growth from a
+    start on every frame is what is tested here.)"""
+    from artsfm.estimate.bundle import BundleOptions, reconstruct_ba
     from artsfm.evaluate import evaluate
 
     sc = simulate_scene(SceneConfig(n_links=3, points_per_link=24, track_lifetime=0.5), 2)
-    result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
+    result = reconstruct_ba(sc.observations, sc.camera, sc.tree, options=BundleOptions(windows=False))
     assert result.ok, result.message
     assert result.diagnostics["growth_rounds"] >= 1
     assert not evaluate(result, sc.truth).missing_frames

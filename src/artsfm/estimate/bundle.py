@@ -47,6 +47,7 @@ from .basins import refit_choices
 from .grow import with_new_tracks
 from .initialize import MirrorStarts, initializations
 from .keyframes import in_frames, interpolated, select_keyframes
+from .windows import extended, extension_step, start_window, widened
 from .model_check import free_links_test
 from .sparse_links import TURN_SIGNIFICANCE, nearest_index
 from .paper import reconstruct_paper
@@ -87,7 +88,9 @@ class BundleOptions:
 
     keyframes: a sequence of more frames is solved on this many spread over it first, and
     that solution, carried to every frame, adjusted over all of them (:mod:`.keyframes`;
-    None: every sequence is solved on all of its frames from the start)."""
+    None: every sequence is solved on all of its frames from the start). windows: a sequence
+    of tracks short against it is solved on a window of frames first and extended from there
+    (:mod:`.windows`; off: on all of its frames from the start)."""
 
     max_iterations: int = 50
     robust: bool = True
@@ -98,6 +101,7 @@ class BundleOptions:
     screen_stages: tuple[int, ...] = (5, 10)
     screen_prune_ratio: float = 2.0
     keyframes: int | None = 20
+    windows: bool = True
 
 
 def _state_from(result: Result, frames: np.ndarray, track_ids, tree: KinematicTree) -> tuple[State, np.ndarray, np.ndarray]:
@@ -129,6 +133,13 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
     the adjustment with the lowest robust cost wins.
     """
     clock = time.perf_counter()
+    if options.windows:
+        window = start_window(observations, observations.frames[0] if reference_frame is None else reference_frame)
+        result = None if window is None else _from_window(observations, camera, tree, reference_frame, window, options)
+        if result is not None:
+            result.diagnostics["runtime_s"] = time.perf_counter() - clock
+            return result
+        options = replace(options, windows=False)  # long tracks, or the window failed: every frame from the start
     if options.keyframes is not None and len(observations.frames) > options.keyframes:
         result = _from_keyframes(observations, camera, tree, reference_frame, options)
         if result is not None:
@@ -247,6 +258,40 @@ def _from_keyframes(observations: Observations, camera: Camera, tree: KinematicT
         d[key] = k[key]
     d["keyframes"] = [int(f) for f in keys]
     d["iterations"] += k["iterations"]
+    return result
+
+
+def _from_window(observations: Observations, camera: Camera, tree: KinematicTree, reference_frame: int | None,
+                 window: np.ndarray, options: BundleOptions) -> Result | None:
+    """The solution on the frames ``window`` (F,) (:func:`reconstruct_ba` on them), extended a
+    few frames at a time on both sides (:func:`.windows.widened`, the new frames posed against
+    it by :func:`.windows.extended`) and each time adjusted over
+    every frame it covers, the tracks it reaches triangulated (:func:`_grow`); None where the
+    window has no solution or an extension breaks down."""
+    frames = observations.frames
+    inner = replace(options, windows=False)
+    result = reconstruct_ba(in_frames(observations, frames[window]), camera, tree, reference_frame, inner)
+    if not result.ok:
+        return None
+    first = result.diagnostics
+    iterations = first["iterations"]
+    covered, step = window, extension_step(window)
+    while not covered.all():
+        covered = widened(covered, step)
+        part = in_frames(observations, frames[covered])
+        try:
+            adjusted, _, _ = _adjust(_prepare(extended(result, part, camera), part, camera, tree), part, inner)
+        except (ValueError, np.linalg.LinAlgError):
+            return None  # as a start that breaks down (:func:`_run`)
+        if not adjusted.ok:
+            return None
+        result = _grow(adjusted, part, camera, tree, inner)
+        iterations += result.diagnostics["iterations"]
+    d = result.diagnostics
+    for key in ("initialization", "initializations_tried", "initializations_left"):
+        d[key] = first[key]
+    d["window"] = [int(f) for f in frames[window]]
+    d["iterations"] = iterations
     return result
 
 

@@ -1,0 +1,82 @@
+"""Windows for sequences of short tracks: the tracks' spans, the first window, its widening, and the
+bundle adjustment of such a sequence through them."""
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from artsfm.estimate.bundle import reconstruct_ba
+from artsfm.evaluate import evaluate
+from artsfm.estimate.windows import MIN_WINDOW, extension_step, start_window, track_spans, widened
+from artsfm.observations import Observations
+from artsfm.simulate import SceneConfig, simulate_scene
+
+
+def _observations(runs, frames):
+    """Observations of one track per (first, last) run of frame rows, over the frame indices ``frames``."""
+    frame, track = [], []
+    for k, (first, last) in enumerate(runs):
+        frame += list(frames[first:last + 1])
+        track += [k] * (last - first + 1)
+    n = len(runs)
+    return Observations(np.array(frame, np.int64), np.array(track, np.int64), np.zeros((len(frame), 2)),
+                        tuple(f"t{k}" for k in range(n)), ("base",) * n)
+
+
+@settings(max_examples=50, deadline=None)
+@given(n_frames=st.integers(2, 60), data=st.data())
+def test_spans_count_the_frames_from_first_to_last_sight(n_frames, data):
+    frames = np.arange(n_frames) * 3 + 7  # frame indices need not be rows
+    runs = data.draw(st.lists(st.tuples(st.integers(0, n_frames - 1), st.integers(0, n_frames - 1))
+                              .map(sorted), min_size=1, max_size=20))
+    runs[0] = (0, n_frames - 1)  # every frame observed
+    spans = track_spans(_observations(runs, frames))
+    np.testing.assert_array_equal(spans, [last - first + 1 for first, last in runs])
+
+
+@settings(max_examples=50, deadline=None)
+@given(n_frames=st.integers(MIN_WINDOW + 1, 80), span=st.integers(1, 80), data=st.data())
+def test_the_window_is_as_long_as_the_tracks_and_holds_the_reference(n_frames, span, data):
+    span = min(span, n_frames)
+    rng = np.random.default_rng(n_frames * 100 + span)
+    firsts = rng.integers(0, n_frames - span + 1, size=30)
+    runs = [(int(f), int(f) + span - 1) for f in firsts]
+    runs += [(r, r) for r in range(n_frames)]  # every frame observed (single sightings: span 1)
+    frames = np.arange(n_frames)
+    observations = _observations(runs, frames)
+    ref = data.draw(st.integers(0, n_frames - 1))
+    window = start_window(observations, ref)
+    median = int(np.median(track_spans(observations)))
+    length = max(median, MIN_WINDOW)
+    if median >= 0.75 * n_frames or length >= n_frames:
+        assert window is None
+        return
+    rows = np.nonzero(window)[0]
+    assert window[ref] and len(rows) == length and np.all(np.diff(rows) == 1)
+
+
+def test_a_sequence_of_long_tracks_has_no_window():
+    sc = simulate_scene(SceneConfig(n_links=2, n_frames=12), 0)
+    assert start_window(sc.observations, 0) is None
+
+
+def test_widening_adds_frames_on_both_sides_up_to_the_ends():
+    covered = np.zeros(10, bool)
+    covered[4:6] = True
+    np.testing.assert_array_equal(np.nonzero(widened(covered, 3))[0], np.arange(1, 9))
+    np.testing.assert_array_equal(np.nonzero(widened(widened(covered, 3), 3))[0], np.arange(10))
+    assert extension_step(covered) == 2
+
+
+def test_short_tracks_are_solved_through_a_window():
+    """A sequence whose tracks each run over half of it: solved on a window first, every frame
+    in the end, and the angles within a noise band of the truth (1 px noise; the bound of this
+    scene is ~0.3 deg, 5 deg is a wrong basin)."""
+    config = SceneConfig(n_links=3, points_per_link=24, track_lifetime=0.5, noise_px=1.0)
+    sc = simulate_scene(config, 9)
+    result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
+    assert result.ok
+    window = result.diagnostics["window"]
+    assert 0 in window and len(window) < len(sc.observations.frames)
+    np.testing.assert_array_equal(result.frames, sc.observations.frames)
+    assert evaluate(result, sc.truth).angle_rmse_deg < 5.0
