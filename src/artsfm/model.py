@@ -121,7 +121,11 @@ def forward_kinematics(tree: KinematicTree, cam_from_ref_base, axes, points, ang
         )
     out = np.empty(np.broadcast_shapes(base.shape[:-2], angles.shape[:-1]) + (n, 4, 4))
     out[..., 0, :, :] = base
+    if n == 1:
+        return out
+    # every joint's motion in one batch (the solvers call this on small arrays, where the
+    # per-call cost of the exponential dominates), then the products down the tree
+    motion = se3.revolute_exp(axes[1:], points[1:], angles[..., 1:])  # (..., N, 4, 4)
     for i in tree.joints:
-        motion = se3.revolute_exp(axes[i], points[i], angles[..., i])
-        out[..., i, :, :] = out[..., tree.parents[i], :, :] @ motion
+        np.matmul(out[..., tree.parents[i], :, :], motion[..., i - 1, :, :], out=out[..., i, :, :])
     return out
