@@ -242,10 +242,15 @@ def _line_motions(state: State, tree, g, frames, joints):
     basis = across_basis(np.where(np.isfinite(axes), axes, [0.0, 0.0, 1.0]))  # (K, 3, 2)
     angles = state.angles[frames][:, joints]
     # n <- exp(B a) n: dn = -[n]x B a turns the joint rotation by J_l(theta n) theta dn, so
-    # dY = -[Y - q']x R_parent J_l theta dn, where -[n]x B = (-e2, e1) for B = (e1, e2 = n x e1);
+    # dY = -[Y - q']x R_parent J_l theta dn, where -[n]x B = (-e2, e1) for B = (e1, e2 = n x e1).
+    # Across the unit axis J_l(theta n) theta v = sin(theta) v + (1 - cos theta) n x v, so
+    # J_l theta (-e2, e1) = B [[1 - cos, sin], [-sin, 1 - cos]]: no left Jacobian to form.
+    sin, one_cos = np.sin(angles), 1.0 - np.cos(angles)
+    turn = np.empty(angles.shape + (2, 2))
+    turn[..., 0, 0] = turn[..., 1, 1] = one_cos
+    turn[..., 0, 1], turn[..., 1, 0] = sin, -sin
+    m_axis = r_parent @ (basis[None] @ turn)
     # q <- q + B b: dY = R_parent (I - R_joint) B b = (R_parent - R_child) B b
-    turned = np.stack([-basis[..., 1], basis[..., 0]], axis=-1)
-    m_axis = r_parent @ so3.left_jacobian(axes[None] * angles[:, :, None]) @ turned[None] * angles[:, :, None, None]
     m_point = (r_parent - g[:, joints, :3, :3]) @ basis[None]
     return np.swapaxes(m_axis, -1, -2), np.swapaxes(m_point, -1, -2)
 
