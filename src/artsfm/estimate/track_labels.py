@@ -177,12 +177,17 @@ def link_scores(cam_from_ref_link, xyz, frame, track, x, whiten, n_tracks: int, 
     # at the reference frame every link is where the reference coordinates are, so the
     # adjusted point is a start on every link; the linear triangulation is the other
     adjusted = np.where(np.isfinite(xyz), xyz, 0.0)
+    # the tracks are independent: both starts go in one batch of 2 P tracks (half the calls,
+    # which on these small arrays cost more than the arithmetic)
+    x2, w2 = np.concatenate([xd, xd], axis=1), np.concatenate([wd, wd], axis=1)
     for link in range(n_links):
         poses = cam_from_ref_link[:, link]
         linear, _ = triangulate_tracks(rays, np.full(n_tracks, link), cam_from_ref_link)
-        for start in (adjusted, np.where(np.isfinite(linear), linear, adjusted)):
-            p = robust_points(poses, start, xd, wd, scale)
-            c, n_in = _truncated(poses, p, xd, wd, scale)
+        starts = np.concatenate([adjusted, np.where(np.isfinite(linear), linear, adjusted)])
+        both = robust_points(poses, starts, x2, w2, scale)
+        c_both, n_both = _truncated(poses, both, x2, w2, scale)
+        for half in (slice(0, n_tracks), slice(n_tracks, 2 * n_tracks)):
+            p, c, n_in = both[half], c_both[half], n_both[half]
             c = np.where(np.isfinite(c), c, np.inf)
             better = c < cost[:, link]
             cost[better, link], inliers[better, link], points[better, link] = c[better], n_in[better], p[better]
