@@ -53,10 +53,14 @@ class State:
 def across_basis(axes) -> np.ndarray:
     """(L, 3, 2) orthonormal bases of the planes across the axes (L, 3)."""
     axes = np.asarray(axes, dtype=np.float64)
-    helper = np.where(np.abs(axes[:, [0]]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
-    e1 = so3.cross(axes, helper)
-    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
-    return np.stack([e1, so3.cross(axes, e1)], axis=-1)
+    out = np.empty(axes.shape + (2,))
+    helper = np.zeros_like(axes)
+    helper[:, 0] = np.abs(axes[:, 0]) < 0.9
+    helper[:, 1] = 1.0 - helper[:, 0]
+    e1 = so3.cross(axes, helper, out=out[..., 0])
+    e1 /= np.sqrt(np.sum(e1 * e1, axis=1, keepdims=True))
+    so3.cross(axes, e1, out=out[..., 1])
+    return out
 
 
 def frame_pivots(state: State, layout: "Layout") -> np.ndarray:
@@ -233,13 +237,18 @@ def _joint_lines(state: State, tree, g):
     return axis_now, point_now
 
 
-def _line_motions(state: State, tree, g, frames, joints):
-    """How the points move with the lines of ``joints`` (K,), per frame of ``frames`` (F,) (g:
-    their poses (F, L, 4, 4)): m_axis (F, K, 2, 3) and m_point (F, K, 2, 3) with
-    ``dY = m_axis[j] x (Y - point_now) da_j`` and ``dY = m_point[j] db_j``."""
-    r_parent = g[:, np.array(tree.parents)[joints], :3, :3]  # (F, K, 3, 3)
+def line_bases(state: State, joints) -> np.ndarray:
+    """(K, 3, 2) :func:`across_basis` of the axes of ``joints`` (K,), an undetermined (NaN)
+    axis taken as z."""
     axes = state.axes[joints]
-    basis = across_basis(np.where(np.isfinite(axes), axes, [0.0, 0.0, 1.0]))  # (K, 3, 2)
+    return across_basis(np.where(np.isfinite(axes), axes, [0.0, 0.0, 1.0]))
+
+
+def _line_motions(state: State, tree, g, frames, joints, basis):
+    """How the points move with the lines of ``joints`` (K,), per frame of ``frames`` (F,) (g:
+    their poses (F, L, 4, 4); basis: their :func:`line_bases`): m_axis (F, K, 2, 3) and
+    m_point (F, K, 2, 3) with ``dY = m_axis[j] x (Y - point_now) da_j`` and ``dY = m_point[j] db_j``."""
+    r_parent = g[:, np.array(tree.parents)[joints], :3, :3]  # (F, K, 3, 3)
     angles = state.angles[frames][:, joints]
     # n <- exp(B a) n: dn = -[n]x B a turns the joint rotation by J_l(theta n) theta dn, so
     # dY = -[Y - q']x R_parent J_l theta dn, where -[n]x B = (-e2, e1) for B = (e1, e2 = n x e1).
@@ -255,10 +264,10 @@ def _line_motions(state: State, tree, g, frames, joints):
     return np.swapaxes(m_axis, -1, -2), np.swapaxes(m_point, -1, -2)
 
 
-def _joint_twists(state: State, tree, g, frames, joints, out) -> None:
+def _joint_twists(state: State, tree, g, frames, joints, basis, out) -> None:
     """Twists ``(omega, v)`` of the joint parameters, ``dY = omega x Y + v``, in the frames
     ``frames`` (F,) (g: their poses), written into out (F, N + 4 K, 6): the N angles, then per
-    joint of ``joints`` (K,) its line's (a_1, a_2, b_1, b_2)."""
+    joint of ``joints`` (K,) its line's (a_1, a_2, b_1, b_2) (basis: their :func:`line_bases`)."""
     n_frames, n_joints, k = len(g), len(tree) - 1, len(joints)
     if not n_joints:
         return
@@ -268,7 +277,7 @@ def _joint_twists(state: State, tree, g, frames, joints, out) -> None:
     so3.cross(point_now, axis_now, out=out[:, :n_joints, 3:])
     if not k:
         return
-    m_axis, m_point = _line_motions(state, tree, g, frames, joints)
+    m_axis, m_point = _line_motions(state, tree, g, frames, joints, basis)
     line = out[:, n_joints:].reshape(n_frames, k, 4, 6)
     q = point_now[:, joints - 1, None, :]  # (F, K, 1, 3)
     line[:, :, :2, :3] = m_axis
@@ -283,36 +292,42 @@ def _column_mask(tree, joints) -> np.ndarray:
     return np.concatenate([moves[:, 1:], np.repeat(moves[:, joints], 4, axis=1)], axis=1).astype(np.float64)
 
 
-def _frame_twists(state: State, layout: Layout, g, frames, joints) -> np.ndarray:
+def _frame_twists(state: State, layout: Layout, g, frames, joints, pivots, basis) -> np.ndarray:
     """(F, 6, 6 + N + 4 K) twists ``(omega, v)`` of every parameter of a frame of ``frames``
     (F,) (g: their poses) and of the joint lines, ``dY = omega x Y + v``: the rotation about the
-    frame's pivot c (``omega x (Y - c)``, so ``v = c x omega``), the translation, then
-    :func:`_joint_twists`."""
+    frame's pivot c (``omega x (Y - c)``, so ``v = c x omega``; pivots: (F_all, 3)
+    :func:`frame_pivots`), the translation, then :func:`_joint_twists` (basis: the
+    :func:`line_bases` of ``joints``)."""
     n_frames = len(g)
     twists = np.zeros((n_frames, 6 + len(layout.tree) - 1 + 4 * len(joints), 6))  # by parameter
     twists[:, :3, :3] = np.eye(3)
-    twists[:, :3, 3:] = so3.skew(-frame_pivots(state, layout)[frames])  # row i: c x e_i
+    twists[:, :3, 3:] = so3.skew(-pivots[frames])  # row i: c x e_i
     twists[:, 3:6, 3:] = np.eye(3)
-    _joint_twists(state, layout.tree, g, frames, joints, twists[:, 6:])
+    _joint_twists(state, layout.tree, g, frames, joints, basis, twists[:, 6:])
     return np.swapaxes(twists, 1, 2)  # a view: BLAS takes the transposed blocks as they are
 
 
-def parameter_jacobians(state: State, layout: Layout, rows: SortedRows, j_y, p: Projection, out=None):
+def parameter_jacobians(state: State, layout: Layout, rows: SortedRows, j_y, p: Projection, out=None,
+                        pivots=None, basis=None):
     """Jacobian blocks from dr/dY (:func:`point_jacobian`), by the chain rule.
 
     rows: the observations' :class:`SortedRows` (sorted by frame); p: their projection (made
     with rows); out:
     optional (n, 2, W) array to write into, ``W >= 6 + N + 4 K + 3``: columns ``[0, 6 + N)``
-    j_frame, then ``4 K`` j_joint, the last 3 j_point (the ones between are the caller's).
+    j_frame, then ``4 K`` j_joint, the last 3 j_point (the ones between are the caller's);
+    pivots, basis: the state's :func:`frame_pivots` and the :func:`line_bases` of rows.joints
+    where the caller has them (:func:`retract` wants them too).
     returns views: j_frame (n, 2, 6 + N); j_joint (n, 2, 4 K), per joint the columns (a_1, a_2,
     b_1, b_2); j_point (n, 2, 3)
     """
     n, fs, nj = len(p.y), layout.frame_size, 4 * len(rows.joints)
     if out is None:
         out = np.empty((n, 2, fs + nj + 3))
+    if pivots is None:
+        pivots = frame_pivots(state, layout)
     np.matmul(j_y, p.pose[:, :3, :3], out=out[:, :, -3:])
     if fs + nj == 6:  # a rigid object: R <- exp(omega) R about the pivot c, dY = omega x (Y - c)
-        so3.cross((p.y - frame_pivots(state, layout)[rows.frame])[:, None, :], j_y, out=out[:, :, :3])
+        so3.cross((p.y - pivots[rows.frame])[:, None, :], j_y, out=out[:, :, :3])
         out[:, :, 3:6] = j_y
         return out[:, :, :6], out[:, :, 6:6], out[:, :, -3:]
     # Each frame or joint parameter moves every point of a frame by one twist, dY = omega x Y + v,
@@ -322,7 +337,9 @@ def parameter_jacobians(state: State, layout: Layout, rows: SortedRows, j_y, p: 
     so3.cross(p.y[:, None, :], j_y, out=wu[:, :, :3])
     wu[:, :, 3:] = j_y
     wu = wu.reshape(2 * n, 6)
-    twists = _frame_twists(state, layout, p.g, rows.frames, rows.joints)
+    if basis is None:
+        basis = line_bases(state, rows.joints)
+    twists = _frame_twists(state, layout, p.g, rows.frames, rows.joints, pivots, basis)
     flat = out.reshape(2 * n, -1)
     bounds = rows.bounds
     for i, f in enumerate(rows.frames):
@@ -331,8 +348,11 @@ def parameter_jacobians(state: State, layout: Layout, rows: SortedRows, j_y, p: 
     return out[:, :, :fs], out[:, :, fs:fs + nj], out[:, :, -3:]
 
 
-def retract(state: State, layout: Layout, delta) -> State:
-    """The state moved by the parameter step ``delta`` (layout order: frames, joints, points)."""
+def retract(state: State, layout: Layout, delta, pivots=None, basis=None) -> State:
+    """The state moved by the parameter step ``delta`` (layout order: frames, joints, points).
+
+    pivots: (F, 3) :func:`frame_pivots` of the state and basis: (K, 3, 2) the :func:`line_bases`
+    of its free joints, where the caller has them (they are those of the Jacobian)."""
     tree = layout.tree
     n_joints = len(tree) - 1
     fs = layout.frame_size
@@ -343,14 +363,15 @@ def retract(state: State, layout: Layout, delta) -> State:
     rot, trans, angles = state.rot.copy(), state.trans.copy(), state.angles.copy()
     ff = layout.free_frames
     turn = so3.exp(d_frame[:, 0:3])
-    pivot = frame_pivots(state, layout)[ff]
+    pivot = (frame_pivots(state, layout) if pivots is None else pivots)[ff]
     rot[ff] = turn @ rot[ff]
     trans[ff] = pivot + np.einsum("fij,fj->fi", turn, trans[ff] - pivot) + d_frame[:, 3:6]
     angles[ff, 1:] += d_frame[:, 6:6 + n_joints]
     axes, points_on_axis = state.axes.copy(), state.points_on_axis.copy()
     fj = layout.free_joints
     if fj.any():
-        basis = across_basis(axes[fj])
+        if basis is None:
+            basis = across_basis(axes[fj])
         axes[fj] = np.einsum("lij,lj->li", so3.exp(np.einsum("lij,lj->li", basis, d_joint[:, :2])), axes[fj])
         points_on_axis[fj] += np.einsum("lij,lj->li", basis, d_joint[:, 2:])
     xyz = state.xyz.copy()

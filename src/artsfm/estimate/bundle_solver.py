@@ -15,7 +15,8 @@ import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
 
-from .bundle_model import Layout, SortedRows, State, parameter_jacobians, point_jacobian, projection, retract
+from .bundle_model import (Layout, SortedRows, State, frame_pivots, line_bases, parameter_jacobians, point_jacobian,
+                           projection, retract)
 from .robust import cauchy
 
 
@@ -146,6 +147,9 @@ class Problem:
         # the projection of the last state whose cost was asked (Levenberg-Marquardt linearizes
         # next at an accepted one): (state, Projection) or None
         self._projected = None
+        # the frame pivots and line bases of the last linearization (Levenberg-Marquardt
+        # retracts from it): (state, pivots, basis) or None
+        self._linearized = None
 
     def _robust(self, r):
         s = np.einsum("ni,ni->n", r, r)
@@ -177,8 +181,17 @@ class Problem:
         return 0.5 * float(rho.sum() + prior**2)
 
     def forget(self):
-        """Drop the projection kept by :meth:`cost` (a caller may change a state's arrays)."""
+        """Drop the projection kept by :meth:`cost` and the linearization's pivots and bases (a
+        caller may change a state's arrays)."""
         self._projected = None
+        self._linearized = None
+
+    def retract(self, state: State, delta) -> State:
+        """:func:`.bundle_model.retract`, with the pivots and bases of :meth:`normal_equations`
+        where ``state`` is the one it was last asked for."""
+        if self._linearized is not None and self._linearized[0] is state:
+            return retract(state, self.layout, delta, self._linearized[1], self._linearized[2])
+        return retract(state, self.layout, delta)
 
     def normal_equations(self, state: State) -> NormalEquations:
         lay, obs = self.layout, self._sorted
@@ -196,7 +209,10 @@ class Problem:
         size = nj + 3 * npt
         # one array per observation row: [jf | jj | r | jp], column ranges as sliced below
         rows = np.empty((len(r), 2, self._width))
-        parameter_jacobians(state, lay, self._rows, j_y, p, out=rows)
+        pivots = frame_pivots(state, lay)
+        basis = line_bases(state, self._rows.joints) if len(self._rows.joints) else None
+        self._linearized = (state, pivots, basis)
+        parameter_jacobians(state, lay, self._rows, j_y, p, out=rows, pivots=pivots, basis=basis)
         rows[:, :, fs + nj] = r
         # frames and joints: one Gram matrix of [jf | jj | r] per frame holds a, the frame-joint
         # coupling, the frame gradient and (summed over frames) the joint block and gradient
@@ -342,7 +358,7 @@ def _levenberg_marquardt(problem: Problem, state: State, max_iterations: int, to
             damping *= nu
             nu *= 2.0
             continue
-        candidate = retract(state, problem.layout, delta)
+        candidate = problem.retract(state, delta)
         new_cost = problem.cost(candidate)
         if new_cost < cost:
             predicted = predicted_decrease(ne, delta, damping)
