@@ -197,6 +197,16 @@ class SortedRows:
         self.frames = np.nonzero(self.bounds[1:] > self.bounds[:-1])[0]
         self.position = np.searchsorted(self.frames, frame)
         self.mask = _column_mask(tree, self.joints)[link][:, None, :]
+        self._still = {}  # by row width: see still_entries
+
+    def still_entries(self, width: int) -> np.ndarray:
+        """Flat positions in an (n, 2, width) row array of the joint columns (from column 6) that
+        do not move their observation: zeroing them by one indexed assignment costs a quarter
+        of multiplying the strided columns by the mask."""
+        if width not in self._still:
+            obs, col = np.nonzero(self.mask[:, 0, :] == 0.0)
+            self._still[width] = ((2 * obs[:, None] + np.arange(2)) * width + 6 + col[:, None]).ravel()
+        return self._still[width]
 
 
 def jacobian_blocks(state: State, layout: Layout, obs, whiten):
@@ -344,7 +354,7 @@ def parameter_jacobians(state: State, layout: Layout, rows: SortedRows, j_y, p: 
     bounds = rows.bounds
     for i, f in enumerate(rows.frames):
         np.matmul(wu[bounds[f]:bounds[f + 1]], twists[i], out=flat[bounds[f]:bounds[f + 1], :fs + nj])
-    out[:, :, 6:fs + nj] *= rows.mask
+    out.reshape(-1)[rows.still_entries(out.shape[2])] = 0.0
     return out[:, :, :fs], out[:, :, fs:fs + nj], out[:, :, -3:]
 
 
