@@ -18,8 +18,9 @@ def test_tracks_two_solved_frames_see_are_triangulated_on_their_link():
     sc = simulate_scene(SceneConfig(n_links=3, noise_px=0.5, n_frames=8), 2)
     truth = sc.truth
     drop = set(truth.point_tracks[::5])
-    grown, added = with_new_tracks(_without_tracks(truth, drop), sc.observations, sc.camera, sc.tree, 0.5)
-    assert added == len(drop)
+    grown, added, unexplained = with_new_tracks(_without_tracks(truth, drop), sc.observations, sc.camera, sc.tree,
+                                                0.5)
+    assert added == len(drop) and unexplained == ()
     index = {t: k for k, t in enumerate(truth.point_tracks)}
     for k, t in enumerate(grown.point_tracks):
         assert grown.point_links[k] == truth.point_links[index[t]]
@@ -42,13 +43,29 @@ def test_excluded_tracks_one_frame_tracks_and_outliers_are_not_added():
     uv[gross] += np.random.default_rng(0).uniform(-300.0, 300.0, size=(int(gross.sum()), 2))
     obs = replace(obs, uv=uv)
     obs = replace(obs, frame=obs.frame[~only_one], track=obs.track[~only_one], uv=obs.uv[~only_one])
-    grown, added = with_new_tracks(_without_tracks(truth, set(drop)), obs, sc.camera, sc.tree, 0.5,
-                                   exclude={drop[0]})
+    grown, added, unexplained = with_new_tracks(_without_tracks(truth, set(drop)), obs, sc.camera, sc.tree, 0.5,
+                                                exclude={drop[0]})
     assert set(grown.point_tracks) - set(truth.point_tracks[6:]) == {drop[1], drop[4], drop[5]}
     assert added == 3
+    assert unexplained == (drop[3],)  # the one-frame track is not judged: one view fits any link
     # nothing to add: the result unchanged
-    again, none = with_new_tracks(grown, obs, sc.camera, sc.tree, 0.5, exclude={drop[0]})
+    again, none, _ = with_new_tracks(grown, obs, sc.camera, sc.tree, 0.5, exclude={drop[0]})
     assert none == 0 and again is grown
+
+
+def test_a_wrongly_labelled_track_is_added_on_the_link_it_fits():
+    sc = simulate_scene(SceneConfig(n_links=3, noise_px=0.5, n_frames=8), 2)
+    truth = sc.truth
+    obs = sc.observations
+    track = truth.point_tracks[0]  # a base track, labelled with the last link
+    assert truth.point_links[0] == 0
+    links = list(obs.track_links)
+    links[obs.track_ids.index(track)] = sc.tree.names[2]
+    grown, added, unexplained = with_new_tracks(_without_tracks(truth, {track}), replace(obs, track_links=tuple(links)),
+                                                sc.camera, sc.tree, 0.5)
+    assert added == 1 and unexplained == ()
+    assert grown.point_tracks[-1] == track and grown.point_links[-1] == 0
+    assert np.abs(grown.points[-1] - truth.points[0]).max() < 0.05
 
 
 def test_tracks_that_end_mid_sequence_are_followed_to_its_end():

@@ -20,7 +20,9 @@
 5. Uncertainty: the covariance of the solution, sigma^2 (J^T J)^-1 with sigma estimated from the
    residuals, in the gauge of the reference frame (identity) and the mean point depth.
 6. Growth (:mod:`.grow`): tracks the start left out that two solved frames see are triangulated
-   and the whole adjusted again, with the frames they reach, while it gains frames or tracks.
+   (on the link they fit: a wrongly labelled track the start left out comes back on its link)
+   and the whole adjusted again, with the frames they reach, while it gains frames or tracks;
+   those that fit no link are reported as outlier tracks.
 
 A sequence of more frames than ``BundleOptions.keyframes`` goes through steps 1-5 on that many
 keyframes first (:mod:`.keyframes`); their solution, carried to every frame, is adjusted over all
@@ -243,17 +245,13 @@ def _from_keyframes(observations: Observations, camera: Camera, tree: KinematicT
                            replace(options, keyframes=None))
     if not keyed.ok:
         return None
-    labels = tree.link_indices(observations.track_links)
-    index = {t: i for i, t in enumerate(observations.track_ids)}
-    labels[[index[t] for t in keyed.point_tracks]] = keyed.point_links
-    start = _prepare(interpolated(keyed, frames), observations, camera, tree, labels)
+    start = _prepare(interpolated(keyed, frames), observations, camera, tree, _labels(keyed, observations, tree))
     try:
         result, _, _ = _adjust(start, observations, options, relabel=False)
     except (ValueError, np.linalg.LinAlgError):
         return None  # as a start that breaks down (:func:`_run`)
     d, k = result.diagnostics, keyed.diagnostics
-    for key in ("outlier_tracks", "depth_not_observable", "relabelled_tracks"):
-        d[key] = k[key] + [t for t in d[key] if t not in k[key]]
+    _carry_left_out(d, k)
     for key in ("initialization", "initializations_tried", "initializations_left"):
         d[key] = k[key]
     d["keyframes"] = [int(f) for f in keys]
@@ -280,7 +278,8 @@ def _from_window(observations: Observations, camera: Camera, tree: KinematicTree
         covered = widened(covered, step)
         part = in_frames(observations, frames[covered])
         try:
-            adjusted, _, _ = _adjust(_prepare(extended(result, part, camera), part, camera, tree), part, inner)
+            adjusted, _, _ = _adjust(_prepare(extended(result, part, camera), part, camera, tree,
+                                              _labels(result, part, tree)), part, inner)
         except (ValueError, np.linalg.LinAlgError):
             return None  # as a start that breaks down (:func:`_run`)
         if not adjusted.ok:
@@ -298,21 +297,39 @@ def _from_window(observations: Observations, camera: Camera, tree: KinematicTree
 def adjust(init: Result, observations: Observations, camera: Camera, tree: KinematicTree,
            options: BundleOptions = BundleOptions()) -> tuple[Result, float]:
     """Bundle adjustment from one given initial Result (a previous result, a hand-made guess)
-    instead of the automatic starts: the Result and its robust cost at the start's noise scale."""
-    result, cost, _ = _adjust(_prepare(init, observations, camera, tree), observations, options)
+    instead of the automatic starts, its tracks on the links it puts them on: the Result and
+    its robust cost at the start's noise scale."""
+    result, cost, _ = _adjust(_prepare(init, observations, camera, tree, _labels(init, observations, tree)),
+                              observations, options)
     return result, cost
+
+
+def _labels(init: Result, observations: Observations, tree: KinematicTree) -> np.ndarray:
+    """(P,) the link of each track: the one ``init`` puts its point on, else its label (-1: none)."""
+    labels = tree.link_indices(observations.track_links)
+    index = {t: i for i, t in enumerate(observations.track_ids)}
+    labels[[index[t] for t in init.point_tracks]] = init.point_links
+    return labels
+
+
+def _carry_left_out(d: dict, before: dict) -> None:
+    """The tracks an earlier fit (diagnostics ``before``) left out, kept among those ``d`` reports:
+    a later adjustment from it has no points for them, so it does not decide on them again."""
+    for key in ("outlier_tracks", "depth_not_observable"):
+        d[key] = before[key] + [t for t in d[key] if t not in before[key]]
 
 
 def _grow(result: Result, observations: Observations, camera: Camera, tree: KinematicTree,
           options: BundleOptions, max_rounds: int = 50) -> Result:
     """The adjustment repeated with the tracks two solved frames see and the start left out, and
-    so with the frames they reach (:mod:`.grow`), while it gains frames or tracks.
+    so with the frames they reach (:mod:`.grow`), while it gains frames or tracks. Tracks two
+    solved frames see that fit no link are reported with the outlier tracks.
     diagnostics["growth_rounds"]: how many adjustments it took (0: the start held everything)"""
     result.diagnostics["growth_rounds"] = 0
     for round_ in range(1, max_rounds + 1):
         d = result.diagnostics
         exclude = set(d["outlier_tracks"]) | set(d["depth_not_observable"])
-        grown, added = with_new_tracks(result, observations, camera, tree, d["noise_px"], exclude)
+        grown, added, unexplained = with_new_tracks(result, observations, camera, tree, d["noise_px"], exclude)
         if not added:
             break
         try:
@@ -324,7 +341,10 @@ def _grow(result: Result, observations: Observations, camera: Camera, tree: Kine
             break
         candidate.diagnostics["growth_rounds"] = round_
         candidate.diagnostics["iterations"] += d["iterations"]
+        _carry_left_out(candidate.diagnostics, d)
         result = candidate
+    d = result.diagnostics
+    d["outlier_tracks"] = d["outlier_tracks"] + [t for t in unexplained if t not in d["outlier_tracks"]]
     return result
 
 
@@ -625,6 +645,7 @@ def _adjust(start: _Start, observations: Observations, options: BundleOptions, a
     failed, reasons, depth, ref, track_link, behind = dict(start.failed), start.reasons, start.depth, start.ref, start.track_link, start.behind
     tree, frames = layout.tree, observations.frames
     diagnostics = {"method": "ba", "structure_frame": init.diagnostics.get("structure_frame")}
+    given = tree.link_indices(observations.track_links)  # the tracks' labels, against which moves are reported
 
     outlier_obs = np.zeros(len(observed.frame), bool)
     bad_tracks = np.zeros(len(observations.track_ids), bool)
@@ -685,9 +706,9 @@ def _adjust(start: _Start, observations: Observations, options: BundleOptions, a
         outlier_observations=int(np.sum(outlier_obs & ~bad_tracks[observed.track])) + behind,
         outlier_observation_ids=_observation_ids(
             observations, np.concatenate([start.rows[outlier_obs & ~bad_tracks[observed.track]], start.behind_rows])),
-        relabelled_tracks=[{"track": observations.track_ids[t], "from": tree.names[start.track_link[t]],
+        relabelled_tracks=[{"track": observations.track_ids[t], "from": tree.names[given[t]],
                             "to": tree.names[track_link[t]]}
-                           for t in np.nonzero(track_link != start.track_link)[0]],
+                           for t in np.nonzero((track_link != given) & (given >= 0) & (track_link >= 0))[0]],
         inlier_observations=int(inlier.sum()),
         angles_not_observed=_angles_not_observed(observable, solved, layout.free_joints, frames, tree),
         per_link_noise_px=init.diagnostics.get("per_link_noise_px", np.nan),

@@ -3,7 +3,8 @@
 A tracker's tracks start and end mid-sequence, so the closed-form starts hold only the frames
 that enough of the tracks they reconstruct reach, and the adjustment only the tracks seen there.
 The solution is grown as incremental structure from motion grows one: every track seen in two
-solved frames is triangulated robustly on its link's motion (:func:`with_new_tracks`), the frames
+solved frames is triangulated robustly on its link's motion, or where it does not fit there on
+the motion of the link it fits (a wrongly labelled track the start left out, :func:`with_new_tracks`), the frames
 that then see enough reconstructed tracks enter the next adjustment from their nearest solved
 neighbour (:func:`.bundle._prepare`), and the whole is adjusted again, until neither grows.
 """
@@ -23,13 +24,16 @@ from .triangulate import triangulate_tracks
 
 
 def with_new_tracks(result: Result, observations: Observations, camera: Camera, tree: KinematicTree,
-                    noise_px: float, exclude=()) -> tuple[Result, int]:
+                    noise_px: float, exclude=()) -> tuple[Result, int, tuple[str, ...]]:
     """The result with a point for every track it lacks that two of its frames see (robust
-    triangulation on the track's labelled link), and how many were added.
+    triangulation), how many were added, and the ids of those that fit no link.
 
-    exclude: track ids not to add (those the adjustment left out on purpose). A point is added
-    where at least two of its observations in solved frames fit within 3 noise sigmas (a
-    triangulation from outliers does not) and it is in front of the camera in all of them.
+    exclude: track ids not to add (those the adjustment left out on purpose). A point fits a
+    link where at least two of its observations in solved frames fit within 3 noise sigmas of
+    its triangulation on that link's motion (one from outliers does not) and it is in front of
+    the camera in all of them. A track is added on its labelled link where it fits there, else
+    on the link where it fits with the most observations inside (seen in at least three solved
+    frames: two views fit about any motion), the point's link in the result then its new label.
     """
     have = set(result.point_tracks) | set(exclude)
     new = np.array([t not in have for t in observations.track_ids])
@@ -39,7 +43,7 @@ def with_new_tracks(result: Result, observations: Observations, camera: Camera, 
     links = tree.link_indices(observations.track_links)
     candidates &= links >= 0
     if not candidates.any():
-        return result, 0
+        return result, 0, ()
     tracks = np.nonzero(candidates)[0]
     rows = in_result & candidates[observations.track]
     frame_row = np.searchsorted(result.frames, observations.frame[rows])
@@ -50,29 +54,33 @@ def with_new_tracks(result: Result, observations: Observations, camera: Camera, 
     whiten[frame_row, column] = camera.pixels_from_normalized_jacobian(x[frame_row, column])
     rays = np.concatenate([x, np.ones(x.shape[:2] + (1,))], axis=-1)
     cam_from_ref_link = result.link_poses()
-    points = np.full((len(tracks), 3), np.nan)
-    fits = np.zeros(len(tracks), bool)
-    for link in np.unique(links[tracks]):
-        on = links[tracks] == link
+    seen = np.isfinite(x[..., 0])
+    points = np.full((len(tree), len(tracks), 3), np.nan)
+    inside = np.zeros((len(tree), len(tracks)), np.int64)  # observations within 3 sigmas, 0 where it does not fit
+    for link in range(len(tree)):
         poses = cam_from_ref_link[:, link]
-        linear, _ = triangulate_tracks(rays[:, on], np.zeros(on.sum(), np.int64), poses[:, None])
-        start = np.where(np.isfinite(linear), linear, 0.0)
-        xyz = robust_points(poses, start, x[:, on], whiten[:, on], noise_px)
-        r, _ = point_residuals(poses, xyz, x[:, on], whiten[:, on])
-        seen = np.isfinite(x[:, on, 0])
+        linear, _ = triangulate_tracks(rays, np.zeros(len(tracks), np.int64), poses[:, None])
+        xyz = robust_points(poses, np.where(np.isfinite(linear), linear, 0.0), x, whiten, noise_px)
+        r, _ = point_residuals(poses, xyz, x, whiten)
         error = np.linalg.norm(r, axis=-1)
-        behind = seen & ~np.isfinite(error)
-        inside = seen & (np.nan_to_num(error, nan=np.inf) < 3.0 * noise_px)
-        fits[on] = (inside.sum(axis=0) >= 2) & ~behind.any(axis=0) & np.isfinite(xyz).all(axis=1)
-        points[on] = xyz
+        behind = (seen & ~np.isfinite(error)).any(axis=0)
+        count = (seen & (np.nan_to_num(error, nan=np.inf) < 3.0 * noise_px)).sum(axis=0)
+        inside[link] = np.where((count >= 2) & ~behind & np.isfinite(xyz).all(axis=1), count, 0)
+        points[link] = xyz
+    own = inside[links[tracks], np.arange(len(tracks))] > 0
+    other = np.argmax(inside, axis=0)
+    moved = ~own & (inside[other, np.arange(len(tracks))] >= 3)
+    fits = own | moved
+    chosen = np.where(own, links[tracks], other)
+    unexplained = tuple(observations.track_ids[t] for t in tracks[~fits])
     added = tracks[fits]
     if not len(added):
-        return result, 0
+        return result, 0, unexplained
     grown = replace(
         result,
         point_tracks=tuple(result.point_tracks) + tuple(observations.track_ids[t] for t in added),
-        point_links=np.concatenate([np.asarray(result.point_links, np.int64), links[added]]),
-        points=np.concatenate([np.asarray(result.points).reshape(-1, 3), points[fits]]),
+        point_links=np.concatenate([np.asarray(result.point_links, np.int64), chosen[fits]]),
+        points=np.concatenate([np.asarray(result.points).reshape(-1, 3), points[chosen[fits], np.nonzero(fits)[0]]]),
     )
-    return grown, len(added)
+    return grown, len(added), unexplained
 
