@@ -178,6 +178,8 @@ def run_trial(job: tuple) -> dict:
         return row
     if kind == "speed":
         return row
+    if config.outlier_fraction > 0 or config.mislabel_fraction > 0:
+        row.update(_track_decisions(scene, result))
     ev = evaluate(result, scene.truth)
     err, std = _angle_errors(result, scene.truth, ev, bound.observable, bound.frames)
     ok_joints = [j for j in ev.joints if j.status == "ok"]
@@ -201,6 +203,43 @@ def run_trial(job: tuple) -> dict:
         row["cause"] = "NaN angles in an ok result"
         row["message"] = f"{err.size - finite_err.size} of {err.size} observable angles are NaN"
     return row
+
+
+def _track_decisions(scene, result) -> dict:
+    """What became of the wrongly labelled tracks (their true link is the truth's) and of the
+    observations the simulator replaced by random pixels. An observation counts as rejected where
+    it is reported an outlier or its track has no point in the result."""
+    obs = scene.observations
+    true = dict(zip(scene.truth.point_tracks, np.asarray(scene.truth.point_links).tolist()))
+    given = scene.tree.link_indices(obs.track_links)
+    wrong = {t for t, g in zip(obs.track_ids, given) if t in true and true[t] != g}
+    kept = dict(zip(result.point_tracks, np.asarray(result.point_links).tolist()))
+    reported = set(result.diagnostics.get("outlier_tracks", []))
+    ids = np.array(obs.track_ids, dtype=object)[obs.track]
+    flagged = {(int(f), t) for f, t in result.diagnostics.get("outlier_observation_ids", [])}
+    rejected = np.array([t not in kept or (int(f), t) in flagged for f, t in zip(obs.frame, ids)], bool)
+    clean = ~scene.outlier & ~np.isin(ids, list(wrong))
+    return {"labels_wrong": len(wrong), "labels_mended": sum(kept.get(t) == true[t] for t in wrong),
+            "labels_reported": sum(t not in kept and t in reported for t in wrong),
+            "labels_kept_wrong": sum(t in kept and kept[t] != true[t] for t in wrong),
+            "outliers_injected": int(scene.outlier.sum()), "outliers_rejected": int(np.sum(scene.outlier & rejected)),
+            "clean_observations": int(clean.sum()), "clean_rejected": int(np.sum(clean & rejected))}
+
+
+def robustness_table(rows: list[dict]) -> str:
+    """Per scenario with wrong labels or outliers: ba's decisions on them, summed over the trials."""
+    lines = ["| scenario | trials | wrongly labelled tracks | on their true link | left out, reported "
+             "| kept on a wrong link | left out, not reported | random-pixel observations rejected "
+             "| clean observations rejected |", "|" + "---|" * 9]
+    for name in dict.fromkeys(r["scenario"] for r in rows if "labels_wrong" in r and r["method"] == "ba"):
+        mine = [r for r in rows if r["scenario"] == name and r["method"] == "ba" and "labels_wrong" in r]
+        total = {k: sum(r[k] for r in mine) for k in mine[0] if k.startswith(("labels_", "outliers_", "clean_"))}
+        lost = total["labels_wrong"] - total["labels_mended"] - total["labels_reported"] - total["labels_kept_wrong"]
+        pct = lambda a, b: f"{total[a]} of {total[b]} ({100.0 * total[a] / max(total[b], 1):.1f}%)"  # noqa: E731
+        lines.append(f"| {name} | {len(mine)} | {total['labels_wrong']} | {pct('labels_mended', 'labels_wrong')} "
+                     f"| {total['labels_reported']} | {total['labels_kept_wrong']} | {lost} "
+                     f"| {pct('outliers_rejected', 'outliers_injected')} | {pct('clean_rejected', 'clean_observations')} |")
+    return "\n".join(lines) if len(lines) > 2 else "no trial with wrong labels or outliers"
 
 
 def _time_start(row: dict, scene, result) -> None:
@@ -510,6 +549,15 @@ Failures and notes (counts, then the first distinct messages):
 
 {tables["failures"]}
 
+Wrong labels and outliers (ba, summed over the trials of the scenarios that have them; successful
+trials only). A track is "on its true link" where the result has its point on the link the
+simulator put it on; "left out, reported" where it has no point and is in
+`diagnostics.outlier_tracks`. An observation counts as rejected where it is in
+`diagnostics.outlier_observation_ids` or its track has no point; "clean" observations are those
+neither replaced by a random pixel nor of a wrongly labelled track.
+
+{tables["robust"]}
+
 ### Speed: cost as the sequence grows
 
 `reconstruct(..., method="ba")` on 6-link chains with 30 tracks per link (1 px), {args.speed_trials}
@@ -590,8 +638,9 @@ def main(argv=None) -> int:
     speed, points = speed_table(rows)
     slope = plot_scaling(points, Path(__file__).with_name("ba_scaling.png")) if points else "speed section skipped"
     tables = {"main": main_table(summary), "targets": target_table(summary, scenarios),
-              "failures": failure_lines(summary), "speed": speed, "slope": slope}
-    print(tables["main"], tables["targets"], tables["failures"], tables["speed"], tables["slope"], sep="\n\n")
+              "failures": failure_lines(summary), "robust": robustness_table(rows), "speed": speed, "slope": slope}
+    print(tables["main"], tables["targets"], tables["failures"], tables["robust"], tables["speed"], tables["slope"],
+          sep="\n\n")
     if str(args.out) != "-":
         write_section(args.out, SECTION_PREFIX, section(args, scenarios, tables, elapsed, os.getloadavg(), code))
     return 0
