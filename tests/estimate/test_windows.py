@@ -6,8 +6,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from artsfm.estimate.bundle import reconstruct_ba
-from artsfm.evaluate import evaluate
 from artsfm.estimate.windows import MIN_WINDOW, extension_step, start_window, track_spans, widened
+from artsfm.evaluate import evaluate
 from artsfm.observations import Observations
 from artsfm.simulate import SceneConfig, simulate_scene
 

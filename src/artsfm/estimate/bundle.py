@@ -49,10 +49,10 @@ from .basins import refit_choices
 from .grow import with_new_tracks
 from .initialize import MirrorStarts, initializations
 from .keyframes import in_frames, interpolated, select_keyframes
-from .windows import extended, extension_step, start_window, widened
 from .model_check import free_links_test
 from .sparse_links import TURN_SIGNIFICANCE, nearest_index
 from .paper import reconstruct_paper
+from .windows import extended, extension_step, start_window, widened
 
 MIN_JOINT_RANGE = np.deg2rad(0.5)
 # The robust runs stop closer than this to their minimum (in the noise variance, as

@@ -89,7 +89,8 @@ def extended(result: Result, observations: Observations, camera: Camera) -> Resu
 
     The new frames' tracks are mostly ones the result has points for, but their motion is not
     the nearest frame's: started there, the adjustment can take the new frames' turns for
-    outliers or fit them in a wrong basin (tracks-mid seed 8: 7.8 deg RMSE against 1.7 deg).
+    outliers or fit them in a wrong basin (tracks-mid seed 8: angle RMSE 2.9 times the bound
+    from the nearest frames' values, 0.8 times from PnP).
     """
     frames = observations.frames
     out = interpolated(result, frames)
