@@ -98,5 +98,17 @@ def test_link_names_are_escaped(scene_and_result, tmp_path):
     _check_html(text)
 
 
+def test_caveats_get_a_section_of_their_own(scene_and_result, tmp_path):
+    scene, result = scene_and_result
+    assert 'class="caveats"' not in write_html_report(result, scene.observations, scene.camera,
+                                                      tmp_path / "a").read_text(encoding="utf-8")
+    moved = dataclasses.replace(result, diagnostics=dict(
+        result.diagnostics, relabelled_tracks=[{"track": "<7>", "from": "upper", "to": "fore"}]))
+    text = write_html_report(moved, scene.observations, scene.camera, tmp_path / "b").read_text(encoding="utf-8")
+    section = text.split("<h2>Caveats</h2>")[1].split("<h2>")[0]
+    assert 'class="caveats"' in section and "&lt;7&gt; (upper -&gt; fore)" in section
+    _check_html(text)
+
+
 def test_escape_helper():
     assert escape('<a href="x">&\'') == "&lt;a href=&quot;x&quot;&gt;&amp;&#x27;"

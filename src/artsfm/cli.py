@@ -816,6 +816,10 @@ def _summary(result, output):
         + f", reprojection RMSE {d.get('reprojection_rmse_px', float('nan')):.2f} px"
         + f", {d.get('runtime_s', float('nan')):.2f} s -> {output}"
     )
+    from .caveats import caveats
+
+    for line in caveats(result):
+        _err.print(f"[yellow]warning:[/yellow] {escape(line)}", soft_wrap=True)  # one line each, for logs and grep
 
 
 def _print_evaluation(rows):

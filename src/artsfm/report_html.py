@@ -23,8 +23,9 @@ from urllib.parse import quote
 
 import numpy as np
 
-from .inspect import frame_ranges
 from .camera import Camera
+from .caveats import caveats
+from .inspect import frame_ranges
 from .io.atomic import write_text_atomic
 from .observations import Observations
 from .report import Residuals, joint_table, reprojection_residuals, write_figures
@@ -124,6 +125,9 @@ def render_html(result: Result, residuals: Residuals | None, figures: Sequence[P
     if not result.ok:
         parts.append(f'<p class="failed">Estimation failed: {escape(result.message)}</p>')
     parts += ["<h2>Summary</h2>", _summary_table(result, residuals)]
+    doubts = caveats(result)
+    if doubts:
+        parts += ['<h2>Caveats</h2>', _list(doubts, "caveats")]
     if result.ok:
         parts += ["<h2>Joints</h2>", _joint_section(result, truth)]
     if residuals is not None:

@@ -49,7 +49,7 @@ from .basins import refit_choices
 from .grow import with_new_tracks
 from .initialize import MirrorStarts, initializations
 from .keyframes import in_frames, interpolated, select_keyframes
-from .model_check import free_links_test
+from .model_check import FREE_LINKS_P, free_links_test
 from .sparse_links import TURN_SIGNIFICANCE, nearest_index
 from .paper import reconstruct_paper
 from .windows import extended, extension_step, start_window, widened
@@ -447,8 +447,6 @@ def _p_value(result: Result) -> float | None:
     return result.diagnostics["free_links_test"]["p_value"]
 
 
-# A fit whose free-links test has a lower p-value is taken for a wrong basin.
-FREE_LINKS_P = 1e-3
 
 
 def _consistent(result: Result) -> bool:

@@ -26,6 +26,9 @@ from .bundle_solver import Observed, Problem, levenberg_marquardt
 MIN_TRACKS = 4
 MIN_FRAME_OBSERVATIONS = 4
 ITERATIONS = 20
+# A fit whose test has a lower p-value is taken for a wrong basin (:mod:`.bundle`) and reported
+# as doubtful (:mod:`artsfm.caveats`).
+FREE_LINKS_P = 1e-3
 
 
 @dataclass(frozen=True)
