@@ -192,6 +192,22 @@ def test_no_link_with_enough_tracks_for_pnp_fails_without_a_prior(clean):
     assert warm.ok and warm.start == "initial" and np.max(np.abs(warm.angles - prior.angles)) < 1e-8
 
 
+def test_an_opencv_assertion_in_pnp_is_a_failed_start_not_an_exception(clean, monkeypatch):
+    """SQPnP asserts on some degenerate samples (tracks-mid seeds 44 and 85 raised it out of
+    reconstruct_ba, whose extension of a window poses frames by track_pose)."""
+    import cv2
+
+    from artsfm.estimate import track_pose as module
+
+    def asserting(*args, **kwargs):
+        raise cv2.error("OpenCV(5.1.0) sqpnp.cpp:274: error: (-215:Assertion failed) ++num_null_vectors_ <= 6")
+
+    monkeypatch.setattr(module.cv2, "solvePnPRansac", asserting)
+    ids, uv = frame_observations(clean.observations, 3)
+    pose = track_pose(clean.truth, ids, uv, clean.camera)
+    assert pose.status == "failed" and "PnP found no consistent pose" in pose.message
+
+
 def test_unknown_and_duplicate_tracks(clean):
     ids, uv = frame_observations(clean.observations, 2)
     pose = track_pose(clean.truth, list(ids) + ["no such track"], np.vstack([uv, [[1.0, 2.0]]]), clean.camera)

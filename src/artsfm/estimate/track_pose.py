@@ -517,9 +517,14 @@ def _pnp(data: _Frame, on_link: np.ndarray, threshold_px: float, camera: Camera)
     """cam_from_ref (4, 4) of the link from its tracks ``on_link`` (n,) bool, or None."""
     obj = data.xyz[on_link].reshape(-1, 1, 3)
     img = data.x[on_link].reshape(-1, 1, 2)
-    ok, rvec, tvec, inliers = cv2.solvePnPRansac(
-        obj, img, np.eye(3), None, iterationsCount=200, reprojectionError=threshold_px / camera.pixel_scale,
-        confidence=0.999, flags=cv2.SOLVEPNP_SQPNP)
+    try:
+        ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+            obj, img, np.eye(3), None, iterationsCount=200, reprojectionError=threshold_px / camera.pixel_scale,
+            confidence=0.999, flags=cv2.SOLVEPNP_SQPNP)
+    except cv2.error:
+        # SQPnP asserts on some degenerate minimal samples (seen: "++num_null_vectors_ <= 6" and
+        # "s_(0) >= 1e-7" on a link seen by few tracks): no pose, as when RANSAC finds none
+        return None
     if not ok or inliers is None or len(inliers) < MIN_PNP_TRACKS:
         return None
     idx = inliers.ravel()
