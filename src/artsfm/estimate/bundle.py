@@ -60,6 +60,13 @@ MIN_JOINT_RANGE = np.deg2rad(0.5)
 # decide which observations and tracks to leave out, and the final least squares converges
 # fully from where they end.
 ROBUST_TOLERANCE = 1e-3
+# The final least squares stops closer than this (about 0.014 sigma at worst): 300 more
+# iterations from where static-base seed 5 stopped unconverged at 1e-6 lowered its cost by less
+# than 5e-5 noise variances, and the stop at 1e-6 needed 85 of them (the base points' depths,
+# which no parallax holds, make the steps' predicted decrease outlast the actual one). At 1e-4,
+# static-base seeds 0-7 converge in 7 of 8 (5 before) and the small problem's estimates move by
+# 2e-4 of their standard deviations.
+FINAL_TOLERANCE = 1e-4
 
 
 @dataclass(frozen=True)
@@ -671,7 +678,7 @@ def _adjust(start: _Start, observations: Observations, options: BundleOptions, a
     final = Problem(layout, observed.subset(inlier), None, depth)
     reasons = list(reasons)
     while True:  # each pass holds at least one more joint rigid, or is the last
-        sol = levenberg_marquardt(final, state, options.max_iterations)
+        sol = levenberg_marquardt(final, state, options.max_iterations, FINAL_TOLERANCE)
         state, iterations = sol.state, iterations + sol.iterations
         r = residuals(state, tree, final.observed.tuple, final.observed.whiten)
         dof = max(r.size - layout.n_params, 1)
