@@ -27,7 +27,9 @@
 A sequence of more frames than ``BundleOptions.keyframes`` goes through steps 1-5 on that many
 keyframes first (:mod:`.keyframes`); their solution, carried to every frame, is adjusted over all
 frames (steps 2-5 without scoring the tracks again), then grown (step 6). The starts' cost then
-no longer grows with the sequence; the adjustment over all frames does, linearly.
+no longer grows with the sequence; the adjustment over all frames does, linearly. A sequence of
+tracks short against it goes through all of this on a window about as long as a track first,
+and is extended from there a few frames at a time (:mod:`.windows`).
 """
 
 from __future__ import annotations
@@ -270,9 +272,9 @@ def _from_window(observations: Observations, camera: Camera, tree: KinematicTree
                  window: np.ndarray, options: BundleOptions) -> Result | None:
     """The solution on the frames ``window`` (F,) (:func:`reconstruct_ba` on them), extended a
     few frames at a time on both sides (:func:`.windows.widened`, the new frames posed against
-    it by :func:`.windows.extended`) and each time adjusted over
-    every frame it covers, the tracks it reaches triangulated (:func:`_grow`); None where the
-    window has no solution or an extension breaks down."""
+    it by :func:`.windows.extended`), each time adjusted over every frame it covers and grown
+    over the tracks it reaches (:func:`_grow`); None where the window has no solution or an
+    extension breaks down."""
     frames = observations.frames
     inner = replace(options, windows=False)
     result = reconstruct_ba(in_frames(observations, frames[window]), camera, tree, reference_frame, inner)
