@@ -6,6 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from artsfm.estimate.bundle import reconstruct_ba
+from artsfm.estimate.crb import cramer_rao
 from artsfm.estimate.windows import MIN_WINDOW, extension_step, start_window, track_spans, widened
 from artsfm.evaluate import evaluate
 from artsfm.observations import Observations
@@ -70,13 +71,15 @@ def test_widening_adds_frames_on_both_sides_up_to_the_ends():
 
 def test_short_tracks_are_solved_through_a_window():
     """A sequence whose tracks each run over half of it: solved on a window first, every frame
-    in the end, and the angles within a noise band of the truth (1 px noise; the bound of this
-    scene is ~0.3 deg, 5 deg is a wrong basin)."""
+    in the end, and the angles within twice the Cramer-Rao bound of the truth (2.6 deg at 1 px
+    with a third of the tracks seen in a frame; this seed ends at 1.1 times it, a wrong basin
+    above 5 times)."""
     config = SceneConfig(n_links=3, points_per_link=24, track_lifetime=0.5, noise_px=1.0)
     sc = simulate_scene(config, 9)
+    bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, config.noise_px)
     result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
     assert result.ok
     window = result.diagnostics["window"]
     assert 0 in window and len(window) < len(sc.observations.frames)
     np.testing.assert_array_equal(result.frames, sc.observations.frames)
-    assert evaluate(result, sc.truth).angle_rmse_deg < 5.0
+    assert evaluate(result, sc.truth).angle_rmse_deg < 2.0 * bound.angle_rmse_deg
