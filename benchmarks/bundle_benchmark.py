@@ -214,7 +214,8 @@ def _track_decisions(scene, result) -> dict:
     given = scene.tree.link_indices(obs.track_links)
     wrong = {t for t, g in zip(obs.track_ids, given) if t in true and true[t] != g}
     kept = dict(zip(result.point_tracks, np.asarray(result.point_links).tolist()))
-    reported = set(result.diagnostics.get("outlier_tracks", []))
+    # left out and listed: as an outlier track, or as a point whose depth the data do not hold
+    reported = set(result.diagnostics.get("outlier_tracks", [])) | set(result.diagnostics.get("depth_not_observable", []))
     ids = np.array(obs.track_ids, dtype=object)[obs.track]
     flagged = {(int(f), t) for f, t in result.diagnostics.get("outlier_observation_ids", [])}
     rejected = np.array([t not in kept or (int(f), t) in flagged for f, t in zip(obs.frame, ids)], bool)
@@ -552,7 +553,7 @@ Failures and notes (counts, then the first distinct messages):
 Wrong labels and outliers (ba, summed over the trials of the scenarios that have them; successful
 trials only). A track is "on its true link" where the result has its point on the link the
 simulator put it on; "left out, reported" where it has no point and is in
-`diagnostics.outlier_tracks`. An observation counts as rejected where it is in
+`diagnostics.outlier_tracks` or `diagnostics.depth_not_observable`. An observation counts as rejected where it is in
 `diagnostics.outlier_observation_ids` or its track has no point; "clean" observations are those
 neither replaced by a random pixel nor of a wrongly labelled track.
 
