@@ -260,7 +260,7 @@ def _from_keyframes(observations: Observations, camera: Camera, tree: KinematicT
     except (ValueError, np.linalg.LinAlgError):
         return None  # as a start that breaks down (:func:`_run`)
     d, k = result.diagnostics, keyed.diagnostics
-    _carry_left_out(d, k)
+    _carry_left_out(result, k)
     for key in ("initialization", "initializations_tried", "initializations_left"):
         d[key] = k[key]
     d["keyframes"] = [int(f) for f in keys]
@@ -321,11 +321,13 @@ def _labels(init: Result, observations: Observations, tree: KinematicTree) -> np
     return labels
 
 
-def _carry_left_out(d: dict, before: dict) -> None:
-    """The tracks an earlier fit (diagnostics ``before``) left out, kept among those ``d`` reports:
-    a later adjustment from it has no points for them, so it does not decide on them again."""
+def _carry_left_out(result: Result, before: dict) -> None:
+    """The tracks an earlier fit (diagnostics ``before``) left out, kept among those ``result``
+    reports where it has no point for them: a later adjustment from it does not decide on them
+    again, unless growth found them a link (:func:`_grow`)."""
+    d, have = result.diagnostics, set(result.point_tracks)
     for key in ("outlier_tracks", "depth_not_observable"):
-        d[key] = before[key] + [t for t in d[key] if t not in before[key]]
+        d[key] = [t for t in before[key] if t not in have] + [t for t in d[key] if t not in before[key]]
 
 
 def _grow(result: Result, observations: Observations, camera: Camera, tree: KinematicTree,
@@ -337,8 +339,8 @@ def _grow(result: Result, observations: Observations, camera: Camera, tree: Kine
     result.diagnostics["growth_rounds"] = 0
     for round_ in range(1, max_rounds + 1):
         d = result.diagnostics
-        exclude = set(d["outlier_tracks"]) | set(d["depth_not_observable"])
-        grown, added, unexplained = with_new_tracks(result, observations, camera, tree, d["noise_px"], exclude)
+        grown, added, unexplained = with_new_tracks(result, observations, camera, tree, d["noise_px"],
+                                                    exclude=d["outlier_tracks"], elsewhere=d["depth_not_observable"])
         if not added:
             break
         try:
@@ -350,7 +352,7 @@ def _grow(result: Result, observations: Observations, camera: Camera, tree: Kine
             break
         candidate.diagnostics["growth_rounds"] = round_
         candidate.diagnostics["iterations"] += d["iterations"]
-        _carry_left_out(candidate.diagnostics, d)
+        _carry_left_out(candidate, d)
         result = candidate
     d = result.diagnostics
     d["outlier_tracks"] = d["outlier_tracks"] + [t for t in unexplained if t not in d["outlier_tracks"]]
