@@ -64,8 +64,9 @@ MIN_JOINT_RANGE = np.deg2rad(0.5)
 ROBUST_TOLERANCE = 1e-3
 # The final least squares stops closer than this (about 0.014 sigma at worst): 300 more
 # iterations from where static-base seed 5 stopped unconverged at 1e-6 lowered its cost by less
-# than 5e-5 noise variances, and the stop at 1e-6 needed 85 of them (the base points' depths,
-# which no parallax holds, make the steps' predicted decrease outlast the actual one). At 1e-4,
+# than 5e-5 noise variances, and the stop at 1e-6 needed 85 of them (why the static base
+# converges so slowly, its base points' depths held by no parallax or otherwise, is not
+# established). At 1e-4,
 # static-base seeds 0-7 converge in 7 of 8 (5 before) and the small problem's estimates move by
 # 2e-4 of their standard deviations.
 FINAL_TOLERANCE = 1e-4
@@ -202,16 +203,13 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
             _run(name, start, observations, options, attempts, _best_cost(attempts), fits)
     if not any(result is not None and _consistent(result) for _, result, _ in attempts):
         paper = reconstruct_paper(observations, camera, tree, reference_frame)
-        start = _usable_start("paper", paper, observations, camera, tree, attempts)
+        # compared at the noise the closed-form starts share, not at its own two-view noise: a
+        # robust cost at a smaller scale is lower for the same residuals (static-base seed 48:
+        # the paper's fit won at 794 against 911 at scales 0.64 and 0.96 px, RMSE 7.7 against
+        # 1.07 times the bound)
+        start = _usable_start("paper", paper, observations, camera, tree, attempts, common_px=mirror.noise)
         if start is not None:
-            name, start = start
-            # its two-view noise differs from the rigid fits' the other starts share, and a
-            # robust cost at a smaller scale is lower for the same residuals (static-base seed 48:
-            # the paper's fit won at 794 against 911 at scales 0.64 and 0.96 px, RMSE 7.7 against
-            # 1.07 times the bound)
-            if np.isfinite(mirror.noise):
-                start = replace(start, common_px=mirror.noise)
-            _run(name, start, observations, options, attempts, _best_cost(attempts), fits)
+            _run(*start, observations, options, attempts, _best_cost(attempts), fits)
     if _best(attempts) is None:
         why = "; ".join(f"{name}: {why}" for name, _, why in attempts)
         ref_frame = observations.frames[0] if reference_frame is None else reference_frame
@@ -261,8 +259,7 @@ def _from_keyframes(observations: Observations, camera: Camera, tree: KinematicT
         return None  # as a start that breaks down (:func:`_run`)
     d, k = result.diagnostics, keyed.diagnostics
     _carry_left_out(result, k)
-    for key in ("initialization", "initializations_tried", "initializations_left"):
-        d[key] = k[key]
+    d.update({key: k[key] for key in _START_KEYS})
     d["keyframes"] = [int(f) for f in keys]
     d["iterations"] += k["iterations"]
     return result
@@ -296,11 +293,14 @@ def _from_window(observations: Observations, camera: Camera, tree: KinematicTree
         result = _grow(adjusted, part, camera, tree, inner)
         iterations += result.diagnostics["iterations"]
     d = result.diagnostics
-    for key in ("initialization", "initializations_tried", "initializations_left"):
-        d[key] = first[key]
+    d.update({key: first[key] for key in _START_KEYS})
     d["window"] = [int(f) for f in frames[window]]
     d["iterations"] = iterations
     return result
+
+
+# The diagnostics of the starts: a solve from a first solution's (keyframes, window) reports its.
+_START_KEYS = ("initialization", "initializations_tried", "initializations_left")
 
 
 def adjust(init: Result, observations: Observations, camera: Camera, tree: KinematicTree,
@@ -366,14 +366,15 @@ def _dof_factor(layout: Layout, n_observations: int) -> float:
     return float(np.sqrt(n_res / max(n_res - layout.n_params, 1)))
 
 
-def _usable_start(name, init, observations, camera, tree, attempts):
-    """(name, _Start) of an initial Result, or None with the reason appended to ``attempts``."""
+def _usable_start(name, init, observations, camera, tree, attempts, common_px: float | None = None):
+    """(name, _Start) of an initial Result, or None with the reason appended to ``attempts``
+    (common_px: as :func:`_prepare` takes it)."""
     # a joint the start reports undetermined (with its reason) stays so; one without is a hole
     holes = [i for i in tree.joints if not np.isfinite(init.joint_point[i]).all() and init.joint_reason[i] is None]
     if not init.ok or holes or len(init.point_tracks) == 0:
         attempts.append((name, None, init.message or "no joint points or 3D points to start from"))
         return None
-    return name, _prepare(init, observations, camera, tree)
+    return name, _prepare(init, observations, camera, tree, common_px=common_px)
 
 
 def _best(attempts) -> tuple | None:
@@ -458,8 +459,6 @@ def _p_value(result: Result) -> float | None:
     return result.diagnostics["free_links_test"]["p_value"]
 
 
-
-
 def _consistent(result: Result) -> bool:
     """The adjustment found the basin of the solution: its inliers fit to about the noise the
     per-link fits see (which knows nothing of the joints), with few outliers."""
@@ -496,9 +495,11 @@ class _Start:
 
 
 def _prepare(init: Result, observations: Observations, camera: Camera, tree: KinematicTree,
-             labels: np.ndarray | None = None) -> _Start:
+             labels: np.ndarray | None = None, common_px: float | None = None) -> _Start:
     """The initial Result over all frames and tracks, with the frames and joints it can free.
-    labels: (P,) the link of each track where not the observations' (-1: none)"""
+    labels: (P,) the link of each track where not the observations' (-1: none); common_px: the
+    noise scale (px) its robust cost is compared at, where finite (default: the start's
+    ``per_link_noise_px``, else its residuals' robust scale)"""
     frames = observations.frames
     ref = int(np.searchsorted(frames, init.reference_frame))
     state, initialized, has_point = _state_from(init, frames, observations.track_ids, tree)
@@ -543,7 +544,8 @@ def _prepare(init: Result, observations: Observations, camera: Camera, tree: Kin
     free_frames[ref] = False
     layout = Layout(tree, free_frames, free_joints, has_point.copy())
     depth = float(np.exp(np.mean(np.log(state.xyz[has_point & (state.xyz[:, 2] > 0), 2]))))
-    common = init.diagnostics.get("per_link_noise_px", np.nan)
+    common = common_px if common_px is not None and np.isfinite(common_px) else init.diagnostics.get(
+        "per_link_noise_px", np.nan)
     common = common if np.isfinite(common) else robust.noise_scale(residuals(state, tree, observed.tuple, observed.whiten))
     screen = _screen_frames(len(frames), ref)[frame_row] & (track_link[observations.track] >= 0)
     screen_tracks = _screen_tracks(frame_row[screen], observations.track[screen],

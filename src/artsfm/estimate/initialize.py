@@ -458,9 +458,10 @@ def fitted_start(tree, ref_frame: int, frames, solved, track_ids, track_link, ro
     a child's points at the camera)."""
     if not ok.any():
         return Result.failure(tree, ref_frame, "no track could be triangulated")
-    if not np.median(xyz[ok, 2]) > 0:
+    depth = np.median(xyz[ok, 2])
+    if not depth > 0:
         return Result.failure(tree, ref_frame, "the fits put the points at or behind the camera")
-    rescale = 1.0 / np.median(xyz[ok, 2])
+    rescale = 1.0 / depth
     determined = np.isfinite(axes).all(axis=1)
     return Result(
         tree=tree, reference_frame=ref_frame, scale_gauge=SCALE_GAUGE,

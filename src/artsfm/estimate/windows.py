@@ -3,9 +3,9 @@
 A tracker follows a point for a while, not for the whole sequence. Where the tracks are short
 against the sequence, each link's observations over all frames form a band, and the links'
 rigid reconstructions over all frames (:mod:`.rigid`) fail on it: the affine factorization of a
-band has many minima and, even at the right one, its parts are held together by few tracks, so
-that one metric upgrade does not fit them all (tracks-mid seed 12, noise-free: rotations 170 deg
-off past the middle of the sequence). Over a window about as long as the tracks, most of them
+band has many minima (tracks-mid seed 12, noise-free: from the usual starts one link's fit
+ends at 50 times the cost the true shape's start reaches), and even at that cost the rotations
+can be wrong (another link: rotations 170 deg off past the middle of the sequence). Over a window about as long as the tracks, most of them
 are seen in most of its frames: the sequence is solved there first (:func:`start_window`), and
 the solution is extended a few frames at a time on both sides (:func:`widened`), the new
 frames posed against it (:func:`extended`), and each time adjusted over every frame it covers,
