@@ -34,10 +34,9 @@ def with_new_tracks(result: Result, observations: Observations, camera: Camera, 
     the camera in all of them. A track is added on its labelled link where it fits there, else
     on the link where it fits with the most observations inside (seen in at least three solved
     frames: two views fit about any motion), the point's link in the result then its new label.
-    elsewhere: track ids to add only on another link than their label, one that explains more
-    of their observations than the label does (the label's motion pushed their point away: a
-    wrongly labelled track recedes as one without parallax does), and not to report where none
-    does.
+    elsewhere: track ids to add only on another link than their label (its motion pushed their
+    point away: a wrongly labelled track recedes as one without parallax does), and not to report
+    where they fit no other.
     """
     have = set(result.point_tracks) | set(exclude)
     only_elsewhere = np.isin(np.array(observations.track_ids, dtype=object), list(elsewhere))
