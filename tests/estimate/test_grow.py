@@ -82,19 +82,3 @@ def test_tracks_that_end_mid_sequence_are_followed_to_its_end():
     assert result.diagnostics["growth_rounds"] >= 1
     assert not evaluate(result, sc.truth).missing_frames
     assert len(result.point_tracks) >= 0.9 * len(sc.observations.track_ids)
-
-
-def test_a_track_whose_point_receded_is_added_only_on_another_link():
-    """``elsewhere``: tracks the adjustment found without depth on their link (a wrongly labelled
-    track recedes on it) come back only on a link they fit that is not their label, and are not
-    reported where they fit none."""
-    sc = simulate_scene(SceneConfig(n_links=3, noise_px=0.5, n_frames=8), 2)
-    truth, obs = sc.truth, sc.observations
-    wrong, right = truth.point_tracks[0], truth.point_tracks[1]  # base tracks
-    links = list(obs.track_links)
-    links[obs.track_ids.index(wrong)] = sc.tree.names[2]
-    labelled = replace(obs, track_links=tuple(links))
-    grown, added, unexplained = with_new_tracks(_without_tracks(truth, {wrong, right}), labelled, sc.camera, sc.tree,
-                                                0.5, elsewhere={wrong, right})
-    assert added == 1 and unexplained == ()
-    assert grown.point_tracks[-1] == wrong and grown.point_links[-1] == 0

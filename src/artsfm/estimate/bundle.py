@@ -62,14 +62,6 @@ MIN_JOINT_RANGE = np.deg2rad(0.5)
 # decide which observations and tracks to leave out, and the final least squares converges
 # fully from where they end.
 ROBUST_TOLERANCE = 1e-3
-# The final least squares stops closer than this (about 0.014 sigma at worst): 300 more
-# iterations from where static-base seed 5 stopped unconverged at 1e-6 lowered its cost by less
-# than 5e-5 noise variances, and the stop at 1e-6 needed 85 of them (why the static base
-# converges so slowly, its base points' depths held by no parallax or otherwise, is not
-# established). At 1e-4,
-# static-base seeds 0-7 converge in 7 of 8 (5 before) and the small problem's estimates move by
-# 2e-4 of their standard deviations.
-FINAL_TOLERANCE = 1e-4
 
 
 @dataclass(frozen=True)
@@ -258,7 +250,7 @@ def _from_keyframes(observations: Observations, camera: Camera, tree: KinematicT
     except (ValueError, np.linalg.LinAlgError):
         return None  # as a start that breaks down (:func:`_run`)
     d, k = result.diagnostics, keyed.diagnostics
-    _carry_left_out(result, k)
+    _carry_left_out(d, k)
     d.update({key: k[key] for key in _START_KEYS})
     d["keyframes"] = [int(f) for f in keys]
     d["iterations"] += k["iterations"]
@@ -321,13 +313,11 @@ def _labels(init: Result, observations: Observations, tree: KinematicTree) -> np
     return labels
 
 
-def _carry_left_out(result: Result, before: dict) -> None:
-    """The tracks an earlier fit (diagnostics ``before``) left out, kept among those ``result``
-    reports where it has no point for them: a later adjustment from it does not decide on them
-    again, unless growth found them a link (:func:`_grow`)."""
-    d, have = result.diagnostics, set(result.point_tracks)
+def _carry_left_out(d: dict, before: dict) -> None:
+    """The tracks an earlier fit (diagnostics ``before``) left out, kept among those ``d`` reports:
+    a later adjustment from it has no points for them, so it does not decide on them again."""
     for key in ("outlier_tracks", "depth_not_observable"):
-        d[key] = [t for t in before[key] if t not in have] + [t for t in d[key] if t not in before[key]]
+        d[key] = before[key] + [t for t in d[key] if t not in before[key]]
 
 
 def _grow(result: Result, observations: Observations, camera: Camera, tree: KinematicTree,
@@ -339,8 +329,8 @@ def _grow(result: Result, observations: Observations, camera: Camera, tree: Kine
     result.diagnostics["growth_rounds"] = 0
     for round_ in range(1, max_rounds + 1):
         d = result.diagnostics
-        grown, added, unexplained = with_new_tracks(result, observations, camera, tree, d["noise_px"],
-                                                    exclude=d["outlier_tracks"], elsewhere=d["depth_not_observable"])
+        exclude = set(d["outlier_tracks"]) | set(d["depth_not_observable"])
+        grown, added, unexplained = with_new_tracks(result, observations, camera, tree, d["noise_px"], exclude)
         if not added:
             break
         try:
@@ -352,7 +342,7 @@ def _grow(result: Result, observations: Observations, camera: Camera, tree: Kine
             break
         candidate.diagnostics["growth_rounds"] = round_
         candidate.diagnostics["iterations"] += d["iterations"]
-        _carry_left_out(candidate, d)
+        _carry_left_out(candidate.diagnostics, d)
         result = candidate
     d = result.diagnostics
     d["outlier_tracks"] = d["outlier_tracks"] + [t for t in unexplained if t not in d["outlier_tracks"]]
@@ -684,7 +674,7 @@ def _adjust(start: _Start, observations: Observations, options: BundleOptions, a
     final = Problem(layout, observed.subset(inlier), None, depth)
     reasons = list(reasons)
     while True:  # each pass holds at least one more joint rigid, or is the last
-        sol = levenberg_marquardt(final, state, options.max_iterations, FINAL_TOLERANCE)
+        sol = levenberg_marquardt(final, state, options.max_iterations)
         state, iterations = sol.state, iterations + sol.iterations
         r = residuals(state, tree, final.observed.tuple, final.observed.whiten)
         dof = max(r.size - layout.n_params, 1)

@@ -24,7 +24,7 @@ from .triangulate import triangulate_tracks
 
 
 def with_new_tracks(result: Result, observations: Observations, camera: Camera, tree: KinematicTree,
-                    noise_px: float, exclude=(), elsewhere=()) -> tuple[Result, int, tuple[str, ...]]:
+                    noise_px: float, exclude=()) -> tuple[Result, int, tuple[str, ...]]:
     """The result with a point for every track it lacks that two of its frames see (robust
     triangulation), how many were added, and the ids of those that fit no link.
 
@@ -34,12 +34,8 @@ def with_new_tracks(result: Result, observations: Observations, camera: Camera, 
     the camera in all of them. A track is added on its labelled link where it fits there, else
     on the link where it fits with the most observations inside (seen in at least three solved
     frames: two views fit about any motion), the point's link in the result then its new label.
-    elsewhere: track ids to add only on another link than their label (its motion pushed their
-    point away: a wrongly labelled track recedes as one without parallax does), and not to report
-    where they fit no other.
     """
     have = set(result.point_tracks) | set(exclude)
-    only_elsewhere = np.isin(np.array(observations.track_ids, dtype=object), list(elsewhere))
     new = np.array([t not in have for t in observations.track_ids])
     in_result = np.isin(observations.frame, result.frames)
     counts = np.bincount(observations.track[in_result], minlength=len(new))
@@ -71,18 +67,12 @@ def with_new_tracks(result: Result, observations: Observations, camera: Camera, 
         count = (seen & (np.nan_to_num(error, nan=np.inf) < 3.0 * noise_px)).sum(axis=0)
         inside[link] = np.where((count >= 2) & ~behind & np.isfinite(xyz).all(axis=1), count, 0)
         points[link] = xyz
-    # a track without depth on its link comes back only on another that explains more of it (a
-    # point of a static base, which its link explains at any depth, stays out)
-    mine = np.nonzero(only_elsewhere[tracks])[0]
-    on_label = inside[links[tracks], np.arange(len(tracks))].copy()
-    inside[links[tracks[mine]], mine] = 0
     own = inside[links[tracks], np.arange(len(tracks))] > 0
     other = np.argmax(inside, axis=0)
-    best = inside[other, np.arange(len(tracks))]
-    moved = ~own & (best >= 3) & (~only_elsewhere[tracks] | (best > on_label))
+    moved = ~own & (inside[other, np.arange(len(tracks))] >= 3)
     fits = own | moved
     chosen = np.where(own, links[tracks], other)
-    unexplained = tuple(observations.track_ids[t] for t in tracks[~fits & ~only_elsewhere[tracks]])
+    unexplained = tuple(observations.track_ids[t] for t in tracks[~fits])
     added = tracks[fits]
     if not len(added):
         return result, 0, unexplained
