@@ -195,7 +195,10 @@ def test_the_starts_left_out_are_listed_with_why():
     assert d["initializations_tried"] == [d["initialization"]]
     left = d["initializations_left"]
     assert left, "the scene has several closed-form starts"
-    assert all(item["why"].startswith("left out: a higher cost") for item in left)
+    # (the depth reversals of the answer are adjusted whatever their screened cost, and left
+    # after their first robust run where it is above the answer's)
+    assert all(item["why"].startswith("left after its first robust run" if "depth reversal" in item["initialization"]
+                                      else "left out: a higher cost") for item in left)
     assert d["initialization"] not in [item["initialization"] for item in left]
 
 

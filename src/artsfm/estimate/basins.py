@@ -16,6 +16,15 @@ reconstructions alone, degrees off on a small base: the fit can then favour a wr
 a turning joint rigid, and the adjustment keeps it. Once adjusted, the parents' poses are better,
 so those links are fitted again from the answers (:func:`joint_refit_starts`), and the refits
 whose short adjustment ends below the answers' own are adjusted in full (:func:`refit_choices`).
+
+Under weak perspective the whole object reflected through a plane across the line of sight
+projects as the object does (its joints reflected with it); the perspective breaks the tie, but
+only weakly for a small object that turns little out of the image plane. The links' rigid
+reconstructions are least certain in just those turns, and the adjustment from them can end in
+the reversed basin as a whole, every link's image chosen right (chain3-2px seed 142: every
+link's out-of-plane turns reversed and shrunk to 0.3 of the true ones, robust cost 3991
+against the truth's 3894, RMSE 7.4 times the bound). No start of the search is near the other
+basin, so the fit taken is reflected and adjusted again (:func:`reversal_choices`).
 """
 
 from __future__ import annotations
@@ -220,3 +229,112 @@ def refit_choices(starts, attempts: list, score, screened, most: int) -> list:
 
 # Screened costs within this fraction of each other are one minimum.
 SAME_COST = 1e-3
+
+
+# The reflection of the camera frame through its image plane's directions: (x, y, z) -> (x, y, -z).
+DEPTH_FLIP = np.diag([1.0, 1.0, -1.0])
+
+
+def reversed_starts(starts, name: str, answer: Result) -> list[Result]:
+    """Starts from the depth reversal of a finished fit (module docstring): the fit with the
+    object reflected in every frame through the plane across its line of sight at its centroid
+    (:func:`reflected`), once with its points reflected (the tracks it has none of triangulated)
+    and once with every track triangulated again; and the closed-form starts from its links'
+    rotations reflected through the reference camera's image plane, R -> D R D with D =
+    DEPTH_FLIP (the turns about axes across the line of sight reversed, those about it kept),
+    the rest solved again from the tracks. None is exact under perspective, and which one
+    reaches the other basin differs: tree6 seed 12 only with the reflected points, chain3-2px
+    seed 66 only with the points triangulated again (:func:`reversal_choices`).
+
+    Every start has a point of every track its label lets it triangulate, as the closed-form
+    starts do: a start's robust cost covers only the tracks it has a point of, and a fit has
+    none of those it left out (outliers seed 10: the reflection of a fit that had left out 2
+    tracks won at cost 3859 against 5789, RMSE 4.0 against 0.65 times the bound).
+
+    starts: :class:`.initialize.MirrorStarts` of the sequence; name, answer: an adjusted Result
+    and the name of its start
+    returns: the starts (Result each); methods "depth reversal of <name>" and "closed-form,
+    depth reversal of <name>"
+    """
+    poses = answer.link_poses()[..., :3, :3]  # (F', L, 3, 3)
+    ref = answer.frame_index(answer.reference_frame)
+    rotation = np.full((len(starts.frames),) + poses.shape[1:], np.nan)
+    rotation[np.searchsorted(starts.frames, answer.frames)] = (
+        DEPTH_FLIP @ poses @ np.swapaxes(poses[ref], -1, -2) @ DEPTH_FLIP)
+    mirror = reflected(answer)
+    return ([_triangulated_start(starts, mirror, f"depth reversal of {name}", keep) for keep in (True, False)]
+            + starts.from_rotations(rotation, f"depth reversal of {name}"))
+
+
+def _triangulated_start(starts, result: Result, method: str, keep_points: bool) -> Result:
+    """A start (at median depth 1) with the joints and motion of ``result``, its points where
+    ``keep_points`` and every other track triangulated from them on its label."""
+    from .initialize import fitted_start
+    from .triangulate import triangulate_tracks
+
+    n_frames, n_links = len(starts.frames), len(starts.tree)
+    rows = np.searchsorted(starts.frames, result.frames)
+    solved = np.zeros(n_frames, bool)
+    solved[rows] = True
+    rot, trans = np.full((n_frames, 3, 3), np.nan), np.full((n_frames, 3), np.nan)
+    angles, poses = np.full((n_frames, n_links), np.nan), np.full((n_frames, n_links, 4, 4), np.nan)
+    rot[rows], trans[rows], angles[rows] = result.base_rotation, result.base_translation, result.angles
+    poses[rows] = result.link_poses()
+    xyz, _ = triangulate_tracks(starts.fit_rays, starts.track_link, poses)
+    if keep_points:
+        index = {t: k for k, t in enumerate(starts.track_ids)}
+        xyz[[index[t] for t in result.point_tracks]] = result.points
+    return fitted_start(starts.tree, result.reference_frame, starts.frames, solved, starts.track_ids,
+                        starts.track_link, rot, trans, angles, result.joint_axis, result.joint_point, xyz,
+                        np.isfinite(xyz).all(axis=1), result.joint_reason,
+                        {"method": method, "per_link_noise_px": starts.noise})
+
+
+def reflected(result: Result) -> Result:
+    """``result`` with the object in every frame reflected through the plane across its line
+    of sight at its centroid, X -> H_f (X - c_f) + c_f (H_f = I - 2 v v^T, v the direction of
+    the centroid c_f of its points in frame f), as a start (no uncertainties).
+
+    Under weak perspective that is the object's other image. In reference coordinates it is the
+    reflection W of the reference frame's (points, joint points, axes H n with the angles
+    negated: the reflection of a turn is the opposite turn about the reflected axis), and each
+    base pose becomes W_f G_f W^-1, which keeps the reference pose the identity.
+    """
+    links = np.asarray(result.point_links, dtype=np.int64)
+    poses = result.link_poses()[:, links]  # (F, P, 4, 4)
+    xyz = np.einsum("fpij,pj->fpi", poses[..., :3, :3], result.points) + poses[..., :3, 3]
+    centre = xyz.mean(axis=1)  # (F, 3)
+    view = centre / np.linalg.norm(centre, axis=1, keepdims=True)
+    flip = np.eye(3) - 2.0 * view[:, :, None] * view[:, None, :]  # (F, 3, 3)
+    ref = result.frame_index(result.reference_frame)
+    h, c = flip[ref], centre[ref]
+
+    def in_ref(x):
+        return (x - c) @ h + c  # h is symmetric
+
+    rot = flip @ result.base_rotation @ h
+    trans = np.einsum("fij,fj->fi", flip, result.base_rotation @ c + result.base_translation - centre) + centre - rot @ c
+    return Result(result.tree, result.reference_frame, result.scale_gauge, result.joint_axis @ h,
+                  in_ref(result.joint_point), result.frames, rot, trans, -result.angles, result.point_tracks,
+                  result.point_links, in_ref(result.points), result.joint_reason)
+
+
+def align_signs(result: Result, like: Result) -> None:
+    """Flip, in place, every joint of ``result`` whose axis points against that of ``like``:
+    (n, theta) and (-n, -theta) are one joint motion, and either is right."""
+    flip = np.sum(np.nan_to_num(result.joint_axis * like.joint_axis), axis=1) < 0  # (L,)
+    result.joint_axis = np.where(flip[:, None], -result.joint_axis, result.joint_axis)
+    result.angles = np.where(flip[None, :], -result.angles, result.angles)
+
+
+def reversal_choices(starts, name: str, answer: Result, screened) -> list:
+    """The depth reversals (:func:`reversed_starts`) of ``answer`` (started as ``name``) to
+    adjust in full: the two of lowest screened cost (screened: as :func:`refit_choices` takes
+    it), whatever their cost against the answer's own. No reversal is exact under perspective,
+    and the short adjustment ranks them poorly: tree6 seed 12, answer screened at 2415 and
+    adjusted to 2447 (RMSE 21.6 times the bound), reversals screened at 3109 and 5948, adjusted
+    to 3151 and 1887 (RMSE 14.6 and 1.00 times the bound).
+
+    returns: [(cost, start), ...], [] where no reversal is usable
+    """
+    return screened([r for r in reversed_starts(starts, name, answer) if r.ok])[:2]

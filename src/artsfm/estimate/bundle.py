@@ -10,6 +10,8 @@
    which take the children's motions from their joints rather than from their own rigid fits,
    are screened and adjusted too; links with too few tracks for a motion of their own are
    fitted again through their joints from the adjusted parents (:func:`.basins.refit_choices`).
+   Last, the depth reversal of the fit taken so far, the whole object reflected through a
+   plane across the line of sight (:func:`.basins.reversal_choices`), is adjusted too.
    The lowest robust cost among the fits the test accepts wins (else the lowest).
 2. Robust refinement: Levenberg-Marquardt on the reprojection error in pixels with a Cauchy loss
    whose scale, the noise of the inliers (:func:`.robust.inlier_scale`), shrinks round by round;
@@ -47,7 +49,7 @@ from ..result import SCALE_GAUGE, Result
 from . import robust, track_labels
 from .bundle_model import Layout, State, depths, residuals
 from .bundle_solver import Observed, Problem, levenberg_marquardt
-from .basins import refit_choices
+from .basins import align_signs, refit_choices, reversal_choices
 from .grow import with_new_tracks
 from .initialize import MirrorStarts, initializations
 from .keyframes import in_frames, interpolated, select_keyframes
@@ -94,7 +96,11 @@ class BundleOptions:
     that solution, carried to every frame, adjusted over all of them (:mod:`.keyframes`;
     None: every sequence is solved on all of its frames from the start). windows: a sequence
     of tracks short against it is solved on a window of frames first and extended from there
-    (:mod:`.windows`; off: on all of its frames from the start)."""
+    (:mod:`.windows`; off: on all of its frames from the start). reversal: adjust the depth
+    reversal of the fit taken too (:func:`.basins.reversal_choices`; off in the window a
+    sequence of short tracks starts from, where on 6-10 frames the reversal can fit better and
+    be wrong: tracks-mid seed 4, robust cost 161.7 against 202.3, both accepted by the test
+    against free links, RMSE 6.0 against 1.3 times the bound on the window)."""
 
     max_iterations: int = 50
     robust: bool = True
@@ -106,6 +112,7 @@ class BundleOptions:
     screen_prune_ratio: float = 2.0
     keyframes: int | None = 20
     windows: bool = True
+    reversal: bool = True
 
 
 def _state_from(result: Result, frames: np.ndarray, track_ids, tree: KinematicTree) -> tuple[State, np.ndarray, np.ndarray]:
@@ -216,6 +223,15 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
     # links fitted through their joints got them from unadjusted parents: again from the adjusted ones
     for _, start in refit_choices(mirror, attempts, score, screened, options.adjusted_starts):
         _run(*start, observations, options, attempts, _best_cost(attempts), fits)
+    # the object's depth reversal of the fit taken: that basin is not near any start above
+    taken_name, taken = _accepted(attempts, fits)
+    for _, start in reversal_choices(mirror, taken_name, taken, screened) if options.reversal else []:
+        _run(*start, observations, replace(options, abandon_ratio=REVERSAL_ABANDON_RATIO), attempts,
+             _best_cost(attempts), fits)
+        if attempts[-1][1] is not None:
+            # the reflection negates the angles (about the reflected axes): where its adjustment
+            # comes back to the minimum it was reflected from, the answer keeps its signs
+            align_signs(attempts[-1][1], taken)
     name, result = _accepted(attempts, fits)
     result = _grow(result, observations, camera, tree, options)
     result.diagnostics["initialization"] = name
@@ -224,6 +240,13 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
                                                   for n, r, why in attempts if r is None]
     result.diagnostics["runtime_s"] = time.perf_counter() - clock
     return result
+
+
+# A depth reversal is left after its first robust run where its cost is above this many times
+# the best fit's: after that run the cost is within 1% of where it ends, and in the trials
+# traced (chain3-1px, chain3-2px, tree6, missing40) every reversal that won was below 0.99
+# times the best there (tree6 seed 12: 0.77), every other one above 1.016.
+REVERSAL_ABANDON_RATIO = 1.0
 
 
 def _from_keyframes(observations: Observations, camera: Camera, tree: KinematicTree, reference_frame: int | None,
@@ -266,7 +289,8 @@ def _from_window(observations: Observations, camera: Camera, tree: KinematicTree
     extension breaks down."""
     frames = observations.frames
     inner = replace(options, windows=False)
-    result = reconstruct_ba(in_frames(observations, frames[window]), camera, tree, reference_frame, inner)
+    result = reconstruct_ba(in_frames(observations, frames[window]), camera, tree, reference_frame,
+                            replace(inner, reversal=False))
     if not result.ok:
         return None
     first = result.diagnostics

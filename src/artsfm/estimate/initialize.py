@@ -312,6 +312,12 @@ class MirrorStarts:
             result.diagnostics["mirror_images"] = [int(c) for c in choice]
         return results
 
+    def from_rotations(self, rotation: np.ndarray, label: str) -> list[Result]:
+        """The closed-form starts from given rotations (F, L, 3, 3) of every link from the
+        reference frame (NaN where unknown) in place of the links' own motions."""
+        ok = np.isfinite(rotation).all(axis=(2, 3))
+        return self._closed_form(f"closed-form, {label}", replace(self.two_view, rotation=rotation, ok=ok))
+
     def two_view_starts(self) -> list[Result]:
         return self._closed_form("closed-form, two-view motions", self.two_view)
 
