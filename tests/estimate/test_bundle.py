@@ -217,3 +217,27 @@ def test_the_cheapest_fit_the_free_links_test_accepts_is_chosen_else_the_cheapes
     assert bundle._accepted([("untested", _tested(None), 11.0), ("dearer", _tested(None), 12.0)], {})[0] == "untested"
     rejected = [("wrong", _tested(1e-9), 10.0), ("worse", _tested(1e-12), 9.0)]
     assert bundle._accepted(rejected, {})[0] == "worse"
+
+
+def test_a_receded_point_is_fitted_alone_before_the_cost_is_taken():
+    """The robust cost of a fit is taken with the points it left out as receding fitted to its
+    final poses: only those points move, and their residuals drop to what a fitted point has."""
+    sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, n_frames=10), 0)
+    init = reconstruct_ba(sc.observations, sc.camera, sc.tree)
+    start = bundle._prepare(init, sc.observations, sc.camera, sc.tree)
+    _, _, (state, layout, observed) = bundle._adjust(start, sc.observations, BundleOptions(), check=False)
+    far = np.zeros(len(layout.free_points), bool)
+    far[np.nonzero(layout.free_points)[0][3]] = True
+    moved = replace(state, xyz=np.where(far[:, None], state.xyz + [0.05, -0.03, 0.2], state.xyz))
+    fitted = bundle._receded_points_fitted(moved, layout, observed, far, start.depth)
+    mine = observed.subset(far[observed.track])
+
+    def rss(s):
+        return float(np.sum(bm.residuals(s, sc.tree, mine.tuple, mine.whiten) ** 2))
+
+    assert rss(moved) > 100 * rss(state)
+    assert rss(fitted) <= rss(state) * (1 + 1e-6)
+    np.testing.assert_array_equal(fitted.xyz[~far], state.xyz[~far])
+    for key in ("rot", "trans", "angles", "axes", "points_on_axis"):
+        np.testing.assert_array_equal(getattr(fitted, key), getattr(state, key), err_msg=key)
+    assert bundle._receded_points_fitted(state, layout, observed, np.zeros_like(far), start.depth) is state

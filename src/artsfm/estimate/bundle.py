@@ -228,10 +228,19 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
     for _, start in reversal_choices(mirror, taken_name, taken, screened) if options.reversal else []:
         _run(*start, observations, replace(options, abandon_ratio=REVERSAL_ABANDON_RATIO), attempts,
              _best_cost(attempts), fits)
-        if attempts[-1][1] is not None:
+        name, reversal, _ = attempts[-1]
+        if reversal is None:
+            continue
+        p_value = _p_value(_checked(reversal, fits[id(reversal)]))
+        if p_value is None or p_value < FREE_LINKS_P:
+            # only a fit the test accepts can replace the one taken: a cheaper fit in a wrong
+            # basin would otherwise win where no fit passes (outliers seed 69: p 3e-20, cost
+            # 3844 against 4836 for a fit the test cannot be made on, RMSE 17 against 1.0)
+            attempts[-1] = (name, None, f"its fit fails the test against free links (p-value {p_value})")
+        else:
             # the reflection negates the angles (about the reflected axes): where its adjustment
             # comes back to the minimum it was reflected from, the answer keeps its signs
-            align_signs(attempts[-1][1], taken)
+            align_signs(reversal, taken)
     name, result = _accepted(attempts, fits)
     result = _grow(result, observations, camera, tree, options)
     result.diagnostics["initialization"] = name
@@ -744,8 +753,9 @@ def _adjust(start: _Start, observations: Observations, options: BundleOptions, a
     if check:
         _checked(result, fit)
     # Initializations are compared at one noise scale, the per-link fits', which all share, with
-    # the links the adjustment decided.
-    robust_cost = _robust_cost(start, state, observed)
+    # the links the adjustment decided, and with the points left out as receding fitted to the
+    # poses it ended at (they were held where the robust runs left them).
+    robust_cost = _robust_cost(start, _receded_points_fitted(state, layout, observed, far, depth), observed)
     return result, robust_cost, fit
 
 
@@ -850,6 +860,24 @@ def _angles_not_observed(observable, solved, free_joints, frames, tree) -> dict:
     inlier observation of a link it moves in that frame (missing, or all rejected as outliers)."""
     missing = solved[:, None] & ~observable & free_joints[None, :]
     return {tree.names[i]: [int(f) for f in frames[missing[:, i]]] for i in tree.joints if missing[:, i].any()}
+
+
+def _receded_points_fitted(state: State, layout: Layout, observed: Observed, far: np.ndarray, depth: float) -> State:
+    """``state`` with the points ``far`` (P,) (left out as receding) fitted alone to their
+    observations, everything else held: for the robust cost only, which would otherwise charge
+    a fit for the tracks whose depth it found unobservable (static-base seed 80: two such tracks
+    cost 92 and 132 against about 25 for any other, and a wrong fit that kept them won at 906
+    against 1035, RMSE 24 against 0.8 times the bound)."""
+    if not far.any():
+        return state
+    alone = Layout(layout.tree, np.zeros_like(layout.free_frames), np.zeros_like(layout.free_joints), far)
+    # no depth prior: the held poses fix the gauge, and the prior would pull the points in
+    problem = Problem(alone, observed.subset(far[observed.track]), None, depth, prior_weight=0.0)
+    return levenberg_marquardt(problem, state, RECEDED_ITERATIONS).state
+
+
+# Levenberg-Marquardt iterations of the receded points' fit (each point a 3 x 3 problem of its own).
+RECEDED_ITERATIONS = 20
 
 
 def _receding(state: State, candidates, factor: float = 20.0) -> np.ndarray:
