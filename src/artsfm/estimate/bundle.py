@@ -868,6 +868,7 @@ def _receded_points_fitted(state: State, layout: Layout, observed: Observed, far
     a fit for the tracks whose depth it found unobservable (static-base seed 80: two such tracks
     cost 92 and 132 against about 25 for any other, and a wrong fit that kept them won at 906
     against 1035, RMSE 24 against 0.8 times the bound)."""
+    far = far & (state.xyz[:, 2] > 0)  # (one behind the reference camera stays where it is)
     if not far.any():
         return state
     alone = Layout(layout.tree, np.zeros_like(layout.free_frames), np.zeros_like(layout.free_joints), far)

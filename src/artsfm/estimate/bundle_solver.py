@@ -163,6 +163,8 @@ class Problem:
         A mean of depths would let most points collapse onto the camera while one recedes.
         """
         z = state.xyz[self._free_points, 2]
+        if self.prior_weight == 0.0:  # none: held poses fix the gauge (a point behind the camera is no 0 * inf)
+            return 0.0, np.zeros(len(z))
         with np.errstate(invalid="ignore", divide="ignore"):  # a point at the camera: an infinite cost
             value = self.prior_weight * (np.log(z).sum() / len(z) - np.log(self.depth_target))
             slope = self.prior_weight / (len(z) * z)
