@@ -1,5 +1,7 @@
 """The depth reversal of a fit (:func:`artsfm.estimate.basins.reflected`, :func:`reversal_choices`)."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -72,7 +74,7 @@ def test_the_reversal_of_a_reversed_fit_reaches_the_true_basin():
 
 def test_align_signs_flips_only_the_joints_that_point_against():
     truth = simulate_scene(SceneConfig(n_links=4, n_frames=5), 0).truth
-    other = reflected(reflected(truth))
+    other = replace(truth, joint_axis=truth.joint_axis.copy(), angles=truth.angles.copy())
     other.joint_axis[2] *= -1.0
     other.angles[:, 2] *= -1.0
     align_signs(other, truth)

@@ -256,34 +256,36 @@ def reversed_starts(starts, name: str, answer: Result) -> list[Result]:
     returns: the starts (Result each); methods "depth reversal of <name>" and "closed-form,
     depth reversal of <name>"
     """
+    from .triangulate import triangulate_tracks
+
+    rows = np.searchsorted(starts.frames, answer.frames)
     poses = answer.link_poses()[..., :3, :3]  # (F', L, 3, 3)
     ref = answer.frame_index(answer.reference_frame)
     rotation = np.full((len(starts.frames),) + poses.shape[1:], np.nan)
-    rotation[np.searchsorted(starts.frames, answer.frames)] = (
-        DEPTH_FLIP @ poses @ np.swapaxes(poses[ref], -1, -2) @ DEPTH_FLIP)
+    rotation[rows] = DEPTH_FLIP @ poses @ np.swapaxes(poses[ref], -1, -2) @ DEPTH_FLIP
     mirror = reflected(answer)
-    return ([_triangulated_start(starts, mirror, f"depth reversal of {name}", keep) for keep in (True, False)]
-            + starts.from_rotations(rotation, f"depth reversal of {name}"))
+    mirror_poses = np.full((len(starts.frames), len(starts.tree), 4, 4), np.nan)
+    mirror_poses[rows] = mirror.link_poses()
+    xyz, _ = triangulate_tracks(starts.fit_rays, starts.track_link, mirror_poses)
+    kept = xyz.copy()  # the reflection's own points where it has them
+    index = {t: k for k, t in enumerate(starts.track_ids)}
+    kept[[index[t] for t in mirror.point_tracks]] = mirror.points
+    method = f"depth reversal of {name}"
+    return ([_start_from(starts, mirror, rows, points, method) for points in (kept, xyz)]
+            + starts.from_rotations(rotation, method))
 
 
-def _triangulated_start(starts, result: Result, method: str, keep_points: bool) -> Result:
-    """A start (at median depth 1) with the joints and motion of ``result``, its points where
-    ``keep_points`` and every other track triangulated from them on its label."""
+def _start_from(starts, result: Result, rows: np.ndarray, xyz: np.ndarray, method: str) -> Result:
+    """A start (at median depth 1) with the joints and motion of ``result``, whose frames are
+    ``rows`` (F',) of the sequence's, and the points xyz (P, 3) (NaN: none)."""
     from .initialize import fitted_start
-    from .triangulate import triangulate_tracks
 
     n_frames, n_links = len(starts.frames), len(starts.tree)
-    rows = np.searchsorted(starts.frames, result.frames)
     solved = np.zeros(n_frames, bool)
     solved[rows] = True
     rot, trans = np.full((n_frames, 3, 3), np.nan), np.full((n_frames, 3), np.nan)
-    angles, poses = np.full((n_frames, n_links), np.nan), np.full((n_frames, n_links, 4, 4), np.nan)
+    angles = np.full((n_frames, n_links), np.nan)
     rot[rows], trans[rows], angles[rows] = result.base_rotation, result.base_translation, result.angles
-    poses[rows] = result.link_poses()
-    xyz, _ = triangulate_tracks(starts.fit_rays, starts.track_link, poses)
-    if keep_points:
-        index = {t: k for k, t in enumerate(starts.track_ids)}
-        xyz[[index[t] for t in result.point_tracks]] = result.points
     return fitted_start(starts.tree, result.reference_frame, starts.frames, solved, starts.track_ids,
                         starts.track_link, rot, trans, angles, result.joint_axis, result.joint_point, xyz,
                         np.isfinite(xyz).all(axis=1), result.joint_reason,

@@ -223,9 +223,24 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
     # links fitted through their joints got them from unadjusted parents: again from the adjusted ones
     for _, start in refit_choices(mirror, attempts, score, screened, options.adjusted_starts):
         _run(*start, observations, options, attempts, _best_cost(attempts), fits)
-    # the object's depth reversal of the fit taken: that basin is not near any start above
+    if options.reversal:  # the object's depth reversal of the fit taken: no start above is near it
+        _run_reversals(mirror, attempts, fits, screened, observations, options)
+    name, result = _accepted(attempts, fits)
+    result = _grow(result, observations, camera, tree, options)
+    result.diagnostics["initialization"] = name
+    result.diagnostics["initializations_tried"] = [n for n, r, _ in attempts if r is not None]
+    result.diagnostics["initializations_left"] = [{"initialization": n, "why": why}
+                                                  for n, r, why in attempts if r is None]
+    result.diagnostics["runtime_s"] = time.perf_counter() - clock
+    return result
+
+
+def _run_reversals(mirror, attempts, fits, screened, observations, options) -> None:
+    """Adjust the depth reversals of the fit :func:`_accepted` takes (:func:`.basins.reversal_choices`)
+    into ``attempts``, each kept only where the free-links test accepts its fit, with the signs
+    of the fit it reverses."""
     taken_name, taken = _accepted(attempts, fits)
-    for _, start in reversal_choices(mirror, taken_name, taken, screened) if options.reversal else []:
+    for _, start in reversal_choices(mirror, taken_name, taken, screened):
         _run(*start, observations, replace(options, abandon_ratio=REVERSAL_ABANDON_RATIO), attempts,
              _best_cost(attempts), fits)
         name, reversal, _ = attempts[-1]
@@ -241,20 +256,12 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
             # the reflection negates the angles (about the reflected axes): where its adjustment
             # comes back to the minimum it was reflected from, the answer keeps its signs
             align_signs(reversal, taken)
-    name, result = _accepted(attempts, fits)
-    result = _grow(result, observations, camera, tree, options)
-    result.diagnostics["initialization"] = name
-    result.diagnostics["initializations_tried"] = [n for n, r, _ in attempts if r is not None]
-    result.diagnostics["initializations_left"] = [{"initialization": n, "why": why}
-                                                  for n, r, why in attempts if r is None]
-    result.diagnostics["runtime_s"] = time.perf_counter() - clock
-    return result
 
 
 # A depth reversal is left after its first robust run where its cost is above this many times
-# the best fit's: after that run the cost is within 1% of where it ends, and in the trials
-# traced (chain3-1px, chain3-2px, tree6, missing40) every reversal that won was below 0.99
-# times the best there (tree6 seed 12: 0.77), every other one above 1.016.
+# the best fit's. In the 27 trials traced (chain3-1px, chain3-2px, tree6, missing40), every
+# reversal that ended below the best fit's cost was below 0.99 times it after that run (tree6
+# seed 12: 0.77), every other one above 1.016 there; none above 1 ended below 1.
 REVERSAL_ABANDON_RATIO = 1.0
 
 

@@ -163,7 +163,7 @@ class Problem:
         A mean of depths would let most points collapse onto the camera while one recedes.
         """
         z = state.xyz[self._free_points, 2]
-        if self.prior_weight == 0.0:  # none: held poses fix the gauge (a point behind the camera is no 0 * inf)
+        if self.prior_weight == 0.0:  # no prior (held poses fix the gauge), not 0 * log of a negative depth
             return 0.0, np.zeros(len(z))
         with np.errstate(invalid="ignore", divide="ignore"):  # a point at the camera: an infinite cost
             value = self.prior_weight * (np.log(z).sum() / len(z) - np.log(self.depth_target))
