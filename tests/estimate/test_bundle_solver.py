@@ -45,6 +45,8 @@ def _dense(problem, state):
     sw = np.ones(len(r)) if w is None else np.sqrt(w)
     fs, nf, nj, npt = lay.frame_size, lay.n_frames, lay.n_joint_params, lay.n_points
     jj = jj[:, :, np.repeat(lay.free_joints[1:], 4)]
+    jf = jf.copy()
+    jf[:, :, 6 + np.nonzero(~lay.free_joints[1:])[0]] = 0.0  # a joint without a line holds its angles
     n = len(r)
     jac = np.zeros((2 * n + 1, nf * fs + nj + 3 * npt))
     fslot, pslot = lay.frame_slot()[obs.frame], lay.point_slot()[obs.track]
@@ -86,7 +88,7 @@ def test_normal_equations_and_step_match_dense_linear_algebra(seed, scale_px):
 def test_covariance_matches_the_dense_inverse():
     problem, state = _problem(3, None)
     jac, _ = _dense(problem, state)
-    cov = np.linalg.inv(jac.T @ jac)
+    cov = np.linalg.pinv(jac.T @ jac, rcond=1e-12, hermitian=True)  # the held joint's angle columns are 0
     cov_struct, cov_frame = problem.covariance(state)
     nf, fs = cov_frame.shape[:2]
     np.testing.assert_allclose(cov_struct, cov[nf * fs:, nf * fs:], rtol=1e-6, atol=1e-9 * np.abs(cov).max())
@@ -105,6 +107,17 @@ def test_levenberg_marquardt_stops_at_the_minimum():
     polished = levenberg_marquardt(problem, sol.state, 200, tolerance=0.0)
     sigma2 = 2.0 * sol.cost / (2 * len(problem.observed.frame))
     assert sol.cost - polished.cost < 1e-4 * sigma2
+
+
+def test_a_joint_that_is_not_free_holds_its_angles():
+    """A joint without a free line (undetermined, held rigid) keeps its angles in every frame:
+    its link does not turn about the axis it was left with."""
+    problem, state = _problem(3, None)
+    assert not problem.layout.free_joints[2]
+    start = bm.retract(state, problem.layout, 1e-2 * np.random.default_rng(2).normal(size=_dense(problem, state)[0].shape[1]))
+    sol = levenberg_marquardt(problem, start, 50)
+    np.testing.assert_array_equal(sol.state.angles[:, 2], start.angles[:, 2])
+    assert np.abs(sol.state.angles[:, 1] - start.angles[:, 1]).max() > 0
 
 
 def test_a_continued_run_is_the_longer_run():

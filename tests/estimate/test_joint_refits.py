@@ -10,7 +10,7 @@ import pytest
 from artsfm.estimate import basins, bundle
 from artsfm.estimate.basins import distinct_answers, joint_refit_starts, refit_choices
 from artsfm.estimate.crb import cramer_rao
-from artsfm.estimate.initialize import MirrorStarts, initializations
+from artsfm.estimate.initialize import MirrorStarts
 from artsfm.estimate.sparse_links import turn_threshold
 from artsfm.evaluate import evaluate, rereference
 from artsfm.simulate import SceneConfig, simulate_scene
@@ -53,16 +53,18 @@ def _screening(scene):
 
 @pytest.fixture(scope="module")
 def wrong_basin():
-    """sparse3 seed 17 adjusted from a closed-form start of the second mirror images (the
-    links' rigid reconstructions, the sparse links fitted through their joints): joint 1 near
-    the truth, but joint 2 held rigid (its fit from the unadjusted poses of link1 did not beat
-    the link held rigid), at a robust cost 100 above the truth's; and the truth's answer."""
+    """sparse3 seed 17 adjusted with joint 2 held rigid (as a start whose sparse link's fit
+    from its parent's unadjusted poses did not beat the link held rigid gives it): joint 1 near
+    the truth, joint 2 not turning where it turns 40 deg, at a robust cost above the truth's;
+    and the truth's answer."""
     scene = simulate_scene(SPARSE3, seed=17)
     starts = MirrorStarts(scene.observations, scene.camera, scene.tree)
-    init = next(r for r in initializations(scene.observations, scene.camera, scene.tree, starts=starts)
-                if r.diagnostics["method"] == "closed-form, rigid links (mirror images 2 of 2), link1 joint fit 3")
-    wrong, wrong_cost = bundle.adjust(init, scene.observations, scene.camera, scene.tree)
     truth = replace(rereference(scene.truth, 0), diagnostics={"per_link_noise_px": starts.noise})
+    held = replace(truth, angles=np.where(np.arange(3) == 2, 0.0, truth.angles),
+                   joint_axis=np.where((np.arange(3) == 2)[:, None], np.nan, truth.joint_axis),
+                   joint_point=np.where((np.arange(3) == 2)[:, None], np.nan, truth.joint_point),
+                   joint_reason=(None, None, "held rigid to its parent"))
+    wrong, wrong_cost = bundle.adjust(held, scene.observations, scene.camera, scene.tree)
     right, right_cost = bundle.adjust(truth, scene.observations, scene.camera, scene.tree)
     return scene, starts, wrong, wrong_cost, right, right_cost
 
@@ -116,12 +118,12 @@ def test_distinct_answers_differ_in_some_angle():
 
 
 def test_reconstruct_ba_refits_the_sparse_links():
-    # seed 17: every start ended in a wrong basin (8.65x the bound, or joint 2 held rigid at a
-    # cost 100 above the truth's); the refit of link2 from the latter reaches the truth's
+    # seed 17: every start ends in a wrong basin (4.6-29 times the bound); the answer comes
+    # from a refit (here the depth reversal of one)
     scene = simulate_scene(SPARSE3, seed=17)
     result = bundle.reconstruct_ba(scene.observations, scene.camera, scene.tree)
     assert result.ok, result.message
-    assert result.diagnostics["initialization"].startswith("joint refit of")
+    assert "joint refit of" in result.diagnostics["initialization"]
     assert all(reason is None for reason in result.joint_reason)
     assert _ratio(result, scene) < 2.5
 

@@ -1,10 +1,13 @@
 """Windows for sequences of short tracks: the tracks' spans, the first window, its widening, and the
 bundle adjustment of such a sequence through them."""
 
+from dataclasses import replace
+
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from artsfm.estimate import bundle
 from artsfm.estimate.bundle import reconstruct_ba
 from artsfm.estimate.crb import cramer_rao
 from artsfm.estimate.windows import MIN_WINDOW, extension_step, start_window, track_spans, widened
@@ -83,3 +86,56 @@ def test_short_tracks_are_solved_through_a_window():
     assert 0 in window and len(window) < len(sc.observations.frames)
     np.testing.assert_array_equal(result.frames, sc.observations.frames)
     assert evaluate(result, sc.truth).angle_rmse_deg < 2.0 * bound.angle_rmse_deg
+
+
+def _without_track(result, k):
+    keep = np.arange(len(result.point_tracks)) != k
+    return replace(result, point_tracks=tuple(t for t, m in zip(result.point_tracks, keep) if m),
+                   point_links=result.point_links[keep], points=result.points[keep])
+
+
+def test_extended_fits_are_compared_on_every_track_any_of_them_keeps():
+    """A fit is charged for the tracks it left out at their triangulation on its own motion:
+    the truth without one track costs what the truth costs (to that one point's refit), the
+    truth with its angles off costs more, and a fit holding link2 rigid that left out link2's
+    tracks costs far more, although on the tracks it kept it fits as well as the truth."""
+    sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, n_frames=8), 0)
+    truth = replace(sc.truth, diagnostics={"per_link_noise_px": 1.0})
+    fewer = _without_track(truth, 4)
+    off = replace(truth, angles=truth.angles + 0.05)
+    rigid = replace(truth, angles=np.where(np.arange(3) == 2, 0.0, truth.angles))
+    for k in reversed(np.nonzero(truth.point_links == 2)[0]):
+        rigid = _without_track(rigid, k)
+    full, left_out, wrong, held = bundle._compared_costs([truth, fewer, off, rigid], sc.observations, sc.camera,
+                                                         sc.tree)
+    assert full - 5.0 < left_out <= full  # 8 observations, one point refitted: about 1.5 less
+    assert wrong > 2 * full
+    assert held > 2 * full
+    on_its_tracks = bundle._compared_costs([rigid, truth], sc.observations, sc.camera, sc.tree)[1]
+    assert on_its_tracks == full
+
+
+def test_the_window_fits_extended_are_distinct_and_the_one_taken_first():
+    sc = simulate_scene(SceneConfig(n_links=2, noise_px=1.0, n_frames=6), 0)
+    truth = replace(sc.truth, diagnostics={"free_links_test": {"p_value": 0.5}})
+    other = replace(truth, angles=truth.angles + 0.1, diagnostics={"free_links_test": {"p_value": 1e-9}})
+    third = replace(truth, angles=truth.angles - 0.1, diagnostics={"free_links_test": {"p_value": 1e-9}})
+    same = replace(truth, diagnostics=dict(truth.diagnostics))
+    attempts = [("other", other, 5.0), ("left", None, "why"), ("taken", truth, 7.0), ("same", same, 7.0),
+                ("third", third, 8.0), ("fourth", replace(third, angles=third.angles - 0.1), 9.0)]
+    names = [name for name, _ in bundle._window_candidates(attempts, {})]
+    assert names == ["taken", "other", "third"][:bundle.WINDOW_CANDIDATES]
+
+
+def test_the_whole_sequence_decides_among_the_window_fits():
+    """A window of 7 frames whose first fit is in a wrong basin (4.1 times the bound over the
+    sequence): the fits of the window extended to every frame, the cheapest is the right one."""
+    config = SceneConfig(n_links=3, points_per_link=24, track_lifetime=0.5, noise_px=1.0)
+    sc = simulate_scene(config, 24)
+    bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, config.noise_px)
+    result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
+    compared = result.diagnostics["window_candidates"]
+    assert len(compared) >= 2
+    costs = [c["robust_cost"] for c in compared]
+    assert result.diagnostics["initialization"] == compared[int(np.argmin(costs))]["initialization"]
+    assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound.angle_rmse_deg

@@ -50,11 +50,11 @@ from . import robust, track_labels
 from .bundle_model import Layout, State, depths, residuals
 from .bundle_solver import Observed, Problem, levenberg_marquardt
 from .basins import align_signs, refit_choices, reversal_choices
-from .grow import with_new_tracks
+from .grow import points_on_links, with_new_tracks
 from .initialize import MirrorStarts, initializations
 from .keyframes import in_frames, interpolated, select_keyframes
 from .model_check import FREE_LINKS_P, free_links_test
-from .sparse_links import TURN_SIGNIFICANCE, nearest_index
+from .sparse_links import TURN_SIGNIFICANCE, nearest_index, turn_threshold
 from .paper import reconstruct_paper
 from .windows import extended, extension_step, start_window, widened
 
@@ -158,6 +158,21 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
             result.diagnostics["runtime_s"] = time.perf_counter() - clock
             return result
         options = replace(options, keyframes=None)  # the keyframes alone failed: every frame from the start
+    attempts, fits = _adjusted_starts(observations, camera, tree, reference_frame, options)
+    if _best(attempts) is None:
+        return _no_start(attempts, observations, tree, reference_frame)
+    name, result = _accepted(attempts, fits)
+    result = _grow(result, observations, camera, tree, options)
+    _report_starts(result.diagnostics, name, attempts)
+    result.diagnostics["runtime_s"] = time.perf_counter() - clock
+    return result
+
+
+def _adjusted_starts(observations: Observations, camera: Camera, tree: KinematicTree, reference_frame: int | None,
+                     options: BundleOptions) -> tuple[list, dict]:
+    """Every start of :func:`reconstruct_ba` adjusted over all frames: ``attempts`` [(name,
+    Result or None, robust cost or why it failed), ...] and ``fits`` {id of a Result: its fit}
+    for :func:`_checked`."""
     attempts = []  # (name, Result or None, robust cost or why it failed)
     fits = {}  # id of an adjusted Result: its fit, for the free-links test of the one used (_checked)
     screens = {}  # id of an initial Result: it (kept alive), its usable start or why not, its screened cost
@@ -210,9 +225,7 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
         if start is not None:
             _run(*start, observations, options, attempts, _best_cost(attempts), fits)
     if _best(attempts) is None:
-        why = "; ".join(f"{name}: {why}" for name, _, why in attempts)
-        ref_frame = observations.frames[0] if reference_frame is None else reference_frame
-        return Result.failure(tree, ref_frame, f"no initialization: {why}", {"method": "ba"})
+        return attempts, fits
     _, _, cheapest = _best(attempts)
     if _wrong_basin(_checked(cheapest, fits[id(cheapest)])):
         # the joints hold the links where their tracks do not agree: the links' own motions
@@ -225,14 +238,21 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
         _run(*start, observations, options, attempts, _best_cost(attempts), fits)
     if options.reversal:  # the object's depth reversal of the fit taken: no start above is near it
         _run_reversals(mirror, attempts, fits, screened, observations, options)
-    name, result = _accepted(attempts, fits)
-    result = _grow(result, observations, camera, tree, options)
-    result.diagnostics["initialization"] = name
-    result.diagnostics["initializations_tried"] = [n for n, r, _ in attempts if r is not None]
-    result.diagnostics["initializations_left"] = [{"initialization": n, "why": why}
-                                                  for n, r, why in attempts if r is None]
-    result.diagnostics["runtime_s"] = time.perf_counter() - clock
-    return result
+    return attempts, fits
+
+
+def _no_start(attempts, observations: Observations, tree: KinematicTree, reference_frame: int | None) -> Result:
+    """The failed Result where no start could be adjusted, with every start's reason."""
+    why = "; ".join(f"{name}: {why}" for name, _, why in attempts)
+    ref_frame = observations.frames[0] if reference_frame is None else reference_frame
+    return Result.failure(tree, ref_frame, f"no initialization: {why}", {"method": "ba"})
+
+
+def _report_starts(d: dict, name: str, attempts) -> None:
+    """The start ``name`` a solution came from and what became of the others, in diagnostics ``d``."""
+    d["initialization"] = name
+    d["initializations_tried"] = [n for n, r, _ in attempts if r is not None]
+    d["initializations_left"] = [{"initialization": n, "why": why} for n, r, why in attempts if r is None]
 
 
 def _run_reversals(mirror, attempts, fits, screened, observations, options) -> None:
@@ -247,10 +267,13 @@ def _run_reversals(mirror, attempts, fits, screened, observations, options) -> N
         if reversal is None:
             continue
         p_value = _p_value(_checked(reversal, fits[id(reversal)]))
-        if p_value is None or p_value < FREE_LINKS_P:
-            # only a fit the test accepts can replace the one taken: a cheaper fit in a wrong
+        if p_value is not None and p_value < FREE_LINKS_P:
+            # a fit the test rejects does not replace the one taken: a cheaper fit in a wrong
             # basin would otherwise win where no fit passes (outliers seed 69: p 3e-20, cost
-            # 3844 against 4836 for a fit the test cannot be made on, RMSE 17 against 1.0)
+            # 3844 against 4836 for a fit the test cannot be made on, RMSE 17 against 1.0).
+            # One the test cannot be made on competes by its cost, as every fit of links too
+            # sparsely tracked to fit alone does (sparse3 seeds 67, 70, 88: 1.0, 0.6, 0.6
+            # times the bound so, 8.2, 7.2, 6.1 with such reversals left out)
             attempts[-1] = (name, None, f"its fit fails the test against free links (p-value {p_value})")
         else:
             # the reflection negates the angles (about the reflected axes): where its adjustment
@@ -298,37 +321,162 @@ def _from_keyframes(observations: Observations, camera: Camera, tree: KinematicT
 
 def _from_window(observations: Observations, camera: Camera, tree: KinematicTree, reference_frame: int | None,
                  window: np.ndarray, options: BundleOptions) -> Result | None:
-    """The solution on the frames ``window`` (F,) (:func:`reconstruct_ba` on them), extended a
-    few frames at a time on both sides (:func:`.windows.widened`, the new frames posed against
-    it by :func:`.windows.extended`), each time adjusted over every frame it covers and grown
-    over the tracks it reaches (:func:`_grow`); None where the window has no solution or an
-    extension breaks down."""
+    """The solution on the frames ``window`` (F,) (the starts of :func:`reconstruct_ba` adjusted
+    on them), extended to every frame (:func:`_extended_over`); None where the window has no
+    solution or every extension breaks down.
+
+    A window of 6-10 frames does not tell the basins apart that the whole sequence does: up to
+    WINDOW_CANDIDATES of its distinct fits are extended, the one :func:`_accepted` takes first,
+    and the one with the lowest robust cost over the same tracks and frames (:func:`_compared_costs`,
+    each turning joint charged as :func:`_accepted` charges it) is taken. Not the free-links test first, as :func:`_accepted` ranks fits: it rejected the
+    right one where the tracks are short (tracks-mid seed 1: p 3e-7, robust cost 403.3 against
+    415.0 for a fit it accepts at p 0.27, RMSE 1.6 against 3.7 times the bound).
+    """
     frames = observations.frames
     inner = replace(options, windows=False)
-    result = reconstruct_ba(in_frames(observations, frames[window]), camera, tree, reference_frame,
-                            replace(inner, reversal=False))
-    if not result.ok:
+    part = in_frames(observations, frames[window])
+    if inner.keyframes is not None and window.sum() > inner.keyframes:  # a long window: on its keyframes
+        solved = reconstruct_ba(part, camera, tree, reference_frame, replace(inner, reversal=False))
+        candidates = [(solved.diagnostics["initialization"], solved)] if solved.ok else []
+        starts = {key: solved.diagnostics.get(key) for key in _START_KEYS}
+    else:
+        attempts, fits = _adjusted_starts(part, camera, tree, reference_frame, replace(inner, reversal=False))
+        candidates = [] if _best(attempts) is None else [
+            (name, _grow(fit, part, camera, tree, inner)) for name, fit in _window_candidates(attempts, fits)]
+        starts = {}
+        _report_starts(starts, "", attempts)
+    extensions = []  # (name, Result)
+    for name, result in candidates:
+        if not result.ok:
+            continue
+        iterations = result.diagnostics["iterations"]
+        result = _extended_over(result, observations, camera, tree, window, inner)
+        if result is not None:
+            result.diagnostics["iterations"] += iterations
+            extensions.append((name, result))
+    if not extensions:
         return None
-    first = result.diagnostics
-    iterations = first["iterations"]
+    if len(extensions) == 1:
+        name, result = extensions[0]
+    else:
+        costs = _compared_costs([r for _, r in extensions], observations, camera, tree)
+        name, result = extensions[int(np.argmin([c + _turn_charge(r) for (_, r), c in zip(extensions, costs)]))]
+        result.diagnostics["window_candidates"] = [{"initialization": n, "robust_cost": c}
+                                                   for (n, _), c in zip(extensions, costs)]
+    d = result.diagnostics
+    d.update(starts, initialization=name)
+    d["window"] = [int(f) for f in frames[window]]
+    return result
+
+
+# At most this many distinct fits of the window are extended to every frame: in tracks-mid
+# seeds 0-59 (the 47 traced) the fit the whole sequence prefers was among the first three but once
+# (seed 6: fourth of four, 3.2 against 3.8 times the bound for the third).
+WINDOW_CANDIDATES = 3
+
+
+def _window_candidates(attempts, fits: dict) -> list[tuple[str, Result]]:
+    """[(name, Result), ...]: the fit :func:`_accepted` takes, then the other adjusted starts by
+    robust cost, each only where it is not the same fit as one before it, at most
+    WINDOW_CANDIDATES."""
+    _, taken = _accepted(attempts, fits)
+    done = [k for _, k in sorted((cost, k) for k, (_, result, cost) in enumerate(attempts) if result is not None)]
+    first = next(k for k in done if attempts[k][1] is taken)
+    out = []
+    for k in [first] + [k for k in done if k != first]:
+        name, result, cost = attempts[k]
+        if len(out) < WINDOW_CANDIDATES and not any(_same_fit(result, cost, r, c) for _, r, c in out):
+            out.append((name, result, cost))
+    return [(name, result) for name, result, _ in out]
+
+
+def _same_fit(a: Result, cost_a: float, b: Result, cost_b: float) -> bool:
+    """Two adjustments that ended at the same minimum (a start and its variant that left out a
+    frame often do): the same robust cost and the same angles to 1e-3 rad."""
+    if abs(cost_a - cost_b) > 1e-6 * max(abs(cost_a), 1.0) or a.angles.shape != b.angles.shape:
+        return False
+    return bool(np.allclose(np.nan_to_num(np.abs(a.angles)), np.nan_to_num(np.abs(b.angles)), atol=1e-3))
+
+
+def _extended_over(result: Result, observations: Observations, camera: Camera, tree: KinematicTree,
+                   window: np.ndarray, options: BundleOptions) -> Result | None:
+    """The solution ``result`` on the frames ``window`` (F,) extended a few frames at a time on
+    both sides (:func:`.windows.widened`, the new frames posed against it by
+    :func:`.windows.extended`), each time adjusted over every frame it covers and grown over
+    the tracks it reaches (:func:`_grow`); None where an extension breaks down.
+    diagnostics["iterations"]: those of the extensions"""
+    frames = observations.frames
+    iterations = 0
     covered, step = window, extension_step(window)
     while not covered.all():
         covered = widened(covered, step)
         part = in_frames(observations, frames[covered])
         try:
             adjusted, _, _ = _adjust(_prepare(extended(result, part, camera), part, camera, tree,
-                                              _labels(result, part, tree)), part, inner)
+                                              _labels(result, part, tree)), part, options)
         except (ValueError, np.linalg.LinAlgError):
             return None  # as a start that breaks down (:func:`_run`)
         if not adjusted.ok:
             return None
-        result = _grow(adjusted, part, camera, tree, inner)
+        result = _grow(adjusted, part, camera, tree, options)
         iterations += result.diagnostics["iterations"]
-    d = result.diagnostics
-    d.update({key: first[key] for key in _START_KEYS})
-    d["window"] = [int(f) for f in frames[window]]
-    d["iterations"] = iterations
+    result.diagnostics["iterations"] = iterations
     return result
+
+
+def _compared_costs(results: list[Result], observations: Observations, camera: Camera,
+                    tree: KinematicTree) -> list[float]:
+    """The robust cost of each of ``results`` over the same observations: those of every track
+    any of them has a point for, in the frames every one solved, at one noise scale (the
+    per-link fits', else the first one's noise).
+
+    A fit is charged for the tracks it left out too, at their robust triangulation on its
+    motion of the link the first fit that kept them puts them on (as a link's tracks fit a
+    motion it does not have). Compared on the tracks all of them keep, a fit that left out the
+    tracks of a link it holds rigid would cost as little as the base's tracks (tracks-mid seed
+    22: both joints held, robust cost 302.9 against 322.3, RMSE 1.75 times the bound for the
+    dearer one). An observation of a track that cannot be triangulated there, or behind the
+    camera, costs what one at the outlier threshold does: as the 1000 px residual of
+    :func:`_robust_cost` it decided against the right fit where a few of its tracks had no
+    parallax (tracks-mid seed 23: 2494 against 775, RMSE 1.6 against 7.2 times the bound). Of
+    tracks-mid seeds 0-49, the 36 with several fits: 13 gross with the window's first fit, 11
+    compared on the tracks all keep, 10 with the 1000 px charge, 9 with one at 3 or 5 sigmas.
+    """
+    frames = np.array(sorted(set.intersection(*(set(int(f) for f in r.frames) for r in results))), dtype=np.int64)
+    link_of = {}
+    for r in results:
+        for t, link in zip(r.point_tracks, r.point_links):
+            link_of.setdefault(t, int(link))
+    index = {t: i for i, t in enumerate(observations.track_ids)}
+    kept = np.zeros(len(observations.track_ids), bool)
+    kept[[index[t] for t in link_of]] = True
+    rows = kept[observations.track] & np.isin(observations.frame, frames)
+    common = Observations(observations.frame[rows], observations.track[rows], observations.uv[rows],
+                          observations.track_ids, observations.track_links)
+    per_link = [n for n in (r.diagnostics.get("per_link_noise_px", np.nan) for r in results) if np.isfinite(n)]
+    noise = per_link[0] if per_link else results[0].diagnostics["noise_px"]
+    at_threshold = float(robust.cauchy(np.array([(robust.CHI_2DOF_999 * noise) ** 2]), noise)[0][0])
+    seen = np.bincount(common.track, minlength=len(observations.track_ids))
+    costs = []
+    for result in results:
+        missing = np.array(sorted(index[t] for t in set(link_of) - set(result.point_tracks)), dtype=np.int64)
+        lost = 0
+        if len(missing):
+            links = np.array([link_of[observations.track_ids[k]] for k in missing], dtype=np.int64)
+            points, _ = points_on_links(result, common, camera, tree, missing, noise)
+            xyz = points[links, np.arange(len(missing))]
+            ok = np.isfinite(xyz).all(axis=1)
+            lost = int(seen[missing[~ok]].sum())
+            result = replace(result, point_tracks=tuple(result.point_tracks) + tuple(
+                observations.track_ids[k] for k in missing[ok]),
+                point_links=np.concatenate([np.asarray(result.point_links, np.int64), links[ok]]),
+                points=np.concatenate([np.asarray(result.points).reshape(-1, 3), xyz[ok]]))
+        start = _prepare(result, common, camera, tree, _labels(result, common, tree), common_px=noise)
+        r = residuals(start.state, tree, start.observed.tuple, start.observed.whiten)
+        rho = robust.cauchy(np.einsum("ni,ni->n", r, r), noise)[0]
+        costs.append(float(np.sum(np.where(np.isfinite(rho), rho, at_threshold)))
+                     + (start.behind + lost) * at_threshold)
+    return costs
 
 
 # The diagnostics of the starts: a solve from a first solution's (keyframes, window) reports its.
@@ -451,8 +599,14 @@ def _accepted(attempts, fits: dict) -> tuple[str, Result]:
     against 6e-10, RMSE 0.65 against 2.85 times the bound). The test's verdict on the joints
     ranks first; a fit it cannot test (a link with too few tracks to fit alone) is not taken
     for accepted (chain8 seed 51: a top-down fit that left a link too few tracks, robust cost
-    5730 against 2525 and RMSE 15.4 against 2.0 times the bound, won as untested)."""
-    done = sorted(((cost, k) for k, (_, result, cost) in enumerate(attempts) if result is not None))
+    5730 against 2525 and RMSE 15.4 against 2.0 times the bound, won as untested).
+
+    The costs are compared with every turning joint charged its turn threshold
+    (:func:`_turn_charge`): a fit that turns a joint another holds rigid has 4 + one angle per
+    frame more to fit the noise with, and must beat it by as much as the start's fit of the
+    joint must beat the link held rigid."""
+    done = sorted(((cost + _turn_charge(result), k) for k, (_, result, cost) in enumerate(attempts)
+                   if result is not None))
     for _, k in done:
         name, result, _ = attempts[k]
         p_value = _p_value(_checked(result, fits.get(id(result))))
@@ -460,6 +614,17 @@ def _accepted(attempts, fits: dict) -> tuple[str, Result]:
             return name, result
     name, result, _ = attempts[done[0][1]]
     return name, result
+
+
+def _turn_charge(result: Result) -> float:
+    """The turn threshold (:func:`.sparse_links.turn_threshold`, over the result's frames, at its
+    per-link noise) times the joints it turns: a joint held rigid fits the noise with 4 + one
+    angle per frame fewer (sparse3 seed 2 with joint 2 never turning: a fit turning it 10-19 deg
+    cost 706.7, 28 below the one holding it, less than the threshold's 50)."""
+    noise = result.diagnostics.get("per_link_noise_px", np.nan)
+    noise = noise if np.isfinite(noise) else result.diagnostics.get("noise_px", 1.0)
+    turning = sum(reason is None for reason in result.joint_reason[1:])
+    return turning * turn_threshold(max(len(result.frames) - 1, 0), noise)
 
 
 def _checked(result: Result, fit) -> Result:

@@ -130,6 +130,10 @@ class Problem:
         self._free_points = np.nonzero(layout.free_points)[0]
         self._rows = SortedRows(layout.tree, self._sorted.frame, self._sorted.link, len(layout.free_frames),
                                 np.nonzero(layout.free_joints[1:])[0] + 1)
+        # the angle columns of the joints that are not free: a joint without a line holds its
+        # link rigid to its parent (its angles stay where they are, 0), it does not turn the
+        # link about whatever axis it was left with
+        self._held_angles = 6 + np.nonzero(~layout.free_joints[1:])[0]
         fs, nj = layout.frame_size, layout.n_joint_params
         self._width = fs + nj + 1 + 3  # the row array of normal_equations: [jf | jj | r | jp]
         self._point_rows = _PointRows(self.point_slot, layout.n_points, self._width)
@@ -215,6 +219,7 @@ class Problem:
         basis = line_bases(state, self._rows.joints) if len(self._rows.joints) else None
         self._linearized = (state, pivots, basis)
         parameter_jacobians(state, lay, self._rows, j_y, p, out=rows, pivots=pivots, basis=basis)
+        rows[:, :, self._held_angles] = 0.0
         rows[:, :, fs + nj] = r
         # frames and joints: one Gram matrix of [jf | jj | r] per frame holds a, the frame-joint
         # coupling, the frame gradient and (summed over frames) the joint block and gradient

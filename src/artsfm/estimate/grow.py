@@ -45,28 +45,7 @@ def with_new_tracks(result: Result, observations: Observations, camera: Camera, 
     if not candidates.any():
         return result, 0, ()
     tracks = np.nonzero(candidates)[0]
-    rows = in_result & candidates[observations.track]
-    frame_row = np.searchsorted(result.frames, observations.frame[rows])
-    column = np.searchsorted(tracks, observations.track[rows])
-    x = np.full((len(result.frames), len(tracks), 2), np.nan)
-    x[frame_row, column] = camera.normalized_from_pixels(observations.uv[rows])
-    whiten = np.zeros(x.shape[:2] + (2, 2))
-    whiten[frame_row, column] = camera.pixels_from_normalized_jacobian(x[frame_row, column])
-    rays = np.concatenate([x, np.ones(x.shape[:2] + (1,))], axis=-1)
-    cam_from_ref_link = result.link_poses()
-    seen = np.isfinite(x[..., 0])
-    points = np.full((len(tree), len(tracks), 3), np.nan)
-    inside = np.zeros((len(tree), len(tracks)), np.int64)  # observations within 3 sigmas, 0 where it does not fit
-    for link in range(len(tree)):
-        poses = cam_from_ref_link[:, link]
-        linear, _ = triangulate_tracks(rays, np.zeros(len(tracks), np.int64), poses[:, None])
-        xyz = robust_points(poses, np.where(np.isfinite(linear), linear, 0.0), x, whiten, noise_px)
-        r, _ = point_residuals(poses, xyz, x, whiten)
-        error = np.linalg.norm(r, axis=-1)
-        behind = (seen & ~np.isfinite(error)).any(axis=0)
-        count = (seen & (np.nan_to_num(error, nan=np.inf) < 3.0 * noise_px)).sum(axis=0)
-        inside[link] = np.where((count >= 2) & ~behind & np.isfinite(xyz).all(axis=1), count, 0)
-        points[link] = xyz
+    points, inside = points_on_links(result, observations, camera, tree, tracks, noise_px)
     own = inside[links[tracks], np.arange(len(tracks))] > 0
     other = np.argmax(inside, axis=0)
     moved = ~own & (inside[other, np.arange(len(tracks))] >= 3)
@@ -84,3 +63,34 @@ def with_new_tracks(result: Result, observations: Observations, camera: Camera, 
     )
     return grown, len(added), unexplained
 
+
+def points_on_links(result: Result, observations: Observations, camera: Camera, tree: KinematicTree,
+                    tracks: np.ndarray, noise_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """The robust triangulation of each of ``tracks`` (T,) (indices into the observations'
+    tracks) on each link's motion in ``result``, from its observations in the result's frames:
+    points (L, T, 3) (NaN where undetermined) and inside (L, T), how many observations fit
+    within 3 noise sigmas (0 where fewer than two do or the point is behind a camera)."""
+    in_result = np.isin(observations.frame, result.frames)
+    rows = in_result & np.isin(observations.track, tracks)
+    frame_row = np.searchsorted(result.frames, observations.frame[rows])
+    column = np.searchsorted(tracks, observations.track[rows])
+    x = np.full((len(result.frames), len(tracks), 2), np.nan)
+    x[frame_row, column] = camera.normalized_from_pixels(observations.uv[rows])
+    whiten = np.zeros(x.shape[:2] + (2, 2))
+    whiten[frame_row, column] = camera.pixels_from_normalized_jacobian(x[frame_row, column])
+    rays = np.concatenate([x, np.ones(x.shape[:2] + (1,))], axis=-1)
+    cam_from_ref_link = result.link_poses()
+    seen = np.isfinite(x[..., 0])
+    points = np.full((len(tree), len(tracks), 3), np.nan)
+    inside = np.zeros((len(tree), len(tracks)), np.int64)
+    for link in range(len(tree)):
+        poses = cam_from_ref_link[:, link]
+        linear, _ = triangulate_tracks(rays, np.zeros(len(tracks), np.int64), poses[:, None])
+        xyz = robust_points(poses, np.where(np.isfinite(linear), linear, 0.0), x, whiten, noise_px)
+        r, _ = point_residuals(poses, xyz, x, whiten)
+        error = np.linalg.norm(r, axis=-1)
+        behind = (seen & ~np.isfinite(error)).any(axis=0)
+        count = (seen & (np.nan_to_num(error, nan=np.inf) < 3.0 * noise_px)).sum(axis=0)
+        inside[link] = np.where((count >= 2) & ~behind & np.isfinite(xyz).all(axis=1), count, 0)
+        points[link] = xyz
+    return points, inside
