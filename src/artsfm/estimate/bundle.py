@@ -360,7 +360,8 @@ def _from_window(observations: Observations, camera: Camera, tree: KinematicTree
         name, result = extensions[0]
     else:
         costs = _compared_costs([r for _, r in extensions], observations, camera, tree)
-        name, result = extensions[int(np.argmin([c + _turn_charge(r) for (_, r), c in zip(extensions, costs)]))]
+        charges = _turn_charges([r for _, r in extensions])
+        name, result = extensions[int(np.argmin(np.add(costs, charges)))]
         result.diagnostics["window_candidates"] = [{"initialization": n, "robust_cost": c}
                                                    for (n, _), c in zip(extensions, costs)]
     d = result.diagnostics
@@ -602,11 +603,12 @@ def _accepted(attempts, fits: dict) -> tuple[str, Result]:
     5730 against 2525 and RMSE 15.4 against 2.0 times the bound, won as untested).
 
     The costs are compared with every turning joint charged its turn threshold
-    (:func:`_turn_charge`): a fit that turns a joint another holds rigid has 4 + one angle per
+    (:func:`_turn_charges`): a fit that turns a joint another holds rigid has 4 + one angle per
     frame more to fit the noise with, and must beat it by as much as the start's fit of the
     joint must beat the link held rigid."""
-    done = sorted(((cost + _turn_charge(result), k) for k, (_, result, cost) in enumerate(attempts)
-                   if result is not None))
+    adjusted = [k for k, (_, result, _) in enumerate(attempts) if result is not None]
+    charges = _turn_charges([attempts[k][1] for k in adjusted])
+    done = sorted((attempts[k][2] + charge, k) for k, charge in zip(adjusted, charges))
     for _, k in done:
         name, result, _ = attempts[k]
         p_value = _p_value(_checked(result, fits.get(id(result))))
@@ -616,15 +618,19 @@ def _accepted(attempts, fits: dict) -> tuple[str, Result]:
     return name, result
 
 
-def _turn_charge(result: Result) -> float:
-    """The turn threshold (:func:`.sparse_links.turn_threshold`, over the result's frames, at its
-    per-link noise) times the joints it turns: a joint held rigid fits the noise with 4 + one
-    angle per frame fewer (sparse3 seed 2 with joint 2 never turning: a fit turning it 10-19 deg
-    cost 706.7, 28 below the one holding it, less than the threshold's 50)."""
-    noise = result.diagnostics.get("per_link_noise_px", np.nan)
-    noise = noise if np.isfinite(noise) else result.diagnostics.get("noise_px", 1.0)
-    turning = sum(reason is None for reason in result.joint_reason[1:])
-    return turning * turn_threshold(max(len(result.frames) - 1, 0), noise)
+def _turn_charges(results: list[Result]) -> list[float]:
+    """Each of ``results``' turning joints times the turn threshold (:func:`.sparse_links.turn_threshold`,
+    over the frames) at one noise for all, the median of their per-link noises: a joint held
+    rigid fits the noise with 4 + one angle per frame fewer (sparse3 seed 2 with joint 2 never
+    turning: a fit turning it 10-19 deg cost 706.7, 28 below the one holding it, less than the
+    threshold's 50). One noise, as the costs are at one (the paper's start is compared at the
+    closed-form starts', not at its own two-view noise: charged at its own 0.64 px against
+    their 0.96, it won static-base seed 48 at 7.7 times the bound)."""
+    noises = [r.diagnostics.get("per_link_noise_px", np.nan) for r in results]
+    noises = [n for n in noises if np.isfinite(n)]
+    noise = float(np.median(noises)) if noises else 1.0
+    return [sum(reason is None for reason in r.joint_reason[1:]) * turn_threshold(max(len(r.frames) - 1, 0), noise)
+            for r in results]
 
 
 def _checked(result: Result, fit) -> Result:
