@@ -163,7 +163,7 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
         return _no_start(attempts, observations, tree, reference_frame)
     name, result = _accepted(attempts, fits)
     result = _grow(result, observations, camera, tree, options)
-    _report_starts(result.diagnostics, name, attempts)
+    result.diagnostics.update(_starts_report(name, attempts))
     result.diagnostics["runtime_s"] = time.perf_counter() - clock
     return result
 
@@ -248,11 +248,11 @@ def _no_start(attempts, observations: Observations, tree: KinematicTree, referen
     return Result.failure(tree, ref_frame, f"no initialization: {why}", {"method": "ba"})
 
 
-def _report_starts(d: dict, name: str, attempts) -> None:
-    """The start ``name`` a solution came from and what became of the others, in diagnostics ``d``."""
-    d["initialization"] = name
-    d["initializations_tried"] = [n for n, r, _ in attempts if r is not None]
-    d["initializations_left"] = [{"initialization": n, "why": why} for n, r, why in attempts if r is None]
+def _starts_report(name: str | None, attempts) -> dict:
+    """The diagnostics of the start ``name`` a solution came from and of what became of the others."""
+    return {"initialization": name,
+            "initializations_tried": [n for n, r, _ in attempts if r is not None],
+            "initializations_left": [{"initialization": n, "why": why} for n, r, why in attempts if r is None]}
 
 
 def _run_reversals(mirror, attempts, fits, screened, observations, options) -> None:
@@ -343,8 +343,7 @@ def _from_window(observations: Observations, camera: Camera, tree: KinematicTree
         attempts, fits = _adjusted_starts(part, camera, tree, reference_frame, replace(inner, reversal=False))
         candidates = [] if _best(attempts) is None else [
             (name, _grow(fit, part, camera, tree, inner)) for name, fit in _window_candidates(attempts, fits)]
-        starts = {}
-        _report_starts(starts, "", attempts)
+        starts = _starts_report(None, attempts)
     extensions = []  # (name, Result)
     for name, result in candidates:
         if not result.ok:
@@ -365,7 +364,8 @@ def _from_window(observations: Observations, camera: Camera, tree: KinematicTree
         result.diagnostics["window_candidates"] = [{"initialization": n, "robust_cost": c}
                                                    for (n, _), c in zip(extensions, costs)]
     d = result.diagnostics
-    d.update(starts, initialization=name)
+    d.update(starts)
+    d["initialization"] = name
     d["window"] = [int(f) for f in frames[window]]
     return result
 
