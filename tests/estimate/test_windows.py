@@ -108,7 +108,9 @@ def test_extended_fits_are_compared_on_every_track_any_of_them_keeps():
         rigid = _without_track(rigid, k)
     full, left_out, wrong, held = bundle._compared_costs([truth, fewer, off, rigid], sc.observations, sc.camera,
                                                          sc.tree)
-    assert full - 5.0 < left_out <= full  # 8 observations, one point refitted: about 1.5 less
+    # refitting one point can only lower the cost, by sigma^2 times chi-square with its 3 degrees
+    # of freedom (3 expected; 2.5 here)
+    assert full - 5.0 < left_out <= full
     assert wrong > 2 * full
     assert held > 2 * full
     on_its_tracks = bundle._compared_costs([rigid, truth], sc.observations, sc.camera, sc.tree)[1]

@@ -50,7 +50,7 @@ from . import robust, track_labels
 from .bundle_model import Layout, State, depths, residuals
 from .bundle_solver import Observed, Problem, levenberg_marquardt
 from .basins import align_signs, refit_choices, reversal_choices
-from .grow import points_on_links, with_new_tracks
+from .grow import points_on_links, with_new_tracks, with_points
 from .initialize import MirrorStarts, initializations
 from .keyframes import in_frames, interpolated, select_keyframes
 from .model_check import FREE_LINKS_P, free_links_test
@@ -327,10 +327,11 @@ def _from_window(observations: Observations, camera: Camera, tree: KinematicTree
 
     A window of 6-10 frames does not tell the basins apart that the whole sequence does: up to
     WINDOW_CANDIDATES of its distinct fits are extended, the one :func:`_accepted` takes first,
-    and the one with the lowest robust cost over the same tracks and frames (:func:`_compared_costs`,
-    each turning joint charged as :func:`_accepted` charges it) is taken. Not the free-links test first, as :func:`_accepted` ranks fits: it rejected the
-    right one where the tracks are short (tracks-mid seed 1: p 3e-7, robust cost 403.3 against
-    415.0 for a fit it accepts at p 0.27, RMSE 1.6 against 3.7 times the bound).
+    and the one with the lowest robust cost over the same tracks and frames
+    (:func:`_compared_costs`, each turning joint charged as :func:`_accepted` charges it) is
+    taken. Not the free-links test first, as :func:`_accepted` ranks fits: it rejected the right
+    one where the tracks are short (tracks-mid seed 1: p 3e-7, robust cost 403.3 against 415.0
+    for a fit it accepts at p 0.27, RMSE 1.6 against 3.7 times the bound).
     """
     frames = observations.frames
     inner = replace(options, windows=False)
@@ -346,12 +347,8 @@ def _from_window(observations: Observations, camera: Camera, tree: KinematicTree
         starts = _starts_report(None, attempts)
     extensions = []  # (name, Result)
     for name, result in candidates:
-        if not result.ok:
-            continue
-        iterations = result.diagnostics["iterations"]
-        result = _extended_over(result, observations, camera, tree, window, inner)
+        result = _extended_over(result, observations, camera, tree, window, inner) if result.ok else None
         if result is not None:
-            result.diagnostics["iterations"] += iterations
             extensions.append((name, result))
     if not extensions:
         return None
@@ -370,9 +367,9 @@ def _from_window(observations: Observations, camera: Camera, tree: KinematicTree
     return result
 
 
-# At most this many distinct fits of the window are extended to every frame: in tracks-mid
-# seeds 0-59 (the 47 traced) the fit the whole sequence prefers was among the first three but once
-# (seed 6: fourth of four, 3.2 against 3.8 times the bound for the third).
+# At most this many distinct fits of the window are extended to every frame: of the 42 of
+# tracks-mid seeds 0-59 traced, the fit the whole sequence prefers was among the first three but
+# once (seed 6: fourth of four, 3.2 against 3.8 times the bound for the third).
 WINDOW_CANDIDATES = 3
 
 
@@ -405,9 +402,9 @@ def _extended_over(result: Result, observations: Observations, camera: Camera, t
     both sides (:func:`.windows.widened`, the new frames posed against it by
     :func:`.windows.extended`), each time adjusted over every frame it covers and grown over
     the tracks it reaches (:func:`_grow`); None where an extension breaks down.
-    diagnostics["iterations"]: those of the extensions"""
+    diagnostics["iterations"]: the result's and those of the extensions"""
     frames = observations.frames
-    iterations = 0
+    iterations = result.diagnostics["iterations"]
     covered, step = window, extension_step(window)
     while not covered.all():
         covered = widened(covered, step)
@@ -441,7 +438,8 @@ def _compared_costs(results: list[Result], observations: Observations, camera: C
     :func:`_robust_cost` it decided against the right fit where a few of its tracks had no
     parallax (tracks-mid seed 23: 2494 against 775, RMSE 1.6 against 7.2 times the bound). Of
     tracks-mid seeds 0-49, the 36 with several fits: 13 gross with the window's first fit, 11
-    compared on the tracks all keep, 10 with the 1000 px charge, 9 with one at 3 or 5 sigmas.
+    compared on the tracks all keep, 10 with the 1000 px charge, 9 with one at 3 or at 5 sigmas
+    (the threshold's 3.7 in use was not traced alone).
     """
     frames = np.array(sorted(set.intersection(*(set(int(f) for f in r.frames) for r in results))), dtype=np.int64)
     link_of = {}
@@ -456,7 +454,8 @@ def _compared_costs(results: list[Result], observations: Observations, camera: C
                           observations.track_ids, observations.track_links)
     per_link = [n for n in (r.diagnostics.get("per_link_noise_px", np.nan) for r in results) if np.isfinite(n)]
     noise = per_link[0] if per_link else results[0].diagnostics["noise_px"]
-    at_threshold = float(robust.cauchy(np.array([(robust.CHI_2DOF_999 * noise) ** 2]), noise)[0][0])
+    threshold_px = robust.CHI_2DOF_999 * noise
+    at_threshold = float(robust.cauchy(np.array([threshold_px**2]), noise)[0][0])
     seen = np.bincount(common.track, minlength=len(observations.track_ids))
     costs = []
     for result in results:
@@ -468,15 +467,9 @@ def _compared_costs(results: list[Result], observations: Observations, camera: C
             xyz = points[links, np.arange(len(missing))]
             ok = np.isfinite(xyz).all(axis=1)
             lost = int(seen[missing[~ok]].sum())
-            result = replace(result, point_tracks=tuple(result.point_tracks) + tuple(
-                observations.track_ids[k] for k in missing[ok]),
-                point_links=np.concatenate([np.asarray(result.point_links, np.int64), links[ok]]),
-                points=np.concatenate([np.asarray(result.points).reshape(-1, 3), xyz[ok]]))
+            result = with_points(result, [observations.track_ids[k] for k in missing[ok]], links[ok], xyz[ok])
         start = _prepare(result, common, camera, tree, _labels(result, common, tree), common_px=noise)
-        r = residuals(start.state, tree, start.observed.tuple, start.observed.whiten)
-        rho = robust.cauchy(np.einsum("ni,ni->n", r, r), noise)[0]
-        costs.append(float(np.sum(np.where(np.isfinite(rho), rho, at_threshold)))
-                     + (start.behind + lost) * at_threshold)
+        costs.append(_robust_cost(start, start.state, start.observed, threshold_px) + lost * at_threshold)
     return costs
 
 
@@ -755,12 +748,12 @@ def _prepare(init: Result, observations: Observations, camera: Camera, tree: Kin
                   rows[in_front], rows[~in_front], screen_tracks)
 
 
-def _robust_cost(start: _Start, state: State, observed: Observed) -> float:
+def _robust_cost(start: _Start, state: State, observed: Observed, unexplained_px: float = 1000.0) -> float:
     """Cauchy cost of ``observed`` at the common noise scale; an observation with no image
-    (behind the camera) costs as much as a 1000 px residual."""
+    (behind the camera) costs as much as a residual of ``unexplained_px``."""
     r = residuals(state, start.layout.tree, observed.tuple, observed.whiten)
     rho = robust.cauchy(np.einsum("ni,ni->n", r, r), start.common_px)[0]
-    unexplained = float(robust.cauchy(np.array([1e6]), start.common_px)[0][0])
+    unexplained = float(robust.cauchy(np.array([unexplained_px**2]), start.common_px)[0][0])
     return float(np.sum(np.where(np.isfinite(rho), rho, unexplained))) + start.behind * unexplained
 
 

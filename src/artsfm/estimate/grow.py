@@ -55,13 +55,16 @@ def with_new_tracks(result: Result, observations: Observations, camera: Camera, 
     added = tracks[fits]
     if not len(added):
         return result, 0, unexplained
-    grown = replace(
-        result,
-        point_tracks=tuple(result.point_tracks) + tuple(observations.track_ids[t] for t in added),
-        point_links=np.concatenate([np.asarray(result.point_links, np.int64), chosen[fits]]),
-        points=np.concatenate([np.asarray(result.points).reshape(-1, 3), points[chosen[fits], np.nonzero(fits)[0]]]),
-    )
+    grown = with_points(result, [observations.track_ids[t] for t in added], chosen[fits],
+                        points[chosen[fits], np.nonzero(fits)[0]])
     return grown, len(added), unexplained
+
+
+def with_points(result: Result, track_ids, links: np.ndarray, xyz: np.ndarray) -> Result:
+    """``result`` with points xyz (K, 3) for the tracks ``track_ids`` (K,) on ``links`` (K,) added."""
+    return replace(result, point_tracks=tuple(result.point_tracks) + tuple(track_ids),
+                   point_links=np.concatenate([np.asarray(result.point_links, np.int64), links]),
+                   points=np.concatenate([np.asarray(result.points).reshape(-1, 3), xyz]))
 
 
 def points_on_links(result: Result, observations: Observations, camera: Camera, tree: KinematicTree,
