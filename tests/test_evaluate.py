@@ -167,6 +167,22 @@ def test_rereference_keeps_the_camera_points(truth):
         np.testing.assert_allclose(getattr(back, name), getattr(truth, name), atol=1e-12)
 
 
+def test_rereference_to_a_frame_where_an_angle_is_unknown_keeps_that_joint(truth):
+    """A link not seen in the new reference frame: its joint's angle there is taken as 0, so
+    its other angles stay known and every frame where they are keeps its camera points."""
+    j = truth.tree.joints[-1]
+    unseen = replace(truth, angles=truth.angles.copy())
+    unseen.angles[3, j] = np.nan
+    moved = rereference(unseen, 3)
+    assert np.isnan(moved.angles[3, j]) and np.isfinite(np.delete(moved.angles[:, j], 3)).all()
+
+    def camera_points(r):
+        return se3.apply(r.link_poses()[:, r.point_links], r.points[None])
+
+    others = np.arange(len(truth.frames)) != 3
+    np.testing.assert_allclose(camera_points(moved)[others], camera_points(truth)[others], atol=1e-12)
+
+
 def test_result_with_another_reference_frame(truth):
     estimate = _scaled(rereference(truth, 2), 0.8)
     _assert_zero(evaluate(estimate, truth))

@@ -8,12 +8,12 @@ The estimate is known only up to the global scale and the sign of each joint, (n
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import se3, so3
-from .result import Result
+from .geometry import so3
+from .result import Result, rereference
 
 
 @dataclass(frozen=True)
@@ -77,36 +77,6 @@ class Evaluation:
         raise KeyError(f"no joint for link '{link}' in the evaluation")
 
 
-def rereference(result: Result, frame: int) -> Result:
-    """The same structure and motion expressed with ``frame`` as the reference frame.
-
-    Link i moves by G_i(t) G_i(K)^-1 from the new reference K: the base pose becomes
-    G_0(t) G_0(K)^-1, each joint axis and point is moved by its parent's pose G_p(K), the angles
-    become theta(t) - theta(K) and each point is moved by its link's pose. Angle standard
-    deviations, which are relative to the old reference, are dropped.
-    """
-    if frame == result.reference_frame:
-        return result
-    k = result.frame_index(frame)
-    cam_from_ref_link = result.link_poses()  # (F, L, 4, 4)
-    at_k = cam_from_ref_link[k]
-    parents = np.array([max(p, 0) for p in result.tree.parents])
-    axis = np.einsum("lij,lj->li", at_k[parents, :3, :3], result.joint_axis)
-    point = se3.apply(at_k[parents], result.joint_point)
-    cam_from_new_base = cam_from_ref_link[:, 0] @ se3.inverse(at_k[0])
-    return replace(
-        result,
-        reference_frame=int(frame),
-        joint_axis=axis,
-        joint_point=point,
-        base_rotation=cam_from_new_base[:, :3, :3],
-        base_translation=cam_from_new_base[:, :3, 3],
-        angles=result.angles - result.angles[k],
-        points=se3.apply(at_k[result.point_links], result.points),
-        angles_std=None,
-    )
-
-
 def _angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Angle between vectors in radians, accurate near 0 and pi. a, b: (..., 3) -> (...)"""
     return np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.einsum("...i,...i->...", a, b))
@@ -154,7 +124,7 @@ def evaluate(result: Result, truth: Result) -> Evaluation:
     """Errors of ``result`` against ``truth`` (see :class:`Evaluation` and :class:`JointError`).
 
     When the two have different reference frames the truth is re-expressed in the result's
-    (:func:`rereference`), which needs that frame in the truth.
+    (:func:`.result.rereference`), which needs that frame in the truth.
     """
     if result.reference_frame != truth.reference_frame:
         if result.reference_frame not in set(truth.frames.tolist()):

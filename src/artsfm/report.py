@@ -25,10 +25,10 @@ from rich.table import Table
 
 from .camera import Camera
 from .io.atomic import write_bytes_atomic
-from .evaluate import Evaluation, evaluate, rereference
+from .evaluate import Evaluation, evaluate
 from .geometry import se3
 from .observations import Observations
-from .result import Result
+from .result import Result, rereference
 
 _DPI = 150
 # Viewed from above and behind the camera, looking forward along +z, slightly from the left.

@@ -5,10 +5,11 @@ This is the in-memory form of result.json (../docs/formats.md); a truth file has
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from .geometry import se3
 from .model import KinematicTree
 
 SCALE_GAUGE = "median depth of the reconstructed points at the reference frame is 1"
@@ -98,3 +99,35 @@ class Result:
         pts = np.nan_to_num(self.joint_point, nan=0.0)
         angles = np.where(rigid[None, :], 0.0, np.nan_to_num(self.angles, nan=0.0))
         return forward_kinematics(self.tree, self.cam_from_ref_base(), axes, pts, angles)
+
+
+def rereference(result: Result, frame: int) -> Result:
+    """The same structure and motion expressed with ``frame`` as the reference frame.
+
+    Link i moves by G_i(t) G_i(K)^-1 from the new reference K: the base pose becomes
+    G_0(t) G_0(K)^-1, each joint axis and point is moved by its parent's pose G_p(K), the angles
+    become theta(t) - theta(K) and each point is moved by its link's pose. Angle standard
+    deviations, which are relative to the old reference, are dropped. An angle unknown at K (its
+    link not seen there) is taken as 0 there, as :meth:`Result.link_poses` takes it: that joint
+    keeps its old reference position and its angles (else all of them would be unknown).
+    """
+    if frame == result.reference_frame:
+        return result
+    k = result.frame_index(frame)
+    cam_from_ref_link = result.link_poses()  # (F, L, 4, 4)
+    at_k = cam_from_ref_link[k]
+    parents = np.array([max(p, 0) for p in result.tree.parents])
+    axis = np.einsum("lij,lj->li", at_k[parents, :3, :3], result.joint_axis)
+    point = se3.apply(at_k[parents], result.joint_point)
+    cam_from_new_base = cam_from_ref_link[:, 0] @ se3.inverse(at_k[0])
+    return replace(
+        result,
+        reference_frame=int(frame),
+        joint_axis=axis,
+        joint_point=point,
+        base_rotation=cam_from_new_base[:, :3, :3],
+        base_translation=cam_from_new_base[:, :3, 3],
+        angles=result.angles - np.nan_to_num(result.angles[k]),
+        points=se3.apply(at_k[result.point_links], result.points),
+        angles_std=None,
+    )

@@ -12,7 +12,8 @@ from artsfm.estimate.basins import distinct_answers, joint_refit_starts, refit_c
 from artsfm.estimate.crb import cramer_rao
 from artsfm.estimate.initialize import MirrorStarts
 from artsfm.estimate.sparse_links import turn_threshold
-from artsfm.evaluate import evaluate, rereference
+from artsfm.evaluate import evaluate
+from artsfm.result import rereference
 from artsfm.simulate import SceneConfig, simulate_scene
 
 SPARSE3 = SceneConfig(n_links=3, noise_px=1.0, points_per_link=(12, 3, 3))

@@ -6,7 +6,7 @@ import numpy as np
 
 from artsfm.estimate.bundle import adjust
 from artsfm.estimate.initialize import MirrorStarts
-from artsfm.evaluate import rereference
+from artsfm.result import rereference
 from artsfm.simulate import SceneConfig, simulate_scene
 
 MISSING40 = SceneConfig(n_links=3, noise_px=1.0, missing_fraction=0.4)

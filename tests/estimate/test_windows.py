@@ -10,7 +10,8 @@ from hypothesis import strategies as st
 from artsfm.estimate import bundle
 from artsfm.estimate.bundle import reconstruct_ba
 from artsfm.estimate.crb import cramer_rao
-from artsfm.estimate.windows import MIN_WINDOW, extension_step, start_window, track_spans, widened
+from artsfm.estimate.windows import MIN_WINDOW, extension_step, start_window, start_windows, track_spans, widened
+from artsfm.result import rereference
 from artsfm.evaluate import evaluate
 from artsfm.observations import Observations
 from artsfm.simulate import SceneConfig, simulate_scene
@@ -59,9 +60,35 @@ def test_the_window_is_as_long_as_the_tracks_and_holds_the_reference(n_frames, s
     assert window[ref] and len(rows) == length and np.all(np.diff(rows) == 1)
 
 
+@settings(max_examples=50, deadline=None)
+@given(n_frames=st.integers(MIN_WINDOW + 1, 80), span=st.integers(1, 40), most=st.integers(1, 8), data=st.data())
+def test_the_windows_are_the_first_and_others_of_its_length_spread_over_the_sequence(n_frames, span, most, data):
+    rng = np.random.default_rng(n_frames * 100 + span)
+    span = min(span, n_frames)
+    runs = [(int(f), int(f) + span - 1) for f in rng.integers(0, n_frames - span + 1, size=30)]
+    observations = _observations(runs + [(r, r) for r in range(n_frames)], np.arange(n_frames))
+    ref = data.draw(st.integers(0, n_frames - 1))
+    first = start_window(observations, ref)
+    windows = start_windows(observations, ref, most)
+    if first is None:
+        assert windows == []
+        return
+    np.testing.assert_array_equal(windows[0], first)
+    starts = [int(np.argmax(w)) for w in windows]
+    assert 1 <= len(windows) <= most and len(set(starts)) == len(starts)
+    for w in windows:
+        rows = np.nonzero(w)[0]
+        assert len(rows) == first.sum() and np.all(np.diff(rows) == 1)
+    room = n_frames - int(first.sum())  # the last start
+    if most >= 2:  # spread: no gap between the starts (and the ends) above twice their even spacing
+        gaps = np.diff(sorted(set(starts) | {0, room}))
+        assert gaps.max() <= 2 * room / (most - 1) + 1
+
+
 def test_a_sequence_of_long_tracks_has_no_window():
     sc = simulate_scene(SceneConfig(n_links=2, n_frames=12), 0)
     assert start_window(sc.observations, 0) is None
+    assert start_windows(sc.observations, 0) == []
 
 
 def test_widening_adds_frames_on_both_sides_up_to_the_ends():
@@ -81,9 +108,9 @@ def test_short_tracks_are_solved_through_a_window():
     sc = simulate_scene(config, 9)
     bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, config.noise_px)
     result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
-    assert result.ok
+    assert result.ok and result.reference_frame == 0
     window = result.diagnostics["window"]
-    assert 0 in window and len(window) < len(sc.observations.frames)
+    assert len(window) < len(sc.observations.frames) and np.all(np.diff(window) == 1)
     np.testing.assert_array_equal(result.frames, sc.observations.frames)
     assert evaluate(result, sc.truth).angle_rmse_deg < 2.0 * bound.angle_rmse_deg
 
@@ -140,4 +167,37 @@ def test_the_whole_sequence_decides_among_the_window_fits():
     assert len(compared) >= 2
     costs = [c["robust_cost"] for c in compared]
     assert result.diagnostics["initialization"] == compared[int(np.argmin(costs))]["initialization"]
+    assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound.angle_rmse_deg
+
+
+def test_a_fit_from_a_window_without_the_reference_is_given_in_the_reference_gauge():
+    """The truth expressed with frame 5 as its reference, brought back to frame 0: the angles
+    of frame 0 are 0 again and the rest within 4 times the bound of the truth's."""
+    config = SceneConfig(n_links=3, noise_px=1.0, n_frames=8)
+    sc = simulate_scene(config, 0)
+    bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, config.noise_px)
+    truth = replace(sc.truth, diagnostics={"per_link_noise_px": 1.0, "iterations": 3, "outlier_tracks": [],
+                                           "depth_not_observable": []})
+    moved = rereference(truth, 5)
+    result = bundle._in_reference(moved, 0, sc.observations, sc.camera, sc.tree, bundle.BundleOptions())
+    assert result.reference_frame == 0 and result.angles_std is not None
+    np.testing.assert_array_equal(result.angles[0], 0.0)
+    assert evaluate(result, sc.truth).angle_rmse_deg < 4.0 * bound.angle_rmse_deg
+    assert result.diagnostics["iterations"] > 3
+    assert bundle._in_reference(truth, 0, sc.observations, sc.camera, sc.tree, bundle.BundleOptions()) is truth
+
+
+def test_the_fits_of_several_windows_compete_over_the_whole_sequence():
+    """tracks-mid seed 20: the window at the reference frame ends in a wrong basin (9.2 times
+    the bound over the sequence); the cheapest of the windows' extended fits comes from another
+    window and is right."""
+    config = SceneConfig(n_links=3, points_per_link=24, track_lifetime=0.5, noise_px=1.0)
+    sc = simulate_scene(config, 20)
+    bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, config.noise_px)
+    result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
+    compared = result.diagnostics["window_candidates"]
+    assert len({c["window"][0] for c in compared}) >= 2
+    cheapest = compared[int(np.argmin([c["robust_cost"] for c in compared]))]
+    assert result.diagnostics["window"] == cheapest["window"] and result.diagnostics["window"][0] != 0
+    assert result.reference_frame == 0
     assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound.angle_rmse_deg

@@ -99,7 +99,7 @@ def _scored(groups: list[list[Result]], score) -> list[float]:
 SAME_ANSWER_RAD = 1e-3
 
 
-def joint_refit_starts(starts, answers: list[tuple[str, Result]]) -> list[Result]:
+def joint_refit_starts(starts, answers: list[tuple[str, Result]], links: list[int] | None = None) -> list[Result]:
     """Starts from finished fits with the links fitted through their joints fitted again, from
     the fits' own poses of their parents.
 
@@ -113,7 +113,9 @@ def joint_refit_starts(starts, answers: list[tuple[str, Result]]) -> list[Result
     through its joints, parents first (:func:`.initialize.fit_through_joints`, in the modes
     REFIT_MODES), with the answer's link labels.
 
-    starts: :class:`.initialize.MirrorStarts` of the sequence; answers: (name, adjusted Result) each
+    starts: :class:`.initialize.MirrorStarts` or :class:`.initialize.SequenceRays` of the
+    sequence; answers: (name, adjusted Result) each; links: the links to refit in place of the
+    sparse ones
     returns: the closed-form starts (Result each, "failed" with the reason where a refit
     triangulated nothing), the first answer's first; method "joint refit of <link> (<name><label>)"
     """
@@ -122,7 +124,7 @@ def joint_refit_starts(starts, answers: list[tuple[str, Result]]) -> list[Result
     tree = starts.tree
     n_frames, n_links = len(starts.frames), len(tree)
     counts = np.bincount(starts.track_link[starts.track_link >= 0], minlength=n_links)
-    sparse = [i for i in tree.joints if counts[i] < MIN_OWN_TRACKS]
+    sparse = [i for i in tree.joints if counts[i] < MIN_OWN_TRACKS] if links is None else list(links)
     moves = tree.moved_by()  # (L, L): moves[l, j] joint j moves link l
     index = {t: k for k, t in enumerate(starts.track_ids)}
     out = []

@@ -45,18 +45,18 @@ from scipy.stats import chi2
 from ..camera import Camera
 from ..model import KinematicTree
 from ..observations import Observations
-from ..result import SCALE_GAUGE, Result
+from ..result import SCALE_GAUGE, Result, rereference
 from . import robust, track_labels
 from .bundle_model import Layout, State, depths, residuals
 from .bundle_solver import Observed, Problem, levenberg_marquardt
-from .basins import align_signs, refit_choices, reversal_choices
+from .basins import align_signs, joint_refit_starts, refit_choices, reversal_choices
 from .grow import points_on_links, with_new_tracks, with_points
-from .initialize import MirrorStarts, initializations
+from .initialize import MirrorStarts, SequenceRays, initializations
 from .keyframes import in_frames, interpolated, select_keyframes
 from .model_check import FREE_LINKS_P, free_links_test
-from .sparse_links import TURN_SIGNIFICANCE, nearest_index, turn_threshold
+from .sparse_links import TURN_SIGNIFICANCE, fill_nearest, nearest_index, turn_threshold
 from .paper import reconstruct_paper
-from .windows import extended, extension_step, start_window, widened
+from .windows import extended, extension_step, start_windows, widened
 
 MIN_JOINT_RANGE = np.deg2rad(0.5)
 # The robust runs stop closer than this to their minimum (in the noise variance, as
@@ -145,8 +145,8 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
     """
     clock = time.perf_counter()
     if options.windows:
-        window = start_window(observations, observations.frames[0] if reference_frame is None else reference_frame)
-        result = None if window is None else _from_window(observations, camera, tree, reference_frame, window, options)
+        windows = start_windows(observations, observations.frames[0] if reference_frame is None else reference_frame)
+        result = _from_window(observations, camera, tree, reference_frame, windows, options) if windows else None
         if result is not None:
             result.diagnostics["runtime_s"] = time.perf_counter() - clock
             return result
@@ -320,51 +320,125 @@ def _from_keyframes(observations: Observations, camera: Camera, tree: KinematicT
 
 
 def _from_window(observations: Observations, camera: Camera, tree: KinematicTree, reference_frame: int | None,
-                 window: np.ndarray, options: BundleOptions) -> Result | None:
-    """The solution on the frames ``window`` (F,) (the starts of :func:`reconstruct_ba` adjusted
-    on them), extended to every frame (:func:`_extended_over`); None where the window has no
-    solution or every extension breaks down.
+                 windows: list[np.ndarray], options: BundleOptions) -> Result | None:
+    """The solution on one of the frames ``windows`` [(F,) bool, ...] (the starts of
+    :func:`reconstruct_ba` adjusted on each), extended to every frame (:func:`_extended_over`);
+    None where no window has a solution or every extension breaks down.
 
-    A window of 6-10 frames does not tell the basins apart that the whole sequence does: up to
-    WINDOW_CANDIDATES of its distinct fits are extended, the one :func:`_accepted` takes first,
-    and the one with the lowest robust cost over the same tracks and frames
-    (:func:`_compared_costs`, each turning joint charged as :func:`_accepted` charges it) is
-    taken. Not the free-links test first, as :func:`_accepted` ranks fits: it rejected the right
-    one where the tracks are short (tracks-mid seed 1: p 3e-7, robust cost 403.3 against 415.0
-    for a fit it accepts at p 0.27, RMSE 1.6 against 3.7 times the bound).
+    A window of 6-10 frames does not tell the basins apart that the whole sequence does: from
+    each window up to WINDOW_CANDIDATES of its distinct fits are extended, the one
+    :func:`_accepted` takes first, and the one with the lowest robust cost over the same tracks
+    and frames (:func:`_compared_costs`, each turning joint charged as :func:`_accepted` charges
+    it) is taken. Not the free-links test first, as :func:`_accepted` ranks fits: it rejected the
+    right one where the tracks are short (tracks-mid seed 1: p 3e-7, robust cost 403.3 against
+    415.0 for a fit it accepts at p 0.27, RMSE 1.6 against 3.7 times the bound). A window
+    without the reference frame is solved with its frame nearest to it as the reference, and
+    the fit taken from it adjusted once more over every frame in the reference's gauge.
     """
     frames = observations.frames
+    ref_frame = int(frames[0] if reference_frame is None else reference_frame)
     inner = replace(options, windows=False)
-    part = in_frames(observations, frames[window])
-    if inner.keyframes is not None and window.sum() > inner.keyframes:  # a long window: on its keyframes
-        solved = reconstruct_ba(part, camera, tree, reference_frame, replace(inner, reversal=False))
-        candidates = [(solved.diagnostics["initialization"], solved)] if solved.ok else []
-        starts = {key: solved.diagnostics.get(key) for key in _START_KEYS}
-    else:
-        attempts, fits = _adjusted_starts(part, camera, tree, reference_frame, replace(inner, reversal=False))
-        candidates = [] if _best(attempts) is None else [
-            (name, _grow(fit, part, camera, tree, inner)) for name, fit in _window_candidates(attempts, fits)]
-        starts = _starts_report(None, attempts)
-    extensions = []  # (name, Result)
-    for name, result in candidates:
-        result = _extended_over(result, observations, camera, tree, window, inner) if result.ok else None
-        if result is not None:
-            extensions.append((name, result))
+    extensions = []  # (name, window, its starts' report, Result over every frame)
+    for window in windows:
+        in_window = frames[window]
+        own_ref = ref_frame if ref_frame in in_window else int(in_window[np.argmin(np.abs(in_window - ref_frame))])
+        candidates, starts = _window_fits(in_frames(observations, in_window), camera, tree, own_ref, inner)
+        for name, result in candidates:
+            result = _extended_over(result, observations, camera, tree, window, inner) if result.ok else None
+            if result is not None:
+                extensions.append((name, window, starts, result))
+    for name, window, starts, result in list(extensions):
+        extensions += [(n, window, starts, r) for n, r in _released(name, result, observations, camera, tree, inner)]
+    # a fit that solved fewer frames explains less of the sequence (and the costs are compared
+    # over the frames all solved: tracks-mid seed 31 had one of a single frame)
+    most = max((len(r.frames) for *_, r in extensions), default=0)
+    extensions = [e for e in extensions if len(e[-1].frames) == most]
     if not extensions:
         return None
-    if len(extensions) == 1:
-        name, result = extensions[0]
+    results = [r for *_, r in extensions]
+    costs = _compared_costs(results, observations, camera, tree) if len(results) > 1 else [0.0]
+    for k in np.argsort(np.add(costs, _turn_charges(results)), kind="stable"):
+        name, window, starts, result = extensions[k]
+        result = _in_reference(result, ref_frame, observations, camera, tree, inner)
+        if result is not None:
+            break
     else:
-        costs = _compared_costs([r for _, r in extensions], observations, camera, tree)
-        charges = _turn_charges([r for _, r in extensions])
-        name, result = extensions[int(np.argmin(np.add(costs, charges)))]
-        result.diagnostics["window_candidates"] = [{"initialization": n, "robust_cost": c}
-                                                   for (n, _), c in zip(extensions, costs)]
+        return None
     d = result.diagnostics
+    if len(extensions) > 1:
+        d["window_candidates"] = [{"initialization": n, "window": [int(f) for f in frames[w]], "robust_cost": c}
+                                  for (n, w, _, _), c in zip(extensions, costs)]
     d.update(starts)
     d["initialization"] = name
     d["window"] = [int(f) for f in frames[window]]
     return result
+
+
+def _released(name: str, result: Result, observations: Observations, camera: Camera, tree: KinematicTree,
+              options: BundleOptions) -> list[tuple[str, Result]]:
+    """[(name, Result)]: ``result`` over every frame with the joints it holds rigid fitted again
+    through them from its own poses of their parents (:func:`.basins.joint_refit_starts`), the
+    cheapest refit after the short adjustment adjusted in full; [] where it holds none or no
+    refit can be adjusted. A window's few frames can show too little of a joint's turn, and the
+    extension keeps the joint held where the sequence sees it turn (tracks-mid seed 2: joint 2
+    turns 12 deg in the window, 40 over the sequence)."""
+    held = [i for i in tree.joints if result.joint_reason[i] is not None]
+    if not held:
+        return []
+    noise = result.diagnostics.get("per_link_noise_px", np.nan)
+    rays = SequenceRays.of(observations, camera, tree, result.reference_frame,
+                           noise if np.isfinite(noise) else result.diagnostics["noise_px"])
+    attempts = []
+    starts = [_usable_start(refit.diagnostics["method"], refit, observations, camera, tree, attempts, common_px=noise)
+              for refit in joint_refit_starts(rays, [(name, result)], held) if refit.ok]
+    starts = [start for start in starts if start is not None]
+    if not starts:
+        return []
+    cheapest = int(np.argmin(_screen([start for _, start in starts], options)))
+    _run(*starts[cheapest], observations, options, attempts)
+    return [(n, _grow(r, observations, camera, tree, options)) for n, r, _ in attempts if r is not None]
+
+
+def _window_fits(part: Observations, camera: Camera, tree: KinematicTree, reference_frame: int,
+                 options: BundleOptions) -> tuple[list[tuple[str, Result]], dict]:
+    """The distinct fits of one window's observations ``part`` to extend, [(name, Result), ...]
+    (:func:`_window_candidates`), and its starts' report."""
+    if options.keyframes is not None and len(part.frames) > options.keyframes:  # a long window: on its keyframes
+        solved = reconstruct_ba(part, camera, tree, reference_frame, replace(options, reversal=False))
+        return ([(solved.diagnostics["initialization"], solved)] if solved.ok else [],
+                {key: solved.diagnostics.get(key) for key in _START_KEYS})
+    attempts, fits = _adjusted_starts(part, camera, tree, reference_frame, replace(options, reversal=False))
+    candidates = [] if _best(attempts) is None else [
+        (name, _grow(fit, part, camera, tree, options)) for name, fit in _window_candidates(attempts, fits)]
+    return candidates, _starts_report(None, attempts)
+
+
+def _in_reference(result: Result, ref_frame: int, observations: Observations, camera: Camera, tree: KinematicTree,
+                  options: BundleOptions) -> Result | None:
+    """``result`` over every frame with ``ref_frame`` as its reference: as it is where it has
+    that one, else re-expressed in it and adjusted once more, its decisions on the tracks
+    standing (None where that adjustment breaks down)."""
+    if result.reference_frame == ref_frame:
+        return result
+    # an angle the fit has none for at the new reference (it took its link's observations
+    # there for outliers) starts at its nearest frame's: else the link's points would keep the
+    # configuration of the old reference, and those observations stay outliers (tracks-mid
+    # seed 29: 14 of link2's, a joint held in the end)
+    k = result.frame_index(ref_frame)
+    angles = result.angles.copy()
+    angles[k] = [fill_nearest(column)[k] for column in angles.T]
+    moved = rereference(replace(result, angles=angles), ref_frame)
+    try:
+        adjusted, _, _ = _adjust(_prepare(moved, observations, camera, tree, _labels(moved, observations, tree)),
+                                 observations, options, relabel=False)
+    except (ValueError, np.linalg.LinAlgError):
+        return None  # as a start that breaks down (:func:`_run`)
+    if not adjusted.ok:
+        return None
+    d, before = adjusted.diagnostics, result.diagnostics
+    _carry_left_out(d, before)
+    d["iterations"] += before["iterations"]
+    return adjusted
 
 
 # At most this many distinct fits of the window are extended to every frame: of the 42 of
@@ -409,14 +483,20 @@ def _extended_over(result: Result, observations: Observations, camera: Camera, t
     while not covered.all():
         covered = widened(covered, step)
         part = in_frames(observations, frames[covered])
+        d = result.diagnostics
+        # the tracks the new frames bring are triangulated on their poses before the adjustment,
+        # not after it by :func:`_grow` (an adjustment less per step)
+        posed, _, _ = with_new_tracks(extended(result, part, camera), part, camera, tree, d["noise_px"],
+                                      set(d["outlier_tracks"]) | set(d["depth_not_observable"]))
         try:
-            adjusted, _, _ = _adjust(_prepare(extended(result, part, camera), part, camera, tree,
-                                              _labels(result, part, tree)), part, options)
+            adjusted, _, fit = _adjust(_prepare(posed, part, camera, tree, _labels(posed, part, tree)), part, options,
+                                       check=False)
         except (ValueError, np.linalg.LinAlgError):
             return None  # as a start that breaks down (:func:`_run`)
         if not adjusted.ok:
             return None
-        result = _grow(adjusted, part, camera, tree, options)
+        # the free-links test only of the fit over every frame (it costs an adjustment per link)
+        result = _grow(adjusted, part, camera, tree, options, fit, test=covered.all())
         iterations += result.diagnostics["iterations"]
     result.diagnostics["iterations"] = iterations
     return result
@@ -459,6 +539,11 @@ def _compared_costs(results: list[Result], observations: Observations, camera: C
     seen = np.bincount(common.track, minlength=len(observations.track_ids))
     costs = []
     for result in results:
+        # its frames in common only (exactly: none is new); where its reference is not among them,
+        # another frame is named one: the cost is of its poses as they are, whichever is held
+        result = interpolated(result, common.frames)
+        if result.reference_frame not in common.frames:
+            result = replace(result, reference_frame=int(common.frames[0]))
         missing = np.array(sorted(index[t] for t in set(link_of) - set(result.point_tracks)), dtype=np.int64)
         lost = 0
         if len(missing):
@@ -503,10 +588,13 @@ def _carry_left_out(d: dict, before: dict) -> None:
 
 
 def _grow(result: Result, observations: Observations, camera: Camera, tree: KinematicTree,
-          options: BundleOptions, max_rounds: int = 50) -> Result:
+          options: BundleOptions, fit=None, test: bool = True, max_rounds: int = 50) -> Result:
     """The adjustment repeated with the tracks two solved frames see and the start left out, and
     so with the frames they reach (:mod:`.grow`), while it gains frames or tracks. Tracks two
     solved frames see that fit no link are reported with the outlier tracks.
+    fit: ``result``'s (State, Layout, Observed) where its test against free links is still to
+    be made (:func:`_checked`); test: make it, once, of the Result returned where a round ran or
+    ``fit`` is given (else none: the caller adjusts the Result again).
     diagnostics["growth_rounds"]: how many adjustments it took (0: the start held everything)"""
     result.diagnostics["growth_rounds"] = 0
     for round_ in range(1, max_rounds + 1):
@@ -516,7 +604,9 @@ def _grow(result: Result, observations: Observations, camera: Camera, tree: Kine
         if not added:
             break
         try:
-            candidate, _ = adjust(grown, observations, camera, tree, options)
+            candidate, _, candidate_fit = _adjust(_prepare(grown, observations, camera, tree,
+                                                           _labels(grown, observations, tree)),
+                                                  observations, options, check=False)
         except (ValueError, np.linalg.LinAlgError):
             break
         if not candidate.ok or (len(candidate.frames) <= len(result.frames)
@@ -525,7 +615,9 @@ def _grow(result: Result, observations: Observations, camera: Camera, tree: Kine
         candidate.diagnostics["growth_rounds"] = round_
         candidate.diagnostics["iterations"] += d["iterations"]
         _carry_left_out(candidate.diagnostics, d)
-        result = candidate
+        result, fit = candidate, candidate_fit
+    if test and fit is not None:
+        _checked(result, fit)
     d = result.diagnostics
     d["outlier_tracks"] = d["outlier_tracks"] + [t for t in unexplained if t not in d["outlier_tracks"]]
     return result

@@ -29,7 +29,7 @@ link through its joint as in step 6, which takes from a child only its tracks, n
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import Callable
 
 import numpy as np
@@ -258,6 +258,33 @@ def initializations(observations: Observations, camera: Camera, tree: KinematicT
 
         found = search_mirrors(starts, seeded, score)
     return found + [result for _, results in seeded for result in results] + starts.two_view_starts()
+
+
+@dataclass(frozen=True)
+class SequenceRays:
+    """What fitting links through their joints takes of a sequence (:func:`.basins.joint_refit_starts`;
+    :class:`MirrorStarts` has the same, there with the links' outliers left out of ``fit_rays``).
+
+    frames: (F,); ref: row of the reference frame; fit_rays: (F, P, 3) NaN where not observed;
+    track_link: (P,) link of each track (-1: none); noise: px
+    """
+
+    tree: KinematicTree
+    frames: np.ndarray
+    ref: int
+    track_ids: tuple
+    track_link: np.ndarray
+    fit_rays: np.ndarray
+    pixel_scale: float
+    noise: float
+
+    @classmethod
+    def of(cls, observations: Observations, camera: Camera, tree: KinematicTree, reference_frame: int,
+           noise: float) -> "SequenceRays":
+        frames, uv = observations.dense()
+        return cls(tree, frames, int(np.searchsorted(frames, reference_frame)), observations.track_ids,
+                   tree.link_indices(observations.track_links), camera.rays_from_pixels(uv), camera.pixel_scale,
+                   float(noise))
 
 
 class MirrorStarts:

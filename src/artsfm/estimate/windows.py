@@ -6,10 +6,10 @@ rigid reconstructions over all frames (:mod:`.rigid`) fail on it: the affine fac
 band has many minima (tracks-mid seed 12, noise-free: from the usual starts one link's fit
 ends at 50 times the cost the true shape's start reaches), and even at that cost the rotations
 can be wrong (another link: rotations 170 deg off past the middle of the sequence). Over a window about as long as the tracks, most of them
-are seen in most of its frames: the sequence is solved there first (:func:`start_window`), and
-the solution is extended a few frames at a time on both sides (:func:`widened`), the new
-frames posed against it (:func:`extended`), and each time adjusted over every frame it covers,
-new tracks triangulated on the way.
+are seen in most of its frames: the sequence is solved there first (:func:`start_window`, and
+others spread over it, :func:`start_windows`), and each solution is extended a few frames at a
+time on both sides (:func:`widened`), the new frames posed against it (:func:`extended`), and
+each time adjusted over every frame it covers, new tracks triangulated on the way.
 """
 
 from __future__ import annotations
@@ -63,6 +63,40 @@ def start_window(observations: Observations, reference_frame: int) -> np.ndarray
     first = int(starts[np.argmax(window_sums[starts])])
     out = np.zeros(len(frames), bool)
     out[first:first + length] = True
+    return out
+
+
+# Windows solved at most (:func:`start_windows`): the one at the reference frame and others spread
+# over the sequence. Of tracks-mid seeds 0, 2, 10, 13, 20, 21, 30, 45, 54, 85, 89 and 92 (gross
+# from the reference's window alone), five windows' fits compared over the whole sequence
+# mended 0, 10, 20, 30, 45, 89 and 92 (e.g. seed 20: 0.60 against 9.2 times the bound); three
+# of them (first, middle, last) only 10, 30, 45, 89 and 92.
+WINDOWS = 5
+
+
+def start_windows(observations: Observations, reference_frame: int, most: int = WINDOWS) -> list[np.ndarray]:
+    """[(F,) bool, ...]: :func:`start_window` first, then the other windows of its length of
+    ``most`` spread evenly over the sequence, the one nearest to it replaced by it (distinct
+    placements, at most ``most``); [] where it is None.
+
+    One window can fail where another does not: its motion is small, or its few tracks of a
+    link fit a wrong basin as well as the right one, and its extension over the sequence keeps
+    that basin (tracks-mid seed 85: a joint turning 34-38 deg inside the first window held
+    rigid there, 21 times the bound; from the last window 2.1).
+    """
+    first = start_window(observations, reference_frame)
+    if first is None:
+        return []
+    n_frames, length = len(first), int(first.sum())
+    spread = np.round(np.linspace(0, n_frames - length, most)).astype(int)
+    own = int(np.argmax(first))
+    spread[np.argmin(np.abs(spread - own))] = own
+    starts = [own] + [int(s) for s in np.unique(spread) if s != own]
+    out = []
+    for s in starts:
+        window = np.zeros(n_frames, bool)
+        window[s:s + length] = True
+        out.append(window)
     return out
 
 
