@@ -187,6 +187,24 @@ def test_a_fit_from_a_window_without_the_reference_is_given_in_the_reference_gau
     assert bundle._in_reference(truth, 0, sc.observations, sc.camera, sc.tree, bundle.BundleOptions()) is truth
 
 
+def test_angles_a_window_fit_lost_start_at_their_nearest_frames_in_the_reference_gauge():
+    """A fit from frame 5 that took link2's observations in frames 0 and 1 for outliers (its
+    angles there unknown): brought to frame 0, they start at frame 2's angle, so those
+    observations fit again and the angles are known in every frame (started from frame 5's
+    configuration, they stay outliers and the angles unknown)."""
+    config = SceneConfig(n_links=3, noise_px=1.0, n_frames=8)
+    sc = simulate_scene(config, 0)
+    bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, config.noise_px)
+    truth = replace(sc.truth, diagnostics={"per_link_noise_px": 1.0, "iterations": 3, "outlier_tracks": [],
+                                           "depth_not_observable": []})
+    lost = rereference(truth, 5)
+    lost.angles[:2, 2] = np.nan
+    result = bundle._in_reference(lost, 0, sc.observations, sc.camera, sc.tree, bundle.BundleOptions())
+    assert np.isfinite(result.angles).all()
+    assert result.diagnostics["outlier_observations"] <= 2
+    assert evaluate(result, sc.truth).angle_rmse_deg < 4.0 * bound.angle_rmse_deg
+
+
 def test_the_fits_of_several_windows_compete_over_the_whole_sequence():
     """tracks-mid seed 20: the window at the reference frame ends in a wrong basin (9.2 times
     the bound over the sequence); the cheapest of the windows' extended fits comes from another

@@ -420,13 +420,11 @@ def _in_reference(result: Result, ref_frame: int, observations: Observations, ca
     standing (None where that adjustment breaks down)."""
     if result.reference_frame == ref_frame:
         return result
-    # an angle the fit has none for at the new reference (it took its link's observations
-    # there for outliers) starts at its nearest frame's: else the link's points would keep the
-    # configuration of the old reference, and those observations stay outliers (tracks-mid
-    # seed 29: 14 of link2's, a joint held in the end)
-    k = result.frame_index(ref_frame)
-    angles = result.angles.copy()
-    angles[k] = [fill_nearest(column)[k] for column in angles.T]
+    # an angle the fit has none for (it took its link's observations there for outliers)
+    # starts at its nearest frame's: at the new reference, else the link's points would keep
+    # the configuration of the old one, and those observations stay outliers (tracks-mid seed
+    # 29: 14 of link2's in frames 0 and 1, a joint held in the end)
+    angles = np.stack([fill_nearest(column) for column in result.angles.T], axis=1)
     moved = rereference(replace(result, angles=angles), ref_frame)
     try:
         adjusted, _, _ = _adjust(_prepare(moved, observations, camera, tree, _labels(moved, observations, tree)),

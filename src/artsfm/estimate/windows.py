@@ -67,10 +67,11 @@ def start_window(observations: Observations, reference_frame: int) -> np.ndarray
 
 
 # Windows solved at most (:func:`start_windows`): the one at the reference frame and others spread
-# over the sequence. Of tracks-mid seeds 0, 2, 10, 13, 20, 21, 30, 45, 54, 85, 89 and 92 (gross
-# from the reference's window alone), five windows' fits compared over the whole sequence
-# mended 0, 10, 20, 30, 45, 89 and 92 (e.g. seed 20: 0.60 against 9.2 times the bound); three
-# of them (first, middle, last) only 10, 30, 45, 89 and 92.
+# over the sequence. Traced with b4aab53's extension on tracks-mid seeds 0, 2, 10, 13, 20, 21,
+# 30, 45, 54, 85, 89 and 92 (failed or gross from the reference's window alone), the cheapest of
+# five windows' extended fits mended 0, 10, 20, 30, 45, 89 and 92 (seed 20: 0.60 against 9.2
+# times the bound); of three (first, middle, last) only 10, 30, 45, 89 and 92. (With the
+# extension as it is now, 0 and 30 stay gross: 7.4 and 15.2.)
 WINDOWS = 5
 
 
