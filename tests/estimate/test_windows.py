@@ -170,14 +170,19 @@ def test_the_whole_sequence_decides_among_the_window_fits():
     assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound.angle_rmse_deg
 
 
-def test_a_fit_from_a_window_without_the_reference_is_given_in_the_reference_gauge():
-    """The truth expressed with frame 5 as its reference, brought back to frame 0: the angles
-    of frame 0 are 0 again and the rest within 4 times the bound of the truth's."""
+def _scene_and_fitted_truth():
+    """A short 3-link scene, its bound at 1 px, and its truth with the diagnostics of a fit."""
     config = SceneConfig(n_links=3, noise_px=1.0, n_frames=8)
     sc = simulate_scene(config, 0)
     bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, config.noise_px)
-    truth = replace(sc.truth, diagnostics={"per_link_noise_px": 1.0, "iterations": 3, "outlier_tracks": [],
-                                           "depth_not_observable": []})
+    return sc, bound, replace(sc.truth, diagnostics={"per_link_noise_px": 1.0, "iterations": 3,
+                                                     "outlier_tracks": [], "depth_not_observable": []})
+
+
+def test_a_fit_from_a_window_without_the_reference_is_given_in_the_reference_gauge():
+    """The truth expressed with frame 5 as its reference, brought back to frame 0: the angles
+    of frame 0 are 0 again and the rest within 4 times the bound of the truth's."""
+    sc, bound, truth = _scene_and_fitted_truth()
     moved = rereference(truth, 5)
     result = bundle._in_reference(moved, 0, sc.observations, sc.camera, sc.tree, bundle.BundleOptions())
     assert result.reference_frame == 0 and result.angles_std is not None
@@ -192,11 +197,7 @@ def test_angles_a_window_fit_lost_start_at_their_nearest_frames_in_the_reference
     angles there unknown): brought to frame 0, they start at frame 2's angle, so those
     observations fit again and the angles are known in every frame (started from frame 5's
     configuration, they stay outliers and the angles unknown)."""
-    config = SceneConfig(n_links=3, noise_px=1.0, n_frames=8)
-    sc = simulate_scene(config, 0)
-    bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, config.noise_px)
-    truth = replace(sc.truth, diagnostics={"per_link_noise_px": 1.0, "iterations": 3, "outlier_tracks": [],
-                                           "depth_not_observable": []})
+    sc, bound, truth = _scene_and_fitted_truth()
     lost = rereference(truth, 5)
     lost.angles[:2, 2] = np.nan
     result = bundle._in_reference(lost, 0, sc.observations, sc.camera, sc.tree, bundle.BundleOptions())

@@ -331,9 +331,11 @@ def _from_window(observations: Observations, camera: Camera, tree: KinematicTree
     and frames (:func:`_compared_costs`, each turning joint charged as :func:`_accepted` charges
     it) is taken. Not the free-links test first, as :func:`_accepted` ranks fits: it rejected the
     right one where the tracks are short (tracks-mid seed 1: p 3e-7, robust cost 403.3 against
-    415.0 for a fit it accepts at p 0.27, RMSE 1.6 against 3.7 times the bound). A window
+    415.0 for a fit it accepts at p 0.27, RMSE 1.6 against 3.7 times the bound). An extended fit
+    that holds joints rigid competes with its refit turning them (:func:`_released`). A window
     without the reference frame is solved with its frame nearest to it as the reference, and
-    the fit taken from it adjusted once more over every frame in the reference's gauge.
+    the fit taken from it adjusted once more over every frame in the reference's gauge
+    (:func:`_in_reference`).
     """
     frames = observations.frames
     ref_frame = int(frames[0] if reference_frame is None else reference_frame)
