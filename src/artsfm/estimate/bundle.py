@@ -382,8 +382,10 @@ def _released(name: str, result: Result, observations: Observations, camera: Cam
     through them from its own poses of their parents (:func:`.basins.joint_refit_starts`), the
     cheapest refit after the short adjustment adjusted in full; [] where it holds none or no
     refit can be adjusted. A window's few frames can show too little of a joint's turn, and the
-    extension keeps the joint held where the sequence sees it turn (tracks-mid seed 2: joint 2
-    turns 12 deg in the window, 40 over the sequence)."""
+    extension keeps the joint held where the sequence sees it turn: with these refits tracks-mid
+    seeds 21 and 29 went from 8.0 and 3.5 (a joint held) to 2.3 and 0.64 times the bound; not
+    seed 2, whose joint 2 turns 12 deg in every window and 40 over the sequence, its refit
+    dearer than the fit holding it."""
     held = [i for i in tree.joints if result.joint_reason[i] is not None]
     if not held:
         return []
@@ -429,8 +431,7 @@ def _in_reference(result: Result, ref_frame: int, observations: Observations, ca
     angles = np.stack([fill_nearest(column) for column in result.angles.T], axis=1)
     moved = rereference(replace(result, angles=angles), ref_frame)
     try:
-        adjusted, _, _ = _adjust(_prepare(moved, observations, camera, tree, _labels(moved, observations, tree)),
-                                 observations, options, relabel=False)
+        adjusted, _, _ = _adjusted_from(moved, observations, camera, tree, options, relabel=False)
     except (ValueError, np.linalg.LinAlgError):
         return None  # as a start that breaks down (:func:`_run`)
     if not adjusted.ok:
@@ -483,14 +484,12 @@ def _extended_over(result: Result, observations: Observations, camera: Camera, t
     while not covered.all():
         covered = widened(covered, step)
         part = in_frames(observations, frames[covered])
-        d = result.diagnostics
         # the tracks the new frames bring are triangulated on their poses before the adjustment,
         # not after it by :func:`_grow` (an adjustment less per step)
-        posed, _, _ = with_new_tracks(extended(result, part, camera), part, camera, tree, d["noise_px"],
-                                      set(d["outlier_tracks"]) | set(d["depth_not_observable"]))
+        posed, _, _ = with_new_tracks(extended(result, part, camera), part, camera, tree,
+                                      result.diagnostics["noise_px"], _left_out(result.diagnostics))
         try:
-            adjusted, _, fit = _adjust(_prepare(posed, part, camera, tree, _labels(posed, part, tree)), part, options,
-                                       check=False)
+            adjusted, _, fit = _adjusted_from(posed, part, camera, tree, options, check=False)
         except (ValueError, np.linalg.LinAlgError):
             return None  # as a start that breaks down (:func:`_run`)
         if not adjusted.ok:
@@ -567,9 +566,21 @@ def adjust(init: Result, observations: Observations, camera: Camera, tree: Kinem
     """Bundle adjustment from one given initial Result (a previous result, a hand-made guess)
     instead of the automatic starts, its tracks on the links it puts them on: the Result and
     its robust cost at the start's noise scale."""
-    result, cost, _ = _adjust(_prepare(init, observations, camera, tree, _labels(init, observations, tree)),
-                              observations, options)
+    result, cost, _ = _adjusted_from(init, observations, camera, tree, options)
     return result, cost
+
+
+def _adjusted_from(init: Result, observations: Observations, camera: Camera, tree: KinematicTree,
+                   options: BundleOptions, **how):
+    """:func:`_adjust` (``how``: its keywords) from ``init``, its tracks on the links it puts
+    them on: Result, robust cost, fit."""
+    return _adjust(_prepare(init, observations, camera, tree, _labels(init, observations, tree)), observations,
+                   options, **how)
+
+
+def _left_out(d: dict) -> set:
+    """The tracks a fit with diagnostics ``d`` left out on purpose (not to be added again)."""
+    return set(d["outlier_tracks"]) | set(d["depth_not_observable"])
 
 
 def _labels(init: Result, observations: Observations, tree: KinematicTree) -> np.ndarray:
@@ -599,14 +610,11 @@ def _grow(result: Result, observations: Observations, camera: Camera, tree: Kine
     result.diagnostics["growth_rounds"] = 0
     for round_ in range(1, max_rounds + 1):
         d = result.diagnostics
-        exclude = set(d["outlier_tracks"]) | set(d["depth_not_observable"])
-        grown, added, unexplained = with_new_tracks(result, observations, camera, tree, d["noise_px"], exclude)
+        grown, added, unexplained = with_new_tracks(result, observations, camera, tree, d["noise_px"], _left_out(d))
         if not added:
             break
         try:
-            candidate, _, candidate_fit = _adjust(_prepare(grown, observations, camera, tree,
-                                                           _labels(grown, observations, tree)),
-                                                  observations, options, check=False)
+            candidate, _, candidate_fit = _adjusted_from(grown, observations, camera, tree, options, check=False)
         except (ValueError, np.linalg.LinAlgError):
             break
         if not candidate.ok or (len(candidate.frames) <= len(result.frames)
