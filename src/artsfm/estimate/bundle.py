@@ -306,9 +306,8 @@ def _from_keyframes(observations: Observations, camera: Camera, tree: KinematicT
                            replace(options, keyframes=None))
     if not keyed.ok:
         return None
-    start = _prepare(interpolated(keyed, frames), observations, camera, tree, _labels(keyed, observations, tree))
     try:
-        result, _, _ = _adjust(start, observations, options, relabel=False)
+        result, _, _ = _adjusted_from(interpolated(keyed, frames), observations, camera, tree, options, relabel=False)
     except (ValueError, np.linalg.LinAlgError):
         return None  # as a start that breaks down (:func:`_run`)
     d, k = result.diagnostics, keyed.diagnostics
@@ -430,12 +429,10 @@ def _in_reference(result: Result, ref_frame: int, observations: Observations, ca
     # 29: 14 of link2's in frames 0 and 1, a joint held in the end)
     angles = np.stack([fill_nearest(column) for column in result.angles.T], axis=1)
     moved = rereference(replace(result, angles=angles), ref_frame)
-    try:
-        adjusted, _, _ = _adjusted_from(moved, observations, camera, tree, options, relabel=False)
-    except (ValueError, np.linalg.LinAlgError):
-        return None  # as a start that breaks down (:func:`_run`)
-    if not adjusted.ok:
+    fitted = _adjusted_or_none(moved, observations, camera, tree, options, relabel=False)
+    if fitted is None:
         return None
+    adjusted, _ = fitted
     d, before = adjusted.diagnostics, result.diagnostics
     _carry_left_out(d, before)
     d["iterations"] += before["iterations"]
@@ -488,13 +485,11 @@ def _extended_over(result: Result, observations: Observations, camera: Camera, t
         # not after it by :func:`_grow` (an adjustment less per step)
         posed, _, _ = with_new_tracks(extended(result, part, camera), part, camera, tree,
                                       result.diagnostics["noise_px"], _left_out(result.diagnostics))
-        try:
-            adjusted, _, fit = _adjusted_from(posed, part, camera, tree, options, check=False)
-        except (ValueError, np.linalg.LinAlgError):
-            return None  # as a start that breaks down (:func:`_run`)
-        if not adjusted.ok:
+        fitted = _adjusted_or_none(posed, part, camera, tree, options, check=False)
+        if fitted is None:
             return None
         # the free-links test only of the fit over every frame (it costs an adjustment per link)
+        adjusted, fit = fitted
         result = _grow(adjusted, part, camera, tree, options, fit, test=covered.all())
         iterations += result.diagnostics["iterations"]
     result.diagnostics["iterations"] = iterations
@@ -576,6 +571,17 @@ def _adjusted_from(init: Result, observations: Observations, camera: Camera, tre
     them on: Result, robust cost, fit."""
     return _adjust(_prepare(init, observations, camera, tree, _labels(init, observations, tree)), observations,
                    options, **how)
+
+
+def _adjusted_or_none(init: Result, observations: Observations, camera: Camera, tree: KinematicTree,
+                      options: BundleOptions, **how) -> tuple[Result, tuple] | None:
+    """(Result, fit) of :func:`_adjusted_from`, None where the adjustment breaks down (as a
+    start that does, :func:`_run`) or its Result is not ok."""
+    try:
+        result, _, fit = _adjusted_from(init, observations, camera, tree, options, **how)
+    except (ValueError, np.linalg.LinAlgError):
+        return None
+    return (result, fit) if result.ok else None
 
 
 def _left_out(d: dict) -> set:
