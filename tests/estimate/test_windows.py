@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 from artsfm.estimate import bundle
 from artsfm.estimate.bundle import reconstruct_ba
 from artsfm.estimate.crb import cramer_rao
+from artsfm.estimate.keyframes import interpolated
 from artsfm.estimate.windows import MIN_WINDOW, extension_step, start_window, start_windows, track_spans, widened
 from artsfm.result import rereference
 from artsfm.evaluate import evaluate
@@ -220,3 +221,49 @@ def test_the_fits_of_several_windows_compete_over_the_whole_sequence():
     assert result.diagnostics["window"] == cheapest["window"] and result.diagnostics["window"][0] != 0
     assert result.reference_frame == 0
     assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound.angle_rmse_deg
+
+
+def test_a_fit_met_again_in_another_gauge_is_the_same_fit():
+    """The same fit with another frame as its reference, or with its axis turned over (every
+    angle negated), is the same fit; one whose turns differ by 0.01 rad, or whose cost
+    differs, is not."""
+    _, _, truth = _scene_and_fitted_truth()
+    moved = rereference(truth, 5)
+    assert bundle._same_fit(truth, 100.0, moved, 100.0)
+    assert bundle._same_fit(truth, 100.0, replace(truth, angles=-truth.angles), 100.0)
+    turned = replace(moved, angles=moved.angles + np.where(np.arange(len(moved.frames)) == 3, 0.01, 0.0)[:, None])
+    assert not bundle._same_fit(truth, 100.0, turned, 100.0)
+    assert not bundle._same_fit(truth, 100.0, moved, 100.1)
+
+
+def test_window_fits_that_meet_over_the_sequence_are_kept_once():
+    """Three windows' fits over every frame, the second the first in another gauge: the first
+    and the third are kept, in their order."""
+    sc, _, truth = _scene_and_fitted_truth()
+    window = np.ones(len(sc.observations.frames), bool)
+    fits = [("first", window, {}, truth), ("again", window, {}, rereference(truth, 5)),
+            ("other", window, {}, replace(truth, angles=truth.angles + 0.05))]
+    kept = bundle._distinct(fits, sc.observations, sc.camera, sc.tree)
+    assert [name for name, *_ in kept] == ["first", "other"]
+
+
+def test_window_fits_that_join_during_their_extension_are_extended_once():
+    """Two copies of one fit of a tracks-mid window: extended together, the second joins the
+    first at the first step and is dropped; the one kept covers every frame."""
+    sc = simulate_scene(SceneConfig(n_links=3, points_per_link=24, track_lifetime=0.5, noise_px=1.0, n_frames=14), 3)
+    window = start_window(sc.observations, 0)
+    frames = sc.observations.frames
+    fit = replace(interpolated(sc.truth, frames[window]),
+                  diagnostics={"noise_px": 1.0, "per_link_noise_px": 1.0, "iterations": 2,
+                               "outlier_tracks": [], "depth_not_observable": []})
+    copy = replace(fit, diagnostics=dict(fit.diagnostics))
+    untested = {}
+    extended = bundle._extended_over([("fit", fit), ("copy", copy)], sc.observations, sc.camera, sc.tree, window,
+                                     bundle.BundleOptions(), untested)
+    assert [name for name, _ in extended] == ["fit"]
+    result = extended[0][1]
+    np.testing.assert_array_equal(result.frames, frames)
+    assert result.diagnostics["iterations"] > 2
+    # tested against free links only when taken
+    assert "free_links_test" not in result.diagnostics and list(untested) == [id(result)]
+    assert 0.0 <= bundle._p_value(bundle._checked(result, untested[id(result)])) <= 1.0

@@ -339,29 +339,31 @@ def _from_window(observations: Observations, camera: Camera, tree: KinematicTree
     frames = observations.frames
     ref_frame = int(frames[0] if reference_frame is None else reference_frame)
     inner = replace(options, windows=False)
+    untested = {}  # id(Result): its fit, for the test against free links of the one taken
     extensions = []  # (name, window, its starts' report, Result over every frame)
     for window in windows:
         in_window = frames[window]
         own_ref = ref_frame if ref_frame in in_window else int(in_window[np.argmin(np.abs(in_window - ref_frame))])
         candidates, starts = _window_fits(in_frames(observations, in_window), camera, tree, own_ref, inner)
-        for name, result in candidates:
-            result = _extended_over(result, observations, camera, tree, window, inner) if result.ok else None
-            if result is not None:
-                extensions.append((name, window, starts, result))
+        extensions += [(name, window, starts, result) for name, result in
+                       _extended_over([(n, r) for n, r in candidates if r.ok], observations, camera, tree, window,
+                                      inner, untested)]
+    extensions = _distinct(_most_frames(extensions), observations, camera, tree)
     for name, window, starts, result in list(extensions):
-        extensions += [(n, window, starts, r) for n, r in _released(name, result, observations, camera, tree, inner)]
-    # a fit that solved fewer frames explains less of the sequence (and the costs are compared
-    # over the frames all solved: tracks-mid seed 31 had one of a single frame)
-    most = max((len(r.frames) for *_, r in extensions), default=0)
-    extensions = [e for e in extensions if len(e[-1].frames) == most]
+        extensions += [(n, window, starts, r)
+                       for n, r in _released(name, result, observations, camera, tree, inner, untested)]
+    extensions = _most_frames(extensions)
     if not extensions:
         return None
     results = [r for *_, r in extensions]
     costs = _compared_costs(results, observations, camera, tree) if len(results) > 1 else [0.0]
     for k in np.argsort(np.add(costs, _turn_charges(results)), kind="stable"):
         name, window, starts, result = extensions[k]
-        result = _in_reference(result, ref_frame, observations, camera, tree, inner)
-        if result is not None:
+        moved = _in_reference(result, ref_frame, observations, camera, tree, inner)
+        if moved is not None:
+            if moved is result and id(result) in untested:
+                _checked(result, untested[id(result)])
+            result = moved
             break
     else:
         return None
@@ -375,8 +377,31 @@ def _from_window(observations: Observations, camera: Camera, tree: KinematicTree
     return result
 
 
+def _most_frames(extensions: list[tuple]) -> list[tuple]:
+    """The ``extensions`` [(..., Result), ...] whose Result solved the most frames: one that
+    solved fewer explains less of the sequence (and the costs are compared over the frames all
+    solved: tracks-mid seed 31 had one of a single frame)."""
+    most = max((len(r.frames) for *_, r in extensions), default=0)
+    return [e for e in extensions if len(e[-1].frames) == most]
+
+
+def _distinct(extensions: list[tuple], observations: Observations, camera: Camera, tree: KinematicTree) -> list[tuple]:
+    """The ``extensions`` [(..., Result), ...] without those that reached the fit of one before
+    them (:func:`_same_fit` over the same observations, :func:`_compared_costs`): several
+    windows' fits meet over the sequence (tracks-mid seed 2: three of five), and each would be
+    released (:func:`_released`) again."""
+    if len(extensions) < 2:
+        return extensions
+    costs = _compared_costs([r for *_, r in extensions], observations, camera, tree)
+    keep = []
+    for k, e in enumerate(extensions):
+        if not any(_same_fit(e[-1], costs[k], extensions[j][-1], costs[j]) for j in keep):
+            keep.append(k)
+    return [extensions[k] for k in keep]
+
+
 def _released(name: str, result: Result, observations: Observations, camera: Camera, tree: KinematicTree,
-              options: BundleOptions) -> list[tuple[str, Result]]:
+              options: BundleOptions, untested: dict) -> list[tuple[str, Result]]:
     """[(name, Result)]: ``result`` over every frame with the joints it holds rigid fitted again
     through them from its own poses of their parents (:func:`.basins.joint_refit_starts`), the
     cheapest refit after the short adjustment adjusted in full; [] where it holds none or no
@@ -384,7 +409,7 @@ def _released(name: str, result: Result, observations: Observations, camera: Cam
     extension keeps the joint held where the sequence sees it turn: with these refits tracks-mid
     seeds 21 and 29 went from 8.0 and 3.5 (a joint held) to 2.3 and 0.64 times the bound; not
     seed 2, whose joint 2 turns 12 deg in every window and 40 over the sequence, its refit
-    dearer than the fit holding it."""
+    dearer than the fit holding it. Untested against free links, as :func:`_extended_over`'s."""
     held = [i for i in tree.joints if result.joint_reason[i] is not None]
     if not held:
         return []
@@ -398,8 +423,10 @@ def _released(name: str, result: Result, observations: Observations, camera: Cam
     if not starts:
         return []
     cheapest = int(np.argmin(_screen([start for _, start in starts], options)))
-    _run(*starts[cheapest], observations, options, attempts)
-    return [(n, _grow(r, observations, camera, tree, options)) for n, r, _ in attempts if r is not None]
+    fits = {}
+    _run(*starts[cheapest], observations, options, attempts, fits=fits)
+    return [(n, _grow(r, observations, camera, tree, options, fits[id(r)], test=False, fits=untested))
+            for n, r, _ in attempts if r is not None]
 
 
 def _window_fits(part: Observations, camera: Camera, tree: KinematicTree, reference_frame: int,
@@ -432,7 +459,7 @@ def _in_reference(result: Result, ref_frame: int, observations: Observations, ca
     fitted = _adjusted_or_none(moved, observations, camera, tree, options, relabel=False)
     if fitted is None:
         return None
-    adjusted, _ = fitted
+    adjusted = fitted[0]
     d, before = adjusted.diagnostics, result.diagnostics
     _carry_left_out(d, before)
     d["iterations"] += before["iterations"]
@@ -461,39 +488,49 @@ def _window_candidates(attempts, fits: dict) -> list[tuple[str, Result]]:
 
 
 def _same_fit(a: Result, cost_a: float, b: Result, cost_b: float) -> bool:
-    """Two adjustments that ended at the same minimum (a start and its variant that left out a
-    frame often do): the same robust cost and the same angles to 1e-3 rad."""
+    """Two adjustments of the same frames that ended at the same minimum (a start and its
+    variant that left out a frame often do): the same robust cost and the same turns from the
+    first frame to 1e-3 rad (in any reference frame's gauge, about either axis direction)."""
     if abs(cost_a - cost_b) > 1e-6 * max(abs(cost_a), 1.0) or a.angles.shape != b.angles.shape:
         return False
-    return bool(np.allclose(np.nan_to_num(np.abs(a.angles)), np.nan_to_num(np.abs(b.angles)), atol=1e-3))
+    turns_a, turns_b = (np.nan_to_num(np.abs(r.angles - r.angles[:1])) for r in (a, b))
+    return bool(np.allclose(turns_a, turns_b, atol=1e-3))
 
 
-def _extended_over(result: Result, observations: Observations, camera: Camera, tree: KinematicTree,
-                   window: np.ndarray, options: BundleOptions) -> Result | None:
-    """The solution ``result`` on the frames ``window`` (F,) extended a few frames at a time on
-    both sides (:func:`.windows.widened`, the new frames posed against it by
-    :func:`.windows.extended`), each time adjusted over every frame it covers and grown over
-    the tracks it reaches (:func:`_grow`); None where an extension breaks down.
-    diagnostics["iterations"]: the result's and those of the extensions"""
+def _extended_over(fits: list[tuple[str, Result]], observations: Observations, camera: Camera, tree: KinematicTree,
+                   window: np.ndarray, options: BundleOptions, untested: dict) -> list[tuple[str, Result]]:
+    """[(name, Result), ...]: the solutions ``fits`` on the frames ``window`` (F,) extended
+    together a few frames at a time on both sides (:func:`.windows.widened`, the new frames
+    posed against each by :func:`.windows.extended`), each time adjusted over every frame they
+    cover and grown over the tracks they reach (:func:`_grow`); a fit whose extension breaks
+    down is dropped, and so is one that joins another's fit on the way (the same robust cost
+    and angles, :func:`_same_fit`: tracks-mid seeds 1 and 2, two of a window's fits). The
+    Results are not tested against free links (an adjustment per link): their fits go to
+    ``untested`` by the Result's id, for the one taken (:func:`_checked`).
+    diagnostics["iterations"]: the fit's and those of its extension"""
     frames = observations.frames
-    iterations = result.diagnostics["iterations"]
+    live = [(name, result, result.diagnostics["iterations"]) for name, result in fits]
     covered, step = window, extension_step(window)
-    while not covered.all():
+    while live and not covered.all():
         covered = widened(covered, step)
         part = in_frames(observations, frames[covered])
-        # the tracks the new frames bring are triangulated on their poses before the adjustment,
-        # not after it by :func:`_grow` (an adjustment less per step)
-        posed, _, _ = with_new_tracks(extended(result, part, camera), part, camera, tree,
-                                      result.diagnostics["noise_px"], _left_out(result.diagnostics))
-        fitted = _adjusted_or_none(posed, part, camera, tree, options, check=False)
-        if fitted is None:
-            return None
-        # the free-links test only of the fit over every frame (it costs an adjustment per link)
-        adjusted, fit = fitted
-        result = _grow(adjusted, part, camera, tree, options, fit, test=covered.all())
-        iterations += result.diagnostics["iterations"]
-    result.diagnostics["iterations"] = iterations
-    return result
+        adjusted = []  # (name, Result, robust cost, iterations, fit)
+        for name, result, iterations in live:
+            # the tracks the new frames bring are triangulated on their poses before the
+            # adjustment, not after it by :func:`_grow` (an adjustment less per step)
+            posed, _, _ = with_new_tracks(extended(result, part, camera), part, camera, tree,
+                                          result.diagnostics["noise_px"], _left_out(result.diagnostics))
+            fitted = _adjusted_or_none(posed, part, camera, tree, options, check=False)
+            if fitted is not None and not any(_same_fit(fitted[0], fitted[1], r, c) for _, r, c, _, _ in adjusted):
+                adjusted.append((name, *fitted[:2], iterations, fitted[2]))
+        live = []
+        for name, result, _, iterations, fit in adjusted:
+            grown = _grow(result, part, camera, tree, options, fit, test=False,
+                          fits=untested if covered.all() else None)
+            live.append((name, grown, iterations + grown.diagnostics["iterations"]))
+    for _, result, iterations in live:
+        result.diagnostics["iterations"] = iterations
+    return [(name, result) for name, result, _ in live]
 
 
 def _compared_costs(results: list[Result], observations: Observations, camera: Camera,
@@ -574,14 +611,14 @@ def _adjusted_from(init: Result, observations: Observations, camera: Camera, tre
 
 
 def _adjusted_or_none(init: Result, observations: Observations, camera: Camera, tree: KinematicTree,
-                      options: BundleOptions, **how) -> tuple[Result, tuple] | None:
-    """(Result, fit) of :func:`_adjusted_from`, None where the adjustment breaks down (as a
-    start that does, :func:`_run`) or its Result is not ok."""
+                      options: BundleOptions, **how) -> tuple[Result, float, tuple] | None:
+    """(Result, robust cost, fit) of :func:`_adjusted_from`, None where the adjustment breaks
+    down (as a start that does, :func:`_run`) or its Result is not ok."""
     try:
-        result, _, fit = _adjusted_from(init, observations, camera, tree, options, **how)
+        fitted = _adjusted_from(init, observations, camera, tree, options, **how)
     except (ValueError, np.linalg.LinAlgError):
         return None
-    return (result, fit) if result.ok else None
+    return fitted if fitted[0].ok else None
 
 
 def _left_out(d: dict) -> set:
@@ -605,13 +642,15 @@ def _carry_left_out(d: dict, before: dict) -> None:
 
 
 def _grow(result: Result, observations: Observations, camera: Camera, tree: KinematicTree,
-          options: BundleOptions, fit=None, test: bool = True, max_rounds: int = 50) -> Result:
+          options: BundleOptions, fit=None, test: bool = True, fits: dict | None = None,
+          max_rounds: int = 50) -> Result:
     """The adjustment repeated with the tracks two solved frames see and the start left out, and
     so with the frames they reach (:mod:`.grow`), while it gains frames or tracks. Tracks two
     solved frames see that fit no link are reported with the outlier tracks.
     fit: ``result``'s (State, Layout, Observed) where its test against free links is still to
     be made (:func:`_checked`); test: make it, once, of the Result returned where a round ran or
-    ``fit`` is given (else none: the caller adjusts the Result again).
+    ``fit`` is given (else none: the caller adjusts the Result again, or makes it of the fit
+    ``fits`` gets, by the Result's id, where given).
     diagnostics["growth_rounds"]: how many adjustments it took (0: the start held everything)"""
     result.diagnostics["growth_rounds"] = 0
     for round_ in range(1, max_rounds + 1):
@@ -632,6 +671,8 @@ def _grow(result: Result, observations: Observations, camera: Camera, tree: Kine
         result, fit = candidate, candidate_fit
     if test and fit is not None:
         _checked(result, fit)
+    if fits is not None and fit is not None:
+        fits[id(result)] = fit
     d = result.diagnostics
     d["outlier_tracks"] = d["outlier_tracks"] + [t for t in unexplained if t not in d["outlier_tracks"]]
     return result
