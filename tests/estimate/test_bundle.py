@@ -153,6 +153,12 @@ def test_a_joint_that_never_moves_is_reported_undetermined():
     assert np.isnan(result.joint_axis[2]).all()
     assert "not determined" in result.joint_reason[2]
     assert np.isfinite(result.joint_axis[1]).all()
+    # not held where asked (an extension over some frames leaves it to the adjustment over all)
+    wobbly = frozen.copy()
+    wobbly[1:, 2] = rng.normal(scale=0.02, size=len(wobbly) - 1)
+    free, _ = bundle.adjust(replace(still, angles=wobbly), obs, sc.camera, sc.tree, BundleOptions(hold_still=False))
+    assert free.joint_reason[2] is None and np.isfinite(free.joint_axis[2]).all()
+    assert np.nanmax(np.abs(free.angles[:, 2])) < np.radians(5.0)
 
 
 def test_an_angle_no_inlier_observation_holds_is_nan_and_listed():

@@ -95,6 +95,11 @@ def test_joint_that_never_turns_is_undetermined_with_its_reason():
     # held rigid to its parent, the points are still reconstructed
     assert np.isfinite(fit.xyz).all()
     assert np.linalg.norm(fit.xyz - still.points[still.point_links == 2], axis=1).max() < 0.05 * still.points[:, 2].mean()
+    # asked to turn anyway (the caller tests the turn over more frames): an axis, angles near 0
+    turning = fit_sparse_link(still.link_poses()[:, 1], rays[:, link == 2], 0, scene.camera.pixel_scale, 1.0,
+                              always_turn=True)
+    assert turning.reason is None and np.isclose(np.linalg.norm(turning.axis), 1.0)
+    assert np.nanmax(np.abs(turning.angles)) < np.radians(10.0)
 
     # through the bundle adjustment, with a well-tracked parent (link1 has its own motion):
     # here the start's joint fit keeps a small turn, which the adjustment's test of the angles

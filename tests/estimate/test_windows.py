@@ -267,3 +267,20 @@ def test_window_fits_that_join_during_their_extension_are_extended_once():
     # tested against free links only when taken
     assert "free_links_test" not in result.diagnostics and list(untested) == [id(result)]
     assert 0.0 <= bundle._p_value(bundle._checked(result, untested[id(result)])) <= 1.0
+
+
+def test_a_refit_is_solved_where_the_reference_frames_tracks_reach():
+    """link2's tracks seen in frame 0 are seen up to frame 4, its others from frame 3 on: a
+    refit of link2's joint has its angles fitted in frames 0-4 only (the base's and link1's
+    tracks, seen everywhere, do not widen that)."""
+    sc, _, truth = _scene_and_fitted_truth()
+    obs = sc.observations
+    link = sc.tree.link_indices(obs.track_links)[obs.track]
+    on_link2 = np.unique(obs.track[link == 2])
+    early = np.isin(obs.track, on_link2[: len(on_link2) // 2])
+    late = np.isin(obs.track, on_link2[len(on_link2) // 2:])
+    keep = ~((early & (obs.frame > 4)) | (late & (obs.frame < 3)))
+    part = Observations(obs.frame[keep], obs.track[keep], obs.uv[keep], obs.track_ids, obs.track_links)
+    refit = replace(truth, diagnostics={"refitted_links": [2]})
+    np.testing.assert_array_equal(bundle._reached_from_reference(refit, part), np.arange(8) <= 4)
+    np.testing.assert_array_equal(bundle._reached_from_reference(replace(truth, diagnostics={}), part), True)

@@ -99,7 +99,8 @@ def _scored(groups: list[list[Result]], score) -> list[float]:
 SAME_ANSWER_RAD = 1e-3
 
 
-def joint_refit_starts(starts, answers: list[tuple[str, Result]], links: list[int] | None = None) -> list[Result]:
+def joint_refit_starts(starts, answers: list[tuple[str, Result]], links: list[int] | None = None,
+                       always_turn: bool = False) -> list[Result]:
     """Starts from finished fits with the links fitted through their joints fitted again, from
     the fits' own poses of their parents.
 
@@ -115,9 +116,11 @@ def joint_refit_starts(starts, answers: list[tuple[str, Result]], links: list[in
 
     starts: :class:`.initialize.MirrorStarts` or :class:`.initialize.SequenceRays` of the
     sequence; answers: (name, adjusted Result) each; links: the links to refit in place of the
-    sparse ones
+    sparse ones; always_turn: their joints fitted turning, the turn not tested (as
+    :func:`.initialize.fit_through_joints` takes it)
     returns: the closed-form starts (Result each, "failed" with the reason where a refit
-    triangulated nothing), the first answer's first; method "joint refit of <link> (<name><label>)"
+    triangulated nothing), the first answer's first; method "joint refit of <link> (<name><label>)";
+    diagnostics["refitted_links"]: the links fitted again
     """
     from .initialize import MIN_OWN_TRACKS, fit_through_joints
 
@@ -152,9 +155,9 @@ def joint_refit_starts(starts, answers: list[tuple[str, Result]], links: list[in
             outcomes = [outcome for adjust in REFIT_MODES for outcome in fit_through_joints(
                 tree, known, reasons, rot, trans, refit_angles, np.where(known[:, None], answer.joint_axis, np.nan),
                 np.where(known[:, None], answer.joint_point, np.nan), xyz, solved, starts.ref, starts.fit_rays,
-                track_link, starts.pixel_scale, starts.noise, adjust, fits)]
+                track_link, starts.pixel_scale, starts.noise, adjust, fits, always_turn)]
             out += [_refit_result(starts, f"joint refit of {tree.names[i]} ({name}"
-                                          f"{label})", solved, track_link, outcome)
+                                          f"{label})", solved, track_link, outcome, np.nonzero(~known)[0])
                     for *outcome, label in outcomes]
     return out
 
@@ -165,13 +168,14 @@ def joint_refit_starts(starts, answers: list[tuple[str, Result]], links: list[in
 REFIT_MODES = (False, True)
 
 
-def _refit_result(starts, name, solved, track_link, outcome) -> Result:
+def _refit_result(starts, name, solved, track_link, outcome, refitted) -> Result:
     """One outcome of :func:`.initialize.fit_through_joints` as a start (a Result at median
-    depth 1)."""
+    depth 1), the links ``refitted`` through their joints in its diagnostics."""
     from .initialize import fitted_start
 
     return fitted_start(starts.tree, int(starts.frames[starts.ref]), starts.frames, solved, starts.track_ids,
-                        track_link, *outcome, {"method": name, "per_link_noise_px": starts.noise})
+                        track_link, *outcome, {"method": name, "per_link_noise_px": starts.noise,
+                                               "refitted_links": [int(link) for link in refitted]})
 
 
 def distinct_answers(answers: list[tuple[str, Result]], most: int) -> list[tuple[str, Result]]:

@@ -100,7 +100,10 @@ class BundleOptions:
     reversal of the fit taken too (:func:`.basins.reversal_choices`; off in the window a
     sequence of short tracks starts from, where on 6-10 frames the reversal can fit better and
     be wrong: tracks-mid seed 4, robust cost 161.7 against 202.3, both accepted by the test
-    against free links, RMSE 6.0 against 1.3 times the bound on the window)."""
+    against free links, RMSE 6.0 against 1.3 times the bound on the window). hold_still: hold
+    rigid the joints whose angles the adjustment finds within the noise of 0 (:func:`_still_joints`;
+    off in the steps of an extension over part of a sequence, which can show too little of a
+    joint's turn: the adjustment over every frame decides)."""
 
     max_iterations: int = 50
     robust: bool = True
@@ -113,6 +116,7 @@ class BundleOptions:
     keyframes: int | None = 20
     windows: bool = True
     reversal: bool = True
+    hold_still: bool = True
 
 
 def _state_from(result: Result, frames: np.ndarray, track_ids, tree: KinematicTree) -> tuple[State, np.ndarray, np.ndarray]:
@@ -402,31 +406,72 @@ def _distinct(extensions: list[tuple], observations: Observations, camera: Camer
 
 def _released(name: str, result: Result, observations: Observations, camera: Camera, tree: KinematicTree,
               options: BundleOptions, untested: dict) -> list[tuple[str, Result]]:
-    """[(name, Result)]: ``result`` over every frame with the joints it holds rigid fitted again
-    through them from its own poses of their parents (:func:`.basins.joint_refit_starts`), the
-    cheapest refit after the short adjustment adjusted in full; [] where it holds none or no
-    refit can be adjusted. A window's few frames can show too little of a joint's turn, and the
-    extension keeps the joint held where the sequence sees it turn: with these refits tracks-mid
-    seeds 21 and 29 went from 8.0 and 3.5 (a joint held) to 2.3 and 0.64 times the bound; not
-    seed 2, whose joint 2 turns 12 deg in every window and 40 over the sequence, its refit
-    dearer than the fit holding it. Untested against free links, as :func:`_extended_over`'s."""
+    """[(name, Result)]: ``result`` over every frame with the joints it holds rigid fitted again,
+    turning, through them from its own poses of their parents (:func:`.basins.joint_refit_starts`),
+    the cheapest refit after the short adjustment adjusted in full where its angles are fitted
+    and extended from there; [] where it holds none or no refit can be adjusted. A window's few
+    frames can show too little of a joint's turn, and the extension keeps the joint held where
+    the sequence sees it turn: with these refits tracks-mid seeds 21 and 29 went from 8.0 and
+    3.5 (a joint held) to 2.3 and 0.64 times the bound. Fitted turning and held only by the
+    adjustment over every frame, seeds 2 and 26 (joint 2 turning 12 deg in every window and 40
+    over the sequence) are no longer held; tested as they were (the turn over the refit's
+    frames), their refits held the joint again. Untested against free links, as
+    :func:`_extended_over`'s."""
     held = [i for i in tree.joints if result.joint_reason[i] is not None]
     if not held:
         return []
     noise = result.diagnostics.get("per_link_noise_px", np.nan)
     rays = SequenceRays.of(observations, camera, tree, result.reference_frame,
                            noise if np.isfinite(noise) else result.diagnostics["noise_px"])
-    attempts = []
-    starts = [_usable_start(refit.diagnostics["method"], refit, observations, camera, tree, attempts, common_px=noise)
-              for refit in joint_refit_starts(rays, [(name, result)], held) if refit.ok]
-    starts = [start for start in starts if start is not None]
-    if not starts:
-        return []
-    cheapest = int(np.argmin(_screen([start for _, start in starts], options)))
-    fits = {}
-    _run(*starts[cheapest], observations, options, attempts, fits=fits)
-    return [(n, _grow(r, observations, camera, tree, options, fits[id(r)], test=False, fits=untested))
-            for n, r, _ in attempts if r is not None]
+    # The joints are fitted turning: whether they turn is for the adjustment over every frame
+    # to tell. A refit has angles where the tracks of the reference frame reach
+    # (:func:`.sparse_links.fit_sparse_link`), with short tracks not every frame: it is
+    # adjusted there and extended from there (tracks-mid seed 2: adjusted over every frame,
+    # link2's angles filled in past frame 9, it took 81 of its observations for outliers).
+    groups = {}  # frames reached: (observations there, [(name, _Start)])
+    for refit in joint_refit_starts(rays, [(name, result)], held, always_turn=True):
+        if not refit.ok:
+            continue
+        known = _reached_from_reference(refit, observations)
+        part = observations if known.all() else in_frames(observations, refit.frames[known])
+        start = _usable_start(refit.diagnostics["method"], interpolated(refit, refit.frames[known]), part, camera,
+                              tree, [], common_px=noise)
+        if start is not None:
+            groups.setdefault(tuple(refit.frames[known]), (part, []))[1].append(start)
+    out = []
+    for known, (part, starts) in groups.items():
+        attempts, fits = [], {}
+        cheapest = int(np.argmin(_screen([start for _, start in starts], options)))
+        _run(*starts[cheapest], part, options if part is observations else replace(options, hold_still=False),
+             attempts, fits=fits)
+        adjusted = [(n, r) for n, r, _ in attempts if r is not None]
+        window = np.isin(observations.frames, known)
+        if window.all():
+            out += [(n, _grow(r, observations, camera, tree, options, fits[id(r)], test=False, fits=untested))
+                    for n, r in adjusted]
+        else:
+            out += _extended_over(adjusted, observations, camera, tree, window, options, untested)
+    return out
+
+
+def _reached_from_reference(refit: Result, observations: Observations) -> np.ndarray:
+    """(F,) bool: the frames of ``refit`` where each link it fitted through its joint
+    (diagnostics["refitted_links"]) has a point whose track is seen in the reference frame too:
+    its angles are fitted there only, and filled in elsewhere."""
+    frames = refit.frames
+    rows = np.searchsorted(frames, observations.frame)
+    inside = (rows < len(frames)) & (frames[np.minimum(rows, len(frames) - 1)] == observations.frame)
+    seen = np.zeros((len(frames), len(observations.track_ids)), bool)
+    seen[rows[inside], observations.track[inside]] = True
+    index = {t: k for k, t in enumerate(observations.track_ids)}
+    link_of = np.full(len(observations.track_ids), -1)
+    link_of[[index[t] for t in refit.point_tracks]] = refit.point_links
+    ref = int(np.searchsorted(frames, refit.reference_frame))
+    known = np.ones(len(frames), bool)
+    for link in refit.diagnostics.get("refitted_links", []):
+        known &= seen[:, (link_of == link) & seen[ref]].any(axis=1)
+    known[ref] = True
+    return known
 
 
 def _window_fits(part: Observations, camera: Camera, tree: KinematicTree, reference_frame: int,
@@ -514,18 +559,21 @@ def _extended_over(fits: list[tuple[str, Result]], observations: Observations, c
     while live and not covered.all():
         covered = widened(covered, step)
         part = in_frames(observations, frames[covered])
+        # a joint that turns too little in the frames covered so far is held only where the
+        # sequence shows it (tracks-mid seed 2: joint 2 turns 12 deg in every window, 40 over all)
+        step_options = options if covered.all() else replace(options, hold_still=False)
         adjusted = []  # (name, Result, robust cost, iterations, fit)
         for name, result, iterations in live:
             # the tracks the new frames bring are triangulated on their poses before the
             # adjustment, not after it by :func:`_grow` (an adjustment less per step)
             posed, _, _ = with_new_tracks(extended(result, part, camera), part, camera, tree,
                                           result.diagnostics["noise_px"], _left_out(result.diagnostics))
-            fitted = _adjusted_or_none(posed, part, camera, tree, options, check=False)
+            fitted = _adjusted_or_none(posed, part, camera, tree, step_options, check=False)
             if fitted is not None and not any(_same_fit(fitted[0], fitted[1], r, c) for _, r, c, _, _ in adjusted):
                 adjusted.append((name, *fitted[:2], iterations, fitted[2]))
         live = []
         for name, result, _, iterations, fit in adjusted:
-            grown = _grow(result, part, camera, tree, options, fit, test=False,
+            grown = _grow(result, part, camera, tree, step_options, fit, test=False,
                           fits=untested if covered.all() else None)
             live.append((name, grown, iterations + grown.diagnostics["iterations"]))
     for _, result, iterations in live:
@@ -1032,7 +1080,7 @@ def _adjust(start: _Start, observations: Observations, options: BundleOptions, a
         sigma2 = float(np.sum(r**2) / dof)
         cov_struct, cov_frame = final.covariance(state)
         still, why = _still_joints(state, layout, cov_frame, sigma2)
-        if not still.any():
+        if not still.any() or not options.hold_still:
             break
         # held rigid to its parent and adjusted again: an axis fitted to the noise is no axis
         for i in np.nonzero(still)[0]:

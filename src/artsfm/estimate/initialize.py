@@ -506,7 +506,7 @@ def fitted_start(tree, ref_frame: int, frames, solved, track_ids, track_link, ro
 
 
 def fit_through_joints(tree, known, reasons, rot, trans, angles, axes, points, xyz, solved, ref, rays, track_link,
-                        pixel_scale, noise, adjust: bool, fits: dict) -> list[tuple]:
+                        pixel_scale, noise, adjust: bool, fits: dict, always_turn: bool = False) -> list[tuple]:
     """Step 6: every link not ``known`` from its parent's poses, parents first.
 
     The joint fits of :func:`.sparse_links.fit_sparse_link` hold the parent's poses fixed,
@@ -515,7 +515,8 @@ def fit_through_joints(tree, known, reasons, rot, trans, angles, axes, points, x
     with everything fitted so far (a short robust articulated adjustment, the parent's poses
     free), and the ``JOINT_BEAM`` partial solutions of lowest cost are carried on to the next
     link (a beam search): the tracks of the links below, and in the end the full adjustment's
-    ranking of its starts, decide among them.
+    ranking of its starts, decide among them. always_turn: every joint fitted turning, its turn
+    not tested (:func:`.sparse_links.fit_sparse_link`; for a caller that tests it over more frames).
     returns: the outcomes, lowest cost first, each (rot, trans, angles, axes, points, xyz, ok,
     reasons, label)
     """
@@ -546,9 +547,10 @@ def fit_through_joints(tree, known, reasons, rot, trans, angles, axes, points, x
         for st, hp, fj, rs, base_cost, label in beam:
             parent_poses = st.cam_from_ref_link(tree)[:, p]
             parent_poses[~solved] = np.nan
-            key = (i, parent_poses.tobytes())
+            key = (i, parent_poses.tobytes(), always_turn)
             if key not in fits:
-                fits[key] = fit_sparse_link(parent_poses, rays[:, on_link], ref, pixel_scale, noise)
+                fits[key] = fit_sparse_link(parent_poses, rays[:, on_link], ref, pixel_scale, noise,
+                                            always_turn=always_turn)
             fit = fits[key]
             rs = rs[:i] + [fit.reason] + rs[i + 1:]
             if fit.reason is not None:  # held rigid to its parent: angle 0, axis NaN
@@ -592,7 +594,7 @@ def fit_through_joints(tree, known, reasons, rot, trans, angles, axes, points, x
                 else:
                     adjusted, cost = trial, base_cost + candidate.cost
                 grown.append((adjusted, with_points, fj, rs, cost, label + (f", {tree.names[i]} joint fit {k + 1}" if k else "")))
-            if adjust and 2.0 * (rigid_cost - min(entry[4] for entry in grown[-k - 1:])) < threshold:
+            if adjust and not always_turn and 2.0 * (rigid_cost - min(entry[4] for entry in grown[-k - 1:])) < threshold:
                 # (Problem.cost is half the sum of the losses)
                 del grown[-k - 1:]
                 reason = (f"the joint does not turn as far as its tracks can tell: held rigid to its parent the link "

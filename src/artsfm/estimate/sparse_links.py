@@ -321,13 +321,14 @@ def turn_threshold(n_angles: int, noise_px: float) -> float:
 
 
 def fit_sparse_link(parent_poses, rays, ref: int, pixel_scale: float, noise_px: float,
-                    n_axes: int = N_AXES, n_refined: int = N_REFINED) -> SparseLinkFit:
+                    n_axes: int = N_AXES, n_refined: int = N_REFINED, always_turn: bool = False) -> SparseLinkFit:
     """The joint, angles and points of a child link from its parent's poses (module docstring).
 
     parent_poses: (F, 4, 4) cam_from_ref of the parent (NaN rows where unknown; identity at
     ``ref``); rays: (F, K, 3) normalized rays of the child's tracks, NaN where unobserved;
     pixel_scale: pixels per normalized unit; noise_px: per-coordinate image noise (the loss
-    scale and the significance test of the turn)
+    scale and the significance test of the turn); always_turn: the turning fit even where the
+    turn is not significant (for a caller that tests it over more frames)
     """
     n_frames, n_tracks = rays.shape[:2]
     nan3 = np.full(3, np.nan)
@@ -414,7 +415,7 @@ def fit_sparse_link(parent_poses, rays, ref: int, pixel_scale: float, noise_px: 
     # (rigid - joint) / sigma^2 is chi-square with the joint's extra parameters under no turn
     threshold = turn_threshold(int(seen.any(axis=1).sum()) - 1, noise_px)
     rigid_points = np.where(usable[:, None], rigid_xyz, np.nan)
-    if not np.isfinite(cost) or rigid_cost - cost < threshold:
+    if not np.isfinite(cost) or (rigid_cost - cost < threshold and not always_turn):
         return undetermined(
             f"the joint does not turn as far as its tracks can tell: held rigid to its parent the link fits them "
             f"within the noise ({max(rigid_cost - cost, 0.0):.1f} px^2 more than turning; a turn shows above "
