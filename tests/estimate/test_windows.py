@@ -284,3 +284,13 @@ def test_a_refit_is_solved_where_the_reference_frames_tracks_reach():
     refit = replace(truth, diagnostics={"refitted_links": [2]})
     np.testing.assert_array_equal(bundle._reached_from_reference(refit, part), np.arange(8) <= 4)
     np.testing.assert_array_equal(bundle._reached_from_reference(replace(truth, diagnostics={}), part), True)
+
+
+def test_fits_from_windows_are_compared_at_the_median_of_their_own_noise():
+    """Not at a window's per-link noise (0.097 px on tracks-mid seed 88, at 1 px of noise):
+    the median of the adjustments' noise, else of the per-link fits', else 1 px."""
+    _, _, truth = _scene_and_fitted_truth()
+    fits = [replace(truth, diagnostics={"noise_px": n, "per_link_noise_px": 0.097}) for n in (1.0, 1.2, 5.0)]
+    assert bundle._common_noise(fits) == 1.2
+    assert bundle._common_noise([replace(truth, diagnostics={"per_link_noise_px": n}) for n in (0.5, 0.7)]) == 0.6
+    assert bundle._common_noise([replace(truth, diagnostics={})]) == 1.0

@@ -361,7 +361,7 @@ def _from_window(observations: Observations, camera: Camera, tree: KinematicTree
         return None
     results = [r for *_, r in extensions]
     costs = _compared_costs(results, observations, camera, tree) if len(results) > 1 else [0.0]
-    for k in np.argsort(np.add(costs, _turn_charges(results)), kind="stable"):
+    for k in np.argsort(np.add(costs, _turn_charges(results, _common_noise(results))), kind="stable"):
         name, window, starts, result = extensions[k]
         moved = _in_reference(result, ref_frame, observations, camera, tree, inner)
         if moved is not None:
@@ -584,8 +584,8 @@ def _extended_over(fits: list[tuple[str, Result]], observations: Observations, c
 def _compared_costs(results: list[Result], observations: Observations, camera: Camera,
                     tree: KinematicTree) -> list[float]:
     """The robust cost of each of ``results`` over the same observations: those of every track
-    any of them has a point for, in the frames every one solved, at one noise scale (the
-    per-link fits', else the first one's noise).
+    any of them has a point for, in the frames every one solved, at one noise scale
+    (:func:`_common_noise`).
 
     A fit is charged for the tracks it left out too, at their robust triangulation on its
     motion of the link the first fit that kept them puts them on (as a link's tracks fit a
@@ -611,8 +611,7 @@ def _compared_costs(results: list[Result], observations: Observations, camera: C
     rows = kept[observations.track] & np.isin(observations.frame, frames)
     common = Observations(observations.frame[rows], observations.track[rows], observations.uv[rows],
                           observations.track_ids, observations.track_links)
-    per_link = [n for n in (r.diagnostics.get("per_link_noise_px", np.nan) for r in results) if np.isfinite(n)]
-    noise = per_link[0] if per_link else results[0].diagnostics["noise_px"]
+    noise = _common_noise(results)
     threshold_px = robust.CHI_2DOF_999 * noise
     at_threshold = float(robust.cauchy(np.array([threshold_px**2]), noise)[0][0])
     seen = np.bincount(common.track, minlength=len(observations.track_ids))
@@ -635,6 +634,21 @@ def _compared_costs(results: list[Result], observations: Observations, camera: C
         start = _prepare(result, common, camera, tree, _labels(result, common, tree), common_px=noise)
         costs.append(_robust_cost(start, start.state, start.observed, threshold_px) + lost * at_threshold)
     return costs
+
+
+def _common_noise(results: list[Result]) -> float:
+    """One noise scale (px) for fits over the same frames: the median of their adjustments'
+    (diagnostics["noise_px"]; where none has one, of their per-link fits'). Not the per-link
+    fits' of the windows they came from: on a window's few tracks those can be far too small
+    (tracks-mid seed 88: 0.097 px at 1 px of noise, every residual far out on the loss, and a
+    fit at 27 times the bound the cheapest)."""
+    return _median_noise(results, "noise_px") or _median_noise(results, "per_link_noise_px") or 1.0
+
+
+def _median_noise(results: list[Result], key: str) -> float | None:
+    """The median of the finite diagnostics[key] of ``results``, None where none has one."""
+    noises = [n for n in (r.diagnostics.get(key, np.nan) for r in results) if np.isfinite(n)]
+    return float(np.median(noises)) if noises else None
 
 
 # The diagnostics of the starts: a solve from a first solution's (keyframes, window) reports its.
@@ -806,17 +820,17 @@ def _accepted(attempts, fits: dict) -> tuple[str, Result]:
     return name, result
 
 
-def _turn_charges(results: list[Result]) -> list[float]:
+def _turn_charges(results: list[Result], noise: float | None = None) -> list[float]:
     """Each of ``results``' turning joints times the turn threshold (:func:`.sparse_links.turn_threshold`,
-    over the frames) at one noise for all, the median of their per-link noises: a joint held
+    over the frames) at one noise for all, ``noise`` where given (that of the costs they are
+    added to), else the median of their per-link noises: a joint held
     rigid fits the noise with 4 + one angle per frame fewer (sparse3 seed 2 with joint 2 never
     turning: a fit turning it 10-19 deg cost 706.7, 28 below the one holding it, less than the
     threshold's 50). One noise, as the costs are at one (the paper's start is compared at the
     closed-form starts', not at its own two-view noise: charged at its own 0.64 px against
     their 0.96, it won static-base seed 48 at 7.7 times the bound)."""
-    noises = [r.diagnostics.get("per_link_noise_px", np.nan) for r in results]
-    noises = [n for n in noises if np.isfinite(n)]
-    noise = float(np.median(noises)) if noises else 1.0
+    if noise is None:
+        noise = _median_noise(results, "per_link_noise_px") or 1.0
     return [sum(reason is None for reason in r.joint_reason[1:]) * turn_threshold(max(len(r.frames) - 1, 0), noise)
             for r in results]
 
