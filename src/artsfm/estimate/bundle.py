@@ -542,9 +542,10 @@ def _same_fit(a: Result, cost_a: float, b: Result, cost_b: float) -> bool:
     return bool(np.allclose(turns_a, turns_b, atol=1e-3))
 
 
-def _extended_over(fits: list[tuple[str, Result]], observations: Observations, camera: Camera, tree: KinematicTree,
-                   window: np.ndarray, options: BundleOptions, untested: dict) -> list[tuple[str, Result]]:
-    """[(name, Result), ...]: the solutions ``fits`` on the frames ``window`` (F,) extended
+def _extended_over(solutions: list[tuple[str, Result]], observations: Observations, camera: Camera,
+                   tree: KinematicTree, window: np.ndarray, options: BundleOptions,
+                   untested: dict) -> list[tuple[str, Result]]:
+    """[(name, Result), ...]: the ``solutions`` on the frames ``window`` (F,) extended
     together a few frames at a time on both sides (:func:`.windows.widened`, the new frames
     posed against each by :func:`.windows.extended`), each time adjusted over every frame they
     cover and grown over the tracks they reach (:func:`_grow`); a fit whose extension breaks
@@ -554,7 +555,7 @@ def _extended_over(fits: list[tuple[str, Result]], observations: Observations, c
     ``untested`` by the Result's id, for the one taken (:func:`_checked`).
     diagnostics["iterations"]: the fit's and those of its extension"""
     frames = observations.frames
-    live = [(name, result, result.diagnostics["iterations"]) for name, result in fits]
+    live = [(name, result, result.diagnostics["iterations"]) for name, result in solutions]
     covered, step = window, extension_step(window)
     while live and not covered.all():
         covered = widened(covered, step)
