@@ -458,11 +458,8 @@ def _reached_from_reference(refit: Result, observations: Observations) -> np.nda
     """(F,) bool: the frames of ``refit`` where each link it fitted through its joint
     (diagnostics["refitted_links"]) has a point whose track is seen in the reference frame too:
     its angles are fitted there only, and filled in elsewhere."""
-    frames = refit.frames
-    rows = np.searchsorted(frames, observations.frame)
-    inside = (rows < len(frames)) & (frames[np.minimum(rows, len(frames) - 1)] == observations.frame)
-    seen = np.zeros((len(frames), len(observations.track_ids)), bool)
-    seen[rows[inside], observations.track[inside]] = True
+    frames, uv = observations.dense()  # the refit's frames: it is of the same observations
+    seen = np.isfinite(uv[..., 0])
     index = {t: k for k, t in enumerate(observations.track_ids)}
     link_of = np.full(len(observations.track_ids), -1)
     link_of[[index[t] for t in refit.point_tracks]] = refit.point_links
