@@ -7,6 +7,7 @@ noisy ones agree with the predicted standard deviations.
 
 from __future__ import annotations
 
+import re
 from dataclasses import replace
 
 import numpy as np
@@ -206,6 +207,26 @@ def test_an_opencv_assertion_in_pnp_is_a_failed_start_not_an_exception(clean, mo
     ids, uv = frame_observations(clean.observations, 3)
     pose = track_pose(clean.truth, ids, uv, clean.camera)
     assert pose.status == "failed" and "PnP found no consistent pose" in pose.message
+
+
+def test_points_on_their_joint_axis_leave_its_angle_undetermined(clean):
+    """A link whose points all lie on its joint's axis looks the same at every angle: the
+    frame fails with the reason (J^T J singular to rounding; its smallest eigenvalue can come out
+    negative, and the condition number then reads infinite, not an overflow)."""
+    truth = clean.truth
+    leaf = 3
+    on_leaf = truth.point_links == leaf
+    along = np.linspace(-0.5, 0.5, int(on_leaf.sum()))[:, None]
+    points = truth.points.copy()
+    points[on_leaf] = truth.joint_point[leaf] + along * truth.joint_axis[leaf]
+    model = replace(truth, points=points)
+    k = 2
+    poses = model.link_poses()[k, model.point_links]  # (P, 4, 4) cam_from_ref of each point's link
+    cam = np.einsum("pij,pj->pi", poses[:, :3, :3], points) + poses[:, :3, 3]
+    pose = track_pose(model, model.point_tracks, clean.camera.project(cam), clean.camera)
+    assert pose.status == "failed"
+    assert re.search(r"do not determine the pose \(degenerate configuration: condition number of J\^T J "
+                     r"(infinite|\d\.\de\+\d+)\)", pose.message)
 
 
 def test_unknown_and_duplicate_tracks(clean):

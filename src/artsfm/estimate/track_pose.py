@@ -716,8 +716,10 @@ def _result(structure, camera, data, unknown, pose, determined, inlier, outlier,
     h = j.T @ j
     eig = np.linalg.eigvalsh(h)
     if not np.isfinite(sigma) or eig[0] <= COVARIANCE_RCOND * eig[-1]:
+        # an exactly singular J^T J has a rounding-size or negative smallest eigenvalue
+        condition = f"{eig[-1] / eig[0]:.1e}" if eig[0] > eig[-1] / 1e300 else "infinite"
         return _failed(structure, "the observations do not determine the pose (degenerate configuration: "
-                                  f"condition number of J^T J {eig[-1] / max(eig[0], 1e-300):.1e})", **extra)
+                                  f"condition number of J^T J {condition})", **extra)
     cov_free = sigma ** 2 * np.linalg.inv(h)
     slots = np.concatenate([np.arange(6), 6 + np.nonzero(free[1:])[0]])
     covariance = np.full((5 + n_links, 5 + n_links), np.nan)
