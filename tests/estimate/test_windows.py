@@ -116,6 +116,59 @@ def test_short_tracks_are_solved_through_a_window():
     assert evaluate(result, sc.truth).angle_rmse_deg < 2.0 * bound.angle_rmse_deg
 
 
+def _with_short_tracks(seed=0):
+    """A scene of short tracks with some seen in fewer than MIN_TRACK_FRAMES frames."""
+    sc = simulate_scene(SceneConfig(n_links=3, points_per_link=12, track_lifetime=0.3, noise_px=1.0), seed)
+    seen = np.bincount(sc.observations.track, minlength=len(sc.observations.track_ids))
+    short = {sc.observations.track_ids[t] for t in np.nonzero((seen > 0) & (seen < bundle.MIN_TRACK_FRAMES))[0]}
+    assert short
+    return sc, short
+
+
+def test_a_search_without_the_short_tracks_is_taken_where_it_costs_less(monkeypatch):
+    """The windows' search is made again without the tracks seen in fewer than 3 frames; its fit
+    is taken where it costs less over every track, with the short tracks listed, else the first."""
+    sc, short = _with_short_tracks()
+    first = replace(sc.truth, diagnostics={"noise_px": 1.0})
+    other = replace(sc.truth, diagnostics={"noise_px": 1.0})
+    searched = []
+
+    def from_window(observations, *args):
+        searched.append(observations)
+        return other
+
+    monkeypatch.setattr(bundle, "_from_window", from_window)
+    for costs, taken in (([500.0, 480.0], other), ([480.0, 500.0], first)):
+        monkeypatch.setattr(bundle, "_compared_costs", lambda results, *args, c=costs: list(c))
+        out = bundle._or_without_short_tracks(first, sc.observations, sc.camera, sc.tree, None, bundle.BundleOptions())
+        assert out is taken
+    assert set(other.diagnostics["short_tracks"]) == short and "short_tracks" not in first.diagnostics
+    kept = searched[0]
+    seen_ids = {kept.track_ids[t] for t in np.unique(kept.track)}
+    assert not seen_ids & short
+    assert len(kept.frame) == len(sc.observations.frame) - sum(
+        int(np.sum(sc.observations.track == sc.observations.track_ids.index(t))) for t in short)
+
+
+def test_a_search_without_the_short_tracks_that_solves_fewer_frames_is_not_taken(monkeypatch):
+    sc, _ = _with_short_tracks()
+    fewer = interpolated(sc.truth, sc.truth.frames[:-1])
+    monkeypatch.setattr(bundle, "_from_window", lambda *args: fewer)
+    monkeypatch.setattr(bundle, "_compared_costs", lambda *args: [1e9, 0.0])
+    out = bundle._or_without_short_tracks(sc.truth, sc.observations, sc.camera, sc.tree, None, bundle.BundleOptions())
+    assert out is sc.truth
+    monkeypatch.setattr(bundle, "_from_window", lambda *args: None)
+    assert bundle._or_without_short_tracks(sc.truth, sc.observations, sc.camera, sc.tree, None,
+                                           bundle.BundleOptions()) is sc.truth
+
+
+def test_without_short_tracks_there_is_no_second_search(monkeypatch):
+    sc = simulate_scene(SceneConfig(n_links=3, n_frames=10), 0)
+    monkeypatch.setattr(bundle, "_from_window", lambda *args: (_ for _ in ()).throw(AssertionError("searched")))
+    assert bundle._or_without_short_tracks(sc.truth, sc.observations, sc.camera, sc.tree, None,
+                                           bundle.BundleOptions()) is sc.truth
+
+
 def _without_track(result, k):
     keep = np.arange(len(result.point_tracks)) != k
     return replace(result, point_tracks=tuple(t for t, m in zip(result.point_tracks, keep) if m),

@@ -31,7 +31,9 @@ keyframes first (:mod:`.keyframes`); their solution, carried to every frame, is 
 frames (steps 2-5 without scoring the tracks again), then grown (step 6). The starts' cost then
 no longer grows with the sequence; the adjustment over all frames does, linearly. A sequence of
 tracks short against it goes through all of this on a window about as long as a track first,
-and is extended from there a few frames at a time (:mod:`.windows`).
+and is extended from there a few frames at a time (:mod:`.windows`); that search is made again
+without the tracks seen in fewer than 3 frames, and the fit that costs less over every track
+is kept (:func:`_or_without_short_tracks`).
 """
 
 from __future__ import annotations
@@ -152,6 +154,7 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
         windows = start_windows(observations, observations.frames[0] if reference_frame is None else reference_frame)
         result = _from_window(observations, camera, tree, reference_frame, windows, options) if windows else None
         if result is not None:
+            result = _or_without_short_tracks(result, observations, camera, tree, reference_frame, options)
             result.diagnostics["runtime_s"] = time.perf_counter() - clock
             return result
         options = replace(options, windows=False)  # long tracks, or the window failed: every frame from the start
@@ -170,6 +173,47 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
     result.diagnostics.update(_starts_report(name, attempts))
     result.diagnostics["runtime_s"] = time.perf_counter() - clock
     return result
+
+
+# Tracks seen in fewer frames than this are the short tracks of :func:`_or_without_short_tracks`.
+MIN_TRACK_FRAMES = 3
+
+
+def _or_without_short_tracks(result: Result, observations: Observations, camera: Camera, tree: KinematicTree,
+                             reference_frame: int | None, options: BundleOptions) -> Result:
+    """``result``, the solution from windows (:func:`_from_window`), or that of the same search
+    without the tracks seen in fewer than MIN_TRACK_FRAMES frames where it solves as many frames
+    and costs less over every track (:func:`_compared_costs`, the turning joints charged as
+    :func:`_from_window` charges them); its diagnostics["short_tracks"] then lists them.
+
+    A short track's depth hangs on the parallax of one pair of views: a window's adjustment
+    can put its point at the camera, where its observations pin the motion (tracks-mid seed
+    82: a track of 2 frames at depth 3e-4, axis std 0.05 deg against 7 deg of error), and the
+    search from the windows is thrown into another basin by a few such tracks. They hold
+    little (the 8 of seed 82's 72 tracks seen in 2 frames: the bound 3.82 -> 3.89 deg without
+    them), but neither search is the better one everywhere: of tracks-mid seeds 0-29, without
+    them seeds 0 and 8 went from 7.4 and 7.8 times the bound to 1.2 and 0.9, and seed 21 from
+    1.0 to 20.6. The costs over every track chose the better of the two on all six seeds
+    that differed most (0, 2, 6, 8, 11, 21)."""
+    seen = np.bincount(observations.track, minlength=len(observations.track_ids))
+    keep = seen[observations.track] >= MIN_TRACK_FRAMES
+    if keep.all() or len(observations.frames) < MIN_TRACK_FRAMES:
+        return result
+    kept = Observations(observations.frame[keep], observations.track[keep], observations.uv[keep],
+                        observations.track_ids, observations.track_links)
+    ref_frame = observations.frames[0] if reference_frame is None else reference_frame
+    windows = start_windows(kept, ref_frame)
+    other = _from_window(kept, camera, tree, reference_frame, windows, options) if windows else None
+    if other is None or len(other.frames) < len(result.frames):
+        return result
+    if len(other.frames) == len(result.frames):
+        pair = [result, other]
+        costs = np.add(_compared_costs(pair, observations, camera, tree), _turn_charges(pair, _common_noise(pair)))
+        if costs[1] >= costs[0]:
+            return result
+    short = np.nonzero((seen > 0) & (seen < MIN_TRACK_FRAMES))[0]
+    other.diagnostics["short_tracks"] = [observations.track_ids[t] for t in short]
+    return other
 
 
 def _adjusted_starts(observations: Observations, camera: Camera, tree: KinematicTree, reference_frame: int | None,
