@@ -38,6 +38,11 @@ class Observations:
         """Indices of the tracks labelled with ``link``, (k,)."""
         return np.array([i for i, l in enumerate(self.track_links) if l == link], dtype=np.int64)
 
+    def subset(self, keep) -> "Observations":
+        """The observation rows ``keep`` (n,) bool (or indices); every track kept (those without
+        rows are not seen)."""
+        return Observations(self.frame[keep], self.track[keep], self.uv[keep], self.track_ids, self.track_links)
+
     def dense(self) -> tuple[np.ndarray, np.ndarray]:
         """Frames (F,) and pixel positions (F, P, 2) with NaN where a track is not observed."""
         frames = self.frames

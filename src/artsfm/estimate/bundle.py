@@ -199,8 +199,7 @@ def _or_without_short_tracks(result: Result, observations: Observations, camera:
     keep = seen[observations.track] >= MIN_TRACK_FRAMES
     if keep.all() or len(observations.frames) < MIN_TRACK_FRAMES:
         return result
-    kept = Observations(observations.frame[keep], observations.track[keep], observations.uv[keep],
-                        observations.track_ids, observations.track_links)
+    kept = observations.subset(keep)
     ref_frame = observations.frames[0] if reference_frame is None else reference_frame
     windows = start_windows(kept, ref_frame)
     other = _from_window(kept, camera, tree, reference_frame, windows, options) if windows else None
@@ -651,8 +650,7 @@ def _compared_costs(results: list[Result], observations: Observations, camera: C
     kept = np.zeros(len(observations.track_ids), bool)
     kept[[index[t] for t in link_of]] = True
     rows = kept[observations.track] & np.isin(observations.frame, frames)
-    common = Observations(observations.frame[rows], observations.track[rows], observations.uv[rows],
-                          observations.track_ids, observations.track_links)
+    common = observations.subset(rows)
     noise = _common_noise(results)
     threshold_px = robust.CHI_2DOF_999 * noise
     at_threshold = float(robust.cauchy(np.array([threshold_px**2]), noise)[0][0])

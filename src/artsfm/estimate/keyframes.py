@@ -34,8 +34,7 @@ def select_keyframes(frames: np.ndarray, reference_frame: int, count: int) -> np
 def in_frames(observations: Observations, frames: np.ndarray) -> Observations:
     """The observations of ``frames`` (k,) only; every track kept (those not seen have no rows)."""
     keep = np.isin(observations.frame, frames)
-    return Observations(observations.frame[keep], observations.track[keep], observations.uv[keep],
-                        observations.track_ids, observations.track_links)
+    return observations.subset(keep)
 
 
 def interpolated(result: Result, frames: np.ndarray) -> Result:
