@@ -12,6 +12,8 @@ Gaussian noise 1 px unless said otherwise; see SCENARIOS):
                 labelled with a wrong link
   missing40     3-link chain, 40% of the observations outside the reference frame dropped
   static-base   3-link chain whose base does not move (no parallax on the base)
+  tracks-mid    3-link chain, 24 tracks per link, each followed over a run of half the frames
+  held-joint    3-link chain, each joint at rest over a run of half the frames
 
 Each trial simulates one seeded scene and runs every method through ``artsfm.pipeline.reconstruct``
 (where the pipeline refuses the input, the estimator itself, and the table says so). Errors:
@@ -23,11 +25,13 @@ the scenario's noise, over the same angles.
 
     python benchmarks/bundle_benchmark.py --trials 200 --seed 0 --workers 2 --out benchmarks/RESULTS.md
 
-or in parts of one commit, rendered together:
+or in parts, rendered together (a trial in several parts is taken from the last one given; the
+section says which commit measured which rows):
 
     python benchmarks/bundle_benchmark.py --trials 100 --seed 0 --json a.json --out -
     python benchmarks/bundle_benchmark.py --trials 100 --seed 100 --speed-trials 0 --json b.json --out -
-    python benchmarks/bundle_benchmark.py --from-json a.json b.json
+    python benchmarks/bundle_benchmark.py --scenarios tracks-mid --trials 100 --speed-trials 0 --json c.json --out -
+    python benchmarks/bundle_benchmark.py --from-json a.json b.json c.json
 """
 
 from __future__ import annotations
@@ -449,13 +453,20 @@ def plot_scaling(points, path: Path) -> str:
 
 
 def _saved_runs(args):
-    """Rows, summed wall time and commit of the runs saved in ``args.from_json``; the trial counts
-    and first seed of ``args`` set to what they hold, and their commands to ``args.commands``."""
+    """Rows, summed wall time and code note of the runs saved in ``args.from_json``; the trial
+    counts and first seed of ``args`` set to what they hold, and their commands to ``args.commands``.
+
+    A trial (kind, scenario, method, seed) saved by several runs is taken from the last one
+    given, so a scenario can be measured again after a change that touched only it. Runs of
+    different commits are rendered together with the note saying which commit measured which
+    rows: the reader, not this script, judges whether the code between them differs where
+    those rows go (``git diff``)."""
     runs = [json.loads(path.read_text()) for path in args.from_json]
-    commits = {run["commit"] for run in runs}
-    if len(commits) != 1:
-        raise SystemExit(f"the runs measured different code: {', '.join(sorted(commits))}")
-    rows = [row for run in runs for row in run["rows"]]
+    taken = {}  # (kind, scenario, method, seed): (run index, row)
+    for k, run in enumerate(runs):
+        for row in run["rows"]:
+            taken[row["kind"], row["scenario"], row["method"], row["seed"]] = (k, row)
+    rows = [row for _, row in taken.values()]
     seeds = [row["seed"] for row in rows if row["kind"] == "mc"]
     per_method = {m: max((sum(1 for r in rows if r["kind"] == "mc" and r["method"] == m and r["scenario"] == name)
                           for name in SCENARIOS), default=0) for m in METHODS}
@@ -464,7 +475,35 @@ def _saved_runs(args):
     args.speed_trials = max((sum(1 for r in rows if r["kind"] == "speed" and r["scenario"] == str(f))
                              for f in SPEED_FRAMES), default=0)
     args.commands = [run["command"] for run in runs]
-    return rows, sum(run["elapsed_s"] for run in runs), commits.pop()
+    commits = [run["commit"] for run in runs]
+    if len(set(commits)) == 1:
+        code = commits[0]
+    else:
+        used = {}  # commit: the rows it measured
+        for k, row in taken.values():
+            used.setdefault(commits[k], []).append(row)
+        code = ", ".join(f"{c} ({_measured(u)})" for c, u in used.items())
+    return rows, sum(run["elapsed_s"] for run in runs), code
+
+
+def _measured(rows: list[dict]) -> str:
+    """What ``rows`` hold, for the code note: e.g. "seeds 0-99 of chain3-1px, chain8; seeds 0-49,
+    100-149 of tracks-mid; the speed section"."""
+    seeds = {}  # scenario: its seeds
+    for row in rows:
+        if row["kind"] == "mc":
+            seeds.setdefault(row["scenario"], set()).add(row["seed"])
+    by_span = {}  # "0-49, 100-149": scenarios
+    for name in SCENARIOS:
+        if name in seeds:
+            s = np.array(sorted(seeds[name]))
+            breaks = np.nonzero(np.diff(s) > 1)[0]
+            firsts, lasts = s[np.r_[0, breaks + 1]], s[np.r_[breaks, len(s) - 1]]
+            by_span.setdefault(", ".join(f"{a}-{b}" for a, b in zip(firsts, lasts)), []).append(name)
+    parts = [f"seeds {span} of {', '.join(names)}" for span, names in by_span.items()]
+    if any(row["kind"] == "speed" for row in rows):
+        parts.append("the speed section")
+    return "; ".join(parts)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -488,17 +527,20 @@ def _code_note(start: str, end: str) -> str:
             f"{', '.join(changed)}, which the workers had already imported)")
 
 
-def section(args, scenarios, tables: dict, elapsed_s: float, load, code: str) -> str:
+def section(args, scenarios, summary: dict, tables: dict, elapsed_s: float, load, code: str) -> str:
     import cv2
 
     command = "`; `".join(args.commands)
     described = "\n".join(f"- **{k}**: {SCENARIOS[k][0]}" for k in scenarios)
     paper_trials = args.paper_trials if args.paper_trials is not None else args.trials
     trials_note = ""
-    if args.trials < 200 or paper_trials < args.trials:
-        trials_note = (f"\n**Fewer trials than the issue's 200 per scenario**: {args.trials} seeded trials of ba and "
-                       f"opencv per scenario and {paper_trials} of the paper method (its reconstructions take "
-                       "several seconds each); the statistics below carry the matching Monte Carlo uncertainty.\n")
+    fewer = [f"{name}: {ba['trials']}" for (name, method), ba in summary.items() if method == "ba" and ba["trials"] < 200]
+    if fewer or paper_trials < args.trials:
+        per_scenario = (f"{args.trials} seeded trials of ba and opencv per scenario"
+                        + (f" ({'; '.join(fewer)})" if fewer and args.trials >= 200 else ""))
+        trials_note = (f"\n**Fewer trials than the issue's 200 per scenario**: {per_scenario} and {paper_trials} "
+                       "of the paper method (its reconstructions take several seconds each); the statistics below "
+                       "carry the matching Monte Carlo uncertainty.\n")
     return f"""{SECTION}
 
 Command: `{command}`
@@ -596,8 +638,9 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=Path(__file__).with_name("RESULTS.md"),
                         help="Markdown file whose bundle adjustment section is replaced ('-': write nothing)")
     parser.add_argument("--from-json", type=Path, nargs="+", default=None,
-                        help="render the tables from the rows of earlier runs (their --json files, of one "
-                             "commit; e.g. trials 0-99 and 100-199 run apart) instead of running trials")
+                        help="render the tables from the rows of earlier runs (their --json files; e.g. trials "
+                             "0-99 and 100-199 run apart; a trial in several is taken from the last) instead of "
+                             "running trials")
     args = parser.parse_args(argv)
     scenarios = [s.strip() for s in args.scenarios.split(",") if s.strip()]
     unknown = [s for s in scenarios if s not in SCENARIOS]
@@ -643,7 +686,7 @@ def main(argv=None) -> int:
     print(tables["main"], tables["targets"], tables["failures"], tables["robust"], tables["speed"], tables["slope"],
           sep="\n\n")
     if str(args.out) != "-":
-        write_section(args.out, SECTION_PREFIX, section(args, scenarios, tables, elapsed, os.getloadavg(), code))
+        write_section(args.out, SECTION_PREFIX, section(args, scenarios, summary, tables, elapsed, os.getloadavg(), code))
     return 0
 
 
