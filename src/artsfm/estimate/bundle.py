@@ -105,7 +105,9 @@ class BundleOptions:
     against free links, RMSE 6.0 against 1.3 times the bound on the window). hold_still: hold
     rigid the joints whose angles the adjustment finds within the noise of 0 (:func:`_still_joints`;
     off in the steps of an extension over part of a sequence, which can show too little of a
-    joint's turn: the adjustment over every frame decides)."""
+    joint's turn: the adjustment over every frame decides). again_without_outliers: a fit that
+    leaves out observations or tracks, or moves tracks to other links, is solved again without
+    them (:func:`_or_without_outliers`; not for a sequence of short tracks)."""
 
     max_iterations: int = 50
     robust: bool = True
@@ -119,6 +121,7 @@ class BundleOptions:
     windows: bool = True
     reversal: bool = True
     hold_still: bool = True
+    again_without_outliers: bool = True
 
 
 def _state_from(result: Result, frames: np.ndarray, track_ids, tree: KinematicTree) -> tuple[State, np.ndarray, np.ndarray]:
@@ -162,6 +165,7 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
         result = _from_keyframes(observations, camera, tree, reference_frame, options)
         if result is not None:
             result = _grow(result, observations, camera, tree, options)
+            result = _or_without_outliers(result, observations, camera, tree, reference_frame, options)
             result.diagnostics["runtime_s"] = time.perf_counter() - clock
             return result
         options = replace(options, keyframes=None)  # the keyframes alone failed: every frame from the start
@@ -171,8 +175,77 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
     name, result = _accepted(attempts, fits)
     result = _grow(result, observations, camera, tree, options)
     result.diagnostics.update(_starts_report(name, attempts))
+    result = _or_without_outliers(result, observations, camera, tree, reference_frame, options)
     result.diagnostics["runtime_s"] = time.perf_counter() - clock
     return result
+
+
+# A fit that leaves out more than this fraction of the observations, or any track, or moves a
+# track to another link, is solved again without them (:func:`_or_without_outliers`); at the
+# outlier threshold clean Gaussian noise leaves out about 0.1%.
+AGAIN_OUTLIER_FRACTION = 0.01
+
+
+def _or_without_outliers(result: Result, observations: Observations, camera: Camera, tree: KinematicTree,
+                         reference_frame: int | None, options: BundleOptions) -> Result:
+    """``result``, or the solution of the same search over the observations it keeps (its
+    outlier observations and outlier tracks left out, the tracks it relabelled on their new
+    links), adjusted once more over every observation and grown from there, where that solves
+    as many frames and costs less over every track (:func:`_compared_costs`, each turning
+    joint charged as :func:`_accepted` charges it); its diagnostics["solved_again_without"]
+    then counts what that search was made without, and the starts it reports are that search's.
+
+    Outliers and wrong labels mislead the starts (the per-link motions, the joint lines in
+    closed form), and the robust adjustment from them can find every outlier and still end in
+    a basin near the right one but not in it: on outliers seed 65 the fit kept no outlier and
+    moved both wrongly labelled tracks to their links, with residuals of 1.44 px at 1 px of
+    noise and 4.4 times the bound; solved again without what it left out, 1.04 px and 1.05
+    times the bound. Of outliers seeds 0-99, the 14 above 2 times the bound (gross ones
+    included) went to 0.74-1.75 but 94, 67 and 75 (3.4, 6.4, 5.7 -> 4.2, 6.4, 2.8), the
+    costs choosing the better of the two everywhere but 94 (both fits wrong there)."""
+    d = result.diagnostics
+    left_out = d["outlier_observations"] > AGAIN_OUTLIER_FRACTION * len(observations.frame)
+    if not options.again_without_outliers or not (left_out or d["outlier_tracks"] or d["relabelled_tracks"]):
+        return result
+    kept = _kept_by(result, observations)
+    again = reconstruct_ba(kept, camera, tree, reference_frame, replace(options, again_without_outliers=False))
+    if not again.ok:
+        return result
+    fitted = _adjusted_or_none(again, observations, camera, tree, options, check=False)
+    if fitted is None:
+        return result
+    other = _grow(fitted[0], observations, camera, tree, options, fitted[2])
+    if len(other.frames) < len(result.frames):
+        return result
+    pair = [result, other]
+    costs = np.add(_compared_costs(pair, observations, camera, tree), _turn_charges(pair, _common_noise(pair)))
+    if costs[1] >= costs[0]:
+        return result
+    od = other.diagnostics
+    od.update({key: again.diagnostics.get(key) for key in _START_KEYS})
+    od["iterations"] += again.diagnostics["iterations"]
+    od["solved_again_without"] = {"outlier_observations": int(len(observations.frame) - len(kept.frame)),
+                                  "outlier_tracks": len(d["outlier_tracks"]),
+                                  "relabelled_tracks": len(d["relabelled_tracks"])}
+    return other
+
+
+def _kept_by(result: Result, observations: Observations) -> Observations:
+    """The observations ``result`` keeps: without its outlier observations and the observations
+    of its outlier tracks, the tracks it relabelled on their new links."""
+    d = result.diagnostics
+    index = {t: i for i, t in enumerate(observations.track_ids)}
+    n_tracks = len(observations.track_ids)
+    bad = np.array([frame * n_tracks + index[t] for frame, t in d["outlier_observation_ids"]], dtype=np.int64)
+    keep = ~np.isin(observations.frame * n_tracks + observations.track, bad)
+    out_tracks = np.zeros(n_tracks, bool)
+    out_tracks[[index[t] for t in d["outlier_tracks"]]] = True
+    keep &= ~out_tracks[observations.track]
+    links = list(observations.track_links)
+    for move in d["relabelled_tracks"]:
+        links[index[move["track"]]] = move["to"]
+    kept = observations.subset(keep)
+    return replace(kept, track_links=links)
 
 
 # Tracks seen in fewer frames than this are the short tracks of :func:`_or_without_short_tracks`.
