@@ -247,3 +247,103 @@ def test_a_receded_point_is_fitted_alone_before_the_cost_is_taken():
     for key in ("rot", "trans", "angles", "axes", "points_on_axis"):
         np.testing.assert_array_equal(getattr(fitted, key), getattr(state, key), err_msg=key)
     assert bundle._receded_points_fitted(state, layout, observed, np.zeros_like(far), start.depth) is state
+
+
+def _outliers_scene(seed=65):
+    """The benchmark's outliers scenario: 10% random-pixel observations, 5% wrongly labelled tracks."""
+    return simulate_scene(SceneConfig(n_links=3, noise_px=1.0, outlier_fraction=0.10, mislabel_fraction=0.05), seed)
+
+
+def test_a_fit_misled_by_outliers_is_mended_by_solving_again_without_them():
+    """Outliers seed 65: the first fit finds every outlier and both wrong labels but ends in a
+    basin near the right one (4.4 times the bound); solved again without them, about 1."""
+    from artsfm.estimate.crb import cramer_rao
+
+    sc = _outliers_scene()
+    bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, 1.0)
+    first = reconstruct_ba(sc.observations, sc.camera, sc.tree, options=BundleOptions(again_without_outliers=False))
+    result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
+    assert "solved_again_without" not in first.diagnostics
+    assert evaluate(first, sc.truth).angle_rmse_deg > 3.0 * bound.angle_rmse_deg
+    assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound.angle_rmse_deg
+    again = result.diagnostics["solved_again_without"]
+    assert again["relabelled_tracks"] == 2 and again["outlier_observations"] >= int(sc.outlier.sum())
+    assert result.diagnostics["outlier_observations"] >= 0.9 * sc.outlier.sum()
+
+
+def _misled(sc):
+    """The truth dressed as a fit that left out observations, a track and relabelled one."""
+    obs = sc.observations
+    rows = np.nonzero(obs.frame == obs.frames[3])[0][:2]
+    ids = [[int(obs.frame[k]), obs.track_ids[obs.track[k]]] for k in rows]
+    out_track, moved = obs.track_ids[5], obs.track_ids[-1]
+    assert obs.track_links[-1] != "base"
+    d = {"outlier_observations": 60, "outlier_observation_ids": ids, "outlier_tracks": [out_track],
+         "relabelled_tracks": [{"track": moved, "from": obs.track_links[-1], "to": "base"}], "noise_px": 1.0}
+    return replace(sc.truth, diagnostics=d), rows, out_track, moved
+
+
+def test_the_search_again_runs_on_what_the_fit_kept_and_is_taken_where_it_costs_less(monkeypatch):
+    sc = simulate_scene(SceneConfig(n_links=3, n_frames=8), 0)
+    first, rows, out_track, moved = _misled(sc)
+    searched = []
+    again = replace(sc.truth, diagnostics={"initialization": "again", "initializations_tried": ["again"],
+                                           "initializations_left": [], "iterations": 5})
+
+    def search(observations, camera, tree, reference_frame=None, options=BundleOptions()):
+        searched.append((observations, options))
+        return again
+
+    monkeypatch.setattr(bundle, "reconstruct_ba", search)
+    monkeypatch.setattr(bundle, "_adjusted_or_none", lambda init, *args, **kwargs: (
+        replace(init, diagnostics={"iterations": 3, "noise_px": 1.0}), 0.0, None))
+    monkeypatch.setattr(bundle, "_grow", lambda result, *args, **kwargs: result)
+    for costs, taken in (([500.0, 480.0], "again"), ([480.0, 500.0], "first")):
+        monkeypatch.setattr(bundle, "_compared_costs", lambda results, *args, c=costs: list(c))
+        out = bundle._or_without_outliers(first, sc.observations, sc.camera, sc.tree, None, BundleOptions())
+        assert (out is first) == (taken == "first")
+    monkeypatch.setattr(bundle, "_compared_costs", lambda *args: [500.0, 480.0])
+    out_taken = bundle._or_without_outliers(first, sc.observations, sc.camera, sc.tree, None, BundleOptions())
+    d = out_taken.diagnostics
+    assert d["initialization"] == "again" and d["iterations"] == 8
+    obs = sc.observations
+    n_out = int(np.sum(obs.track == obs.track_ids.index(out_track)))
+    assert d["solved_again_without"] == {"outlier_observations": 2 + n_out, "outlier_tracks": 1, "relabelled_tracks": 1}
+    kept, options = searched[0]
+    assert options.again_without_outliers is False
+    assert len(kept.frame) == len(obs.frame) - 2 - n_out
+    assert not np.any(kept.track == obs.track_ids.index(out_track))
+    pairs = set(zip(kept.frame.tolist(), kept.track.tolist()))
+    assert not any((int(obs.frame[k]), int(obs.track[k])) in pairs for k in rows)
+    assert kept.track_links[obs.track_ids.index(moved)] == "base"
+    assert obs.track_links[obs.track_ids.index(moved)] != "base"  # the caller's observations unchanged
+
+
+def test_a_fit_that_kept_everything_is_not_solved_again(monkeypatch):
+    sc = simulate_scene(SceneConfig(n_links=3, n_frames=8), 0)
+    clean = replace(sc.truth, diagnostics={"outlier_observations": 1, "outlier_observation_ids": [],
+                                           "outlier_tracks": [], "relabelled_tracks": []})
+    monkeypatch.setattr(bundle, "reconstruct_ba", lambda *args, **kwargs: pytest.fail("searched again"))
+    assert bundle._or_without_outliers(clean, sc.observations, sc.camera, sc.tree, None, BundleOptions()) is clean
+    first, *_ = _misled(sc)
+    off = BundleOptions(again_without_outliers=False)
+    assert bundle._or_without_outliers(first, sc.observations, sc.camera, sc.tree, None, off) is first
+
+
+def test_a_search_again_that_fails_or_solves_fewer_frames_is_not_taken(monkeypatch):
+    from artsfm.estimate.keyframes import interpolated
+
+    sc = simulate_scene(SceneConfig(n_links=3, n_frames=8), 0)
+    first, *_ = _misled(sc)
+    monkeypatch.setattr(bundle, "_compared_costs", lambda *args: [1e9, 0.0])
+    monkeypatch.setattr(bundle, "_grow", lambda result, *args, **kwargs: result)
+    failed = Result.failure(sc.tree, 0, "no start", {"method": "ba"})
+    monkeypatch.setattr(bundle, "reconstruct_ba", lambda *args, **kwargs: failed)
+    assert bundle._or_without_outliers(first, sc.observations, sc.camera, sc.tree, None, BundleOptions()) is first
+    fewer = replace(interpolated(sc.truth, sc.truth.frames[:-1]), diagnostics={"iterations": 1, "noise_px": 1.0})
+    monkeypatch.setattr(bundle, "reconstruct_ba", lambda *args, **kwargs: fewer)
+    monkeypatch.setattr(bundle, "_adjusted_or_none", lambda init, *args, **kwargs: (init, 0.0, None))
+    assert bundle._or_without_outliers(first, sc.observations, sc.camera, sc.tree, None, BundleOptions()) is first
+    monkeypatch.setattr(bundle, "_adjusted_or_none", lambda *args, **kwargs: None)
+    monkeypatch.setattr(bundle, "reconstruct_ba", lambda *args, **kwargs: sc.truth)
+    assert bundle._or_without_outliers(first, sc.observations, sc.camera, sc.tree, None, BundleOptions()) is first

@@ -25,6 +25,11 @@
    (on the link they fit: a wrongly labelled track the start left out comes back on its link)
    and the whole adjusted again, with the frames they reach, while it gains frames or tracks;
    those that fit no link are reported as outlier tracks.
+7. Again without the outliers: where the fit left out more than 1% of the observations, or
+   any track, or relabelled one, steps 1-6 are made again over the observations it kept (the
+   starts, misled by outliers and wrong labels, can end near the right basin but not in it),
+   that solution adjusted once more over every observation, and the cheaper fit over every
+   track kept (:func:`_or_without_outliers`).
 
 A sequence of more frames than ``BundleOptions.keyframes`` goes through steps 1-5 on that many
 keyframes first (:mod:`.keyframes`); their solution, carried to every frame, is adjusted over all
