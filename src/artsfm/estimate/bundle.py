@@ -205,9 +205,9 @@ def _or_without_outliers(result: Result, observations: Observations, camera: Cam
     a basin near the right one but not in it: on outliers seed 65 the fit kept no outlier and
     moved both wrongly labelled tracks to their links, with residuals of 1.44 px at 1 px of
     noise and 4.4 times the bound; solved again without what it left out, 1.04 px and 1.05
-    times the bound. Of outliers seeds 0-99, the 14 above 2 times the bound (gross ones
-    included) went to 0.74-1.75 but 94, 67 and 75 (3.4, 6.4, 5.7 -> 4.2, 6.4, 2.8), the
-    costs choosing the better of the two everywhere but 94 (both fits wrong there)."""
+    times the bound. On outliers seeds 0-99 (benchmarks/RESULTS.md) the trials in a wrong
+    minimum went from 7 to 1 and the RMS of RMSE / CRB (capped at 10) from 2.65 to 1.36; the
+    second fit was taken in 56, 3 of them worse (94: 3.4 -> 4.4, both fits wrong)."""
     d = result.diagnostics
     left_out = d["outlier_observations"] > AGAIN_OUTLIER_FRACTION * len(observations.frame)
     if not options.again_without_outliers or not (left_out or d["outlier_tracks"] or d["relabelled_tracks"]):
