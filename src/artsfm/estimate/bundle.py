@@ -204,8 +204,8 @@ def _or_without_outliers(result: Result, observations: Observations, camera: Cam
     closed form), and the robust adjustment from them can find every outlier and still end in
     a basin near the right one but not in it: on outliers seed 65 the fit kept no outlier and
     moved both wrongly labelled tracks to their links, with residuals of 1.44 px at 1 px of
-    noise and 4.4 times the bound; solved again without what it left out, 1.04 px and 1.05
-    times the bound. On outliers seeds 0-99 (benchmarks/RESULTS.md) the trials in a wrong
+    noise and 4.4 times the bound; solved again without what it left out, 1.02 times the
+    bound. On outliers seeds 0-99 (benchmarks/RESULTS.md) the trials in a wrong
     minimum went from 7 to 1 and the RMS of RMSE / CRB (capped at 10) from 2.65 to 1.36; the
     second fit was taken in 56, 3 of them worse (94: 3.4 -> 4.4, both fits wrong)."""
     d = result.diagnostics
@@ -222,9 +222,7 @@ def _or_without_outliers(result: Result, observations: Observations, camera: Cam
     other = _grow(fitted[0], observations, camera, tree, options, fitted[2])
     if len(other.frames) < len(result.frames):
         return result
-    pair = [result, other]
-    costs = np.add(_compared_costs(pair, observations, camera, tree), _turn_charges(pair, _common_noise(pair)))
-    if costs[1] >= costs[0]:
+    if not _costs_less(other, result, observations, camera, tree):
         return result
     od = other.diagnostics
     od.update({key: again.diagnostics.get(key) for key in _START_KEYS})
@@ -233,6 +231,15 @@ def _or_without_outliers(result: Result, observations: Observations, camera: Cam
                                   "outlier_tracks": len(d["outlier_tracks"]),
                                   "relabelled_tracks": len(d["relabelled_tracks"])}
     return other
+
+
+def _costs_less(other: Result, result: Result, observations: Observations, camera: Camera,
+                tree: KinematicTree) -> bool:
+    """``other`` costs less than ``result`` over every track either keeps (:func:`_compared_costs`),
+    each turning joint charged its turn threshold at their common noise (:func:`_turn_charges`)."""
+    pair = [result, other]
+    costs = np.add(_compared_costs(pair, observations, camera, tree), _turn_charges(pair, _common_noise(pair)))
+    return bool(costs[1] < costs[0])
 
 
 def _kept_by(result: Result, observations: Observations) -> Observations:
@@ -283,11 +290,8 @@ def _or_without_short_tracks(result: Result, observations: Observations, camera:
     other = _from_window(kept, camera, tree, reference_frame, windows, options) if windows else None
     if other is None or len(other.frames) < len(result.frames):
         return result
-    if len(other.frames) == len(result.frames):
-        pair = [result, other]
-        costs = np.add(_compared_costs(pair, observations, camera, tree), _turn_charges(pair, _common_noise(pair)))
-        if costs[1] >= costs[0]:
-            return result
+    if len(other.frames) == len(result.frames) and not _costs_less(other, result, observations, camera, tree):
+        return result
     short = np.nonzero((seen > 0) & (seen < MIN_TRACK_FRAMES))[0]
     other.diagnostics["short_tracks"] = [observations.track_ids[t] for t in short]
     return other
