@@ -10,8 +10,10 @@ import pytest
 
 from artsfm.estimate.bundle import reconstruct_ba
 from artsfm.estimate.crb import cramer_rao
-from artsfm.estimate.sparse_links import GRID_TRACKS, _grid_tracks, fill_nearest, fit_sparse_link, half_sphere
-from artsfm.geometry import se3
+from artsfm.estimate.bundle_model import across_basis
+from artsfm.estimate.sparse_links import (GRID_TRACKS, _damped_step, _grid_tracks, _jacobian_blocks, _normal_blocks,
+                                          _residuals, fill_nearest, fit_sparse_link, half_sphere)
+from artsfm.geometry import se3, so3
 from artsfm.observations import Observations
 from artsfm.simulate import SceneConfig, simulate_scene
 
@@ -199,3 +201,71 @@ def test_tracks_not_seen_in_the_reference_frame_are_left_out_of_the_fit():
     assert np.isnan(fit.xyz[:2]).all() and np.allclose(fit.xyz[2:], alone.xyz)
     assert np.allclose(fit.axis, alone.axis) and np.allclose(fit.angles, alone.angles)
     assert axis_error_deg(fit.axis, scene.truth.joint_axis[1]) < 10.0  # 4.5 deg from 3 tracks
+
+
+def random_child(rng, n_frames=5, n_tracks=4):
+    """A child link's model and the rays of its points from random parent poses (some unseen)."""
+    parent_rot = so3.exp(rng.normal(scale=0.2, size=(n_frames, 3)))
+    parent_trans = np.array([0.0, 0.0, 5.0]) + rng.normal(scale=0.3, size=(n_frames, 3))
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    point, angles, xyz = rng.normal(size=3), rng.normal(scale=0.5, size=n_frames), rng.normal(size=(n_tracks, 3))
+    seen = rng.random((n_frames, n_tracks)) < 0.8
+    rays = np.concatenate([rng.normal(scale=0.1, size=(n_frames, n_tracks, 2)), np.ones((n_frames, n_tracks, 1))], -1)
+    return parent_rot, parent_trans, np.where(seen[..., None], rays, np.nan), seen, axis, point, angles, xyz
+
+
+def dense_jacobian(blocks, free_angles, joint_free=True):
+    """(2 F K, n) the Jacobian of :func:`_jacobian_blocks`' blocks, columns [line | free angles | points]."""
+    j_line, j_angle, j_point = blocks
+    n_frames, n_tracks = j_angle.shape[:2]
+    by_angle = np.zeros((n_frames, n_tracks, 2, n_frames))
+    by_angle[np.arange(n_frames), :, :, np.arange(n_frames)] = j_angle
+    by_point = np.zeros((n_frames, n_tracks, 2, n_tracks, 3))
+    by_point[:, np.arange(n_tracks), :, np.arange(n_tracks), :] = np.swapaxes(j_point, 0, 1)
+    cols = ([j_line] if joint_free else []) + [by_angle[..., free_angles], by_point.reshape(n_frames, n_tracks, 2, -1)]
+    return np.concatenate(cols, axis=-1).reshape(2 * n_frames * n_tracks, -1)
+
+
+def test_jacobian_blocks_match_central_differences():
+    rng = np.random.default_rng(4)
+    parent_rot, parent_trans, rays, seen, axis, point, angles, xyz = random_child(rng)
+    scale, eps = 800.0, 1e-6
+    basis = across_basis(axis[None])[0]
+    _, y, rv = _residuals(parent_rot, parent_trans, rays, seen, axis, point, angles, xyz, scale)
+    analytic = dense_jacobian(_jacobian_blocks(parent_rot, seen, axis, angles, y, rv, scale, basis),
+                              np.ones(len(angles), bool))
+
+    def moved(k, h):
+        a, q, an, x = axis, point, angles.copy(), xyz.copy()
+        if k < 2:
+            a = so3.exp(basis[:, k] * h) @ axis
+        elif k < 4:
+            q = point + basis[:, k - 2] * h
+        elif k < 4 + len(angles):
+            an[k - 4] += h
+        else:
+            x.reshape(-1)[k - 4 - len(angles)] += h
+        return _residuals(parent_rot, parent_trans, rays, seen, a, q, an, x, scale)[0].ravel()
+
+    numeric = np.stack([(moved(k, eps) - moved(k, -eps)) / (2 * eps) for k in range(analytic.shape[1])], axis=1)
+    assert np.abs(analytic).max() > 10.0
+    assert np.allclose(analytic, numeric, rtol=1e-6, atol=1e-4)
+
+
+@pytest.mark.parametrize("joint_free", [True, False])
+def test_damped_step_with_the_points_eliminated_is_the_dense_solve(joint_free):
+    rng = np.random.default_rng(5)
+    parent_rot, parent_trans, rays, seen, axis, point, angles, xyz = random_child(rng)
+    r, y, rv = _residuals(parent_rot, parent_trans, rays, seen, axis, point, angles, xyz, 800.0)
+    blocks = _jacobian_blocks(parent_rot, seen, axis, angles, y, rv, 800.0, across_basis(axis[None])[0])
+    free_angles = seen.any(axis=1) & joint_free
+    free_angles[0] = False
+    weight = seen * rng.uniform(0.2, 1.0, size=seen.shape)
+    jac = dense_jacobian(blocks, free_angles, joint_free)
+    wt = np.repeat(weight.ravel(), 2)
+    h, g = jac.T @ (jac * wt[:, None]), jac.T @ (wt * r.ravel())
+    for damping in (1e-9, 1e-3, 10.0):
+        dense = -np.linalg.solve(h + damping * (np.diag(np.diag(h)) + 1e-9 * np.eye(len(h))), g)
+        d_u, d_point = _damped_step(*_normal_blocks(*blocks, weight, r, joint_free, free_angles), damping)
+        assert np.allclose(np.concatenate([d_u, d_point.ravel()]), dense, rtol=1e-7, atol=1e-10 * np.abs(dense).max())

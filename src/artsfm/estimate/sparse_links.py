@@ -152,8 +152,8 @@ def _lifted_circles(c, d, seen, axes):
     b = -np.sum(alpha * alpha, axis=-1)
     a = (a * weight[..., None]).reshape(n_axes, -1, m)
     b = (b * weight).reshape(n_axes, -1)
-    normal = np.einsum("nri,nrj->nij", a, a)
-    rhs = np.einsum("nri,nr->ni", a, b)
+    normal = np.swapaxes(a, 1, 2) @ a  # batched BLAS: an einsum here cost 10 times as much
+    rhs = (np.swapaxes(a, 1, 2) @ b[..., None])[..., 0]
     normal += 1e-12 * np.trace(normal, axis1=1, axis2=2)[:, None, None] * np.eye(m)
     z = np.linalg.solve(normal, rhs[..., None])[..., 0]
     p = z[:, 0:2]
@@ -181,37 +181,71 @@ def _models_from_circles(c, d, seen, ref, axes, p, s, basis):
     return angles, np.where(np.isfinite(xyz), xyz, 0.0), q
 
 
-def _jacobian(parent_rot, seen, axis, angles, y, rv, pixel_scale, basis, free_angles):
-    """Dense Jacobian (2 F K, 4 + n_free_angles + 3 K) of the residuals of :func:`_residuals`."""
-    n_frames, n_tracks = seen.shape
+def _jacobian_blocks(parent_rot, seen, axis, angles, y, rv, pixel_scale, basis):
+    """The Jacobian of the residuals of :func:`_residuals` by block (0 on unseen rows): j_line
+    (F, K, 2, 4) by the axis (a_1, a_2: n <- exp(B a) n) and the point (b_1, b_2: q <- q + B b);
+    j_angle (F, K, 2) by each row's own frame's angle; j_point (F, K, 2, 3) by each row's own
+    track's point."""
     z = np.where(seen, y[..., 2], 1.0)
     x = y[..., :2] / z[..., None]
-    j_y = np.zeros((n_frames, n_tracks, 2, 3))
+    j_y = np.zeros(seen.shape + (2, 3))
     j_y[..., 0, 0] = j_y[..., 1, 1] = pixel_scale / z
     j_y[..., :, 2] = -x * (pixel_scale / z)[..., None]
     j_y *= seen[..., None, None]
     jp = j_y @ parent_rot[:, None]  # (F, K, 2, 3): by the point in parent coordinates
     rot = so3.exp(axis * angles[:, None])
-    cols = []
+    j_line = np.empty(seen.shape + (2, 4))
     # axis n <- exp(B a) n: d(R v) = (J_l theta dn) x R v with dn = -[n]x B a
     jl = so3.left_jacobian(axis * angles[:, None])  # (F, 3, 3)
     m_axis = (jl @ (so3.skew(axis) @ basis)) * angles[:, None, None]  # (F, 3, 2): -dn / da
-    d_axis = -so3.skew(rv) @ (-m_axis[:, None])  # (F, K, 3, 2): (J theta dn) x rv = -[rv]x (J theta dn)
-    cols.append(jp @ d_axis)
+    d_axis = so3.skew(rv) @ m_axis[:, None]  # (F, K, 3, 2): (J theta dn) x rv = -[rv]x (J theta dn)
+    np.matmul(jp, d_axis, out=j_line[..., :2])
     # point q <- q + B b: (I - R) B
-    cols.append(jp @ ((np.eye(3) - rot) @ basis)[:, None])
+    np.matmul(jp, ((np.eye(3) - rot) @ basis)[:, None], out=j_line[..., 2:])
     # angles: n x R v
-    d_theta = np.cross(axis, rv)  # (F, K, 3)
-    j_theta = np.einsum("fkij,fkj->fki", jp, d_theta)  # (F, K, 2)
-    frame_cols = np.zeros((n_frames, n_tracks, 2, n_frames))
-    frame_cols[np.arange(n_frames), :, :, np.arange(n_frames)] = j_theta
-    cols.append(frame_cols[..., free_angles])
-    # points
-    j_x = jp @ rot[:, None]  # (F, K, 2, 3)
-    point_cols = np.zeros((n_frames, n_tracks, 2, n_tracks, 3))
-    point_cols[:, np.arange(n_tracks), :, np.arange(n_tracks), :] = np.swapaxes(j_x, 0, 1)
-    cols.append(point_cols.reshape(n_frames, n_tracks, 2, 3 * n_tracks))
-    return np.concatenate(cols, axis=-1).reshape(2 * n_frames * n_tracks, -1)
+    j_angle = (jp @ np.cross(axis, rv)[..., None])[..., 0]
+    return j_line, j_angle, jp @ rot[:, None]
+
+
+def _normal_blocks(j_line, j_angle, j_point, weight, r, joint_free: bool, free_angles):
+    """Weighted Gauss-Newton normal equations ``H d = -g`` split into the joint's unknowns u
+    (its line, where ``joint_free``, then the ``free_angles`` (F,) frames' angles) and the
+    points: H = [[U, W], [W^T, V]] with V block diagonal.
+
+    weight (F, K), r (F, K, 2); returns U (n_u, n_u), W (n_u, K, 3), V (K, 3, 3), g_u (n_u,),
+    g_point (K, 3)
+    """
+    wr = weight[..., None] * r  # (F, K, 2)
+    jp_w = weight[..., None, None] * j_point
+    v = np.einsum("fkri,fkrj->kij", jp_w, j_point)
+    g_point = np.einsum("fkri,fkr->ki", j_point, wr)
+    w_angle = np.einsum("fkr,fkrj->fkj", j_angle, jp_w)[free_angles]  # (F_free, K, 3)
+    g_angle = np.einsum("fkr,fkr->f", j_angle, wr)[free_angles]
+    u_angle = np.diag(np.einsum("fkr,fk,fkr->f", j_angle, weight, j_angle)[free_angles])
+    if not joint_free:
+        return u_angle, w_angle, v, g_angle, g_point
+    jl_w = weight[..., None, None] * j_line
+    u_line = np.einsum("fkri,fkrj->ij", jl_w, j_line)
+    u_cross = np.einsum("fkri,fkr->if", jl_w, j_angle)[:, free_angles]
+    u = np.block([[u_line, u_cross], [u_cross.T, u_angle]])
+    w = np.concatenate([np.einsum("fkri,fkrj->ikj", jl_w, j_point), w_angle])
+    g = np.concatenate([np.einsum("fkri,fkr->i", j_line, wr), g_angle])
+    return u, w, v, g, g_point
+
+
+def _damped_step(u, w, v, g_u, g_point, damping: float):
+    """Step of ``(H + damping (diag(H) + 1e-9)) d = -g`` (:func:`_normal_blocks`' H), the points
+    eliminated block by block: (d_u (n_u,), d_point (K, 3))."""
+    u = u + damping * (np.diag(np.diag(u)) + 1e-9 * np.eye(len(u)))
+    v = v + damping * (np.einsum("kii->ki", v)[:, :, None] * np.eye(3) + 1e-9 * np.eye(3))
+    v_inv = np.linalg.inv(v)
+    if not len(u):  # only the points move
+        return np.zeros(0), -np.einsum("kij,kj->ki", v_inv, g_point)
+    w_v_inv = np.einsum("ukj,kji->uki", w, v_inv).reshape(len(u), -1)
+    reduced = u - w_v_inv @ w.reshape(len(u), -1).T
+    d_u = -np.linalg.solve(reduced, g_u - w_v_inv @ g_point.ravel())
+    d_point = -np.einsum("kij,kj->ki", v_inv, g_point + np.einsum("ukj,u->kj", w, d_u))
+    return d_u, d_point
 
 
 def _refine(parent_rot, parent_trans, rays, seen, ref, axis, point, angles, xyz, pixel_scale, scale,
@@ -226,7 +260,7 @@ def _refine(parent_rot, parent_trans, rays, seen, ref, axis, point, angles, xyz,
     if joint_free:
         free_angles = seen.any(axis=1)
         free_angles[ref] = False
-    mask = np.concatenate([np.full(4, joint_free), free_angles[free_angles], np.ones(3 * n_tracks, bool)])
+    n_line = 4 if joint_free else 0
     state = (axis, point, angles, xyz)
 
     def evaluate(st):
@@ -239,23 +273,19 @@ def _refine(parent_rot, parent_trans, rays, seen, ref, axis, point, angles, xyz,
     for _ in range(iterations):
         ax, pt, an, pts = state
         basis = across_basis(ax[None])[0]
-        jac = _jacobian(parent_rot, seen, ax, an, y, rv, pixel_scale, basis, free_angles)[:, mask]
-        s = np.sum(r**2, axis=-1)
-        wt = np.repeat((seen / (1.0 + s / c2)).ravel(), 2)
-        g = jac.T @ (wt * r.ravel())
-        h = jac.T @ (jac * wt[:, None])
+        blocks = _jacobian_blocks(parent_rot, seen, ax, an, y, rv, pixel_scale, basis)
+        weight = seen / (1.0 + np.sum(r**2, axis=-1) / c2)
+        normal = _normal_blocks(*blocks, weight, r, joint_free, free_angles)
         improved = False
         for _ in range(10):
-            step = -np.linalg.solve(h + damping * (np.diag(np.diag(h)) + 1e-9 * np.eye(len(h))), g)
-            delta = np.zeros(len(mask))
-            delta[mask] = step
-            new_axis = so3.exp(basis @ delta[0:2]) @ ax
-            new_point = pt + basis @ delta[2:4]
+            d_u, d_point = _damped_step(*normal, damping)
+            d_line = d_u[:n_line] if joint_free else np.zeros(4)
+            new_axis = so3.exp(basis @ d_line[0:2]) @ ax
+            new_point = pt + basis @ d_line[2:4]
             new_point = new_point - new_axis * (new_point @ new_axis)
             new_angles = an.copy()
-            new_angles[free_angles] += delta[4:4 + free_angles.sum()]
-            new_xyz = pts + delta[4 + free_angles.sum():].reshape(n_tracks, 3)
-            trial = (new_axis, new_point, new_angles, new_xyz)
+            new_angles[free_angles] += d_u[n_line:]
+            trial = (new_axis, new_point, new_angles, pts + d_point)
             r_t, y_t, rv_t, cost_t = evaluate(trial)
             if cost_t < cost:
                 done = cost - cost_t < tolerance * max(cost, 1e-3)
