@@ -271,6 +271,18 @@ def test_a_fit_misled_by_outliers_is_mended_by_solving_again_without_them():
     assert result.diagnostics["outlier_observations"] >= 0.9 * sc.outlier.sum()
 
 
+def test_the_search_again_adjusts_more_starts_in_full():
+    """Outliers seed 134: the screens of the first search rank a start that ends with 3 px of
+    residuals first (7.2 times the bound); the second search, adjusting 6 starts in full, about 1."""
+    from artsfm.estimate.crb import cramer_rao
+
+    sc = _outliers_scene(134)
+    bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, 1.0)
+    result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
+    assert "solved_again_without" in result.diagnostics
+    assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound.angle_rmse_deg
+
+
 def _misled(sc):
     """The truth dressed as a fit that left out observations, a track and relabelled one."""
     obs = sc.observations
@@ -311,12 +323,41 @@ def test_the_search_again_runs_on_what_the_fit_kept_and_is_taken_where_it_costs_
     assert d["solved_again_without"] == {"outlier_observations": 2 + n_out, "outlier_tracks": 1, "relabelled_tracks": 1}
     kept, options = searched[0]
     assert options.again_without_outliers is False
+    # the second search adjusts more starts in full and leaves none early
+    assert options.adjusted_starts == BundleOptions().again_starts and options.abandon_ratio is None
     assert len(kept.frame) == len(obs.frame) - 2 - n_out
     assert not np.any(kept.track == obs.track_ids.index(out_track))
     pairs = set(zip(kept.frame.tolist(), kept.track.tolist()))
     assert not any((int(obs.frame[k]), int(obs.track[k])) in pairs for k in rows)
     assert kept.track_links[obs.track_ids.index(moved)] == "base"
     assert obs.track_links[obs.track_ids.index(moved)] != "base"  # the caller's observations unchanged
+
+
+def test_the_search_again_must_also_beat_the_first_fit_adjusted_once_more(monkeypatch):
+    sc = simulate_scene(SceneConfig(n_links=3, n_frames=8), 0)
+    first, *_ = _misled(sc)
+    again = replace(sc.truth, diagnostics={"initialization": "again", "initializations_tried": ["again"],
+                                           "initializations_left": [], "iterations": 5})
+    monkeypatch.setattr(bundle, "reconstruct_ba", lambda *args, **kwargs: again)
+    from_first = set()
+
+    def adjusted(init, *args, **kwargs):
+        out = replace(init, diagnostics={"iterations": 3, "noise_px": 1.0})
+        if init is first:
+            from_first.add(id(out))
+        return out, 0.0, None
+
+    monkeypatch.setattr(bundle, "_adjusted_or_none", adjusted)
+    monkeypatch.setattr(bundle, "_grow", lambda result, *args, **kwargs: result)
+    # the first fit as it is costs 500, the second 480, the first adjusted once more 470 or 490
+    for first_again, taken in ((470.0, False), (490.0, True)):
+        def costs(results, *args, c=first_again):
+            return [500.0 if r is first else c if id(r) in from_first else 480.0 for r in results]
+
+        monkeypatch.setattr(bundle, "_compared_costs", costs)
+        out = bundle._or_without_outliers(first, sc.observations, sc.camera, sc.tree, None, BundleOptions())
+        assert (out is not first) == taken
+        assert id(out) not in from_first  # the first fit adjusted again only decides, it is not returned
 
 
 def test_a_fit_that_kept_everything_is_not_solved_again(monkeypatch):

@@ -28,6 +28,7 @@
 7. Again without the outliers: where the fit left out more than 1% of the observations, or
    any track, or relabelled one, steps 1-6 are made again over the observations it kept (the
    starts, misled by outliers and wrong labels, can end near the right basin but not in it),
+   with more of the starts adjusted in full (``BundleOptions.again_starts``),
    that solution adjusted once more over every observation, and the cheaper fit over every
    track kept (:func:`_or_without_outliers`).
 
@@ -112,7 +113,11 @@ class BundleOptions:
     off in the steps of an extension over part of a sequence, which can show too little of a
     joint's turn: the adjustment over every frame decides). again_without_outliers: a fit that
     leaves out observations or tracks, or moves tracks to other links, is solved again without
-    them (:func:`_or_without_outliers`; not for a sequence of short tracks)."""
+    them (:func:`_or_without_outliers`; not for a sequence of short tracks); again_starts: that
+    second search adjusts this many of its best ranked starts in full and leaves none of them
+    early (abandon_ratio None): the short screens rank the starts of a contaminated sequence
+    poorly (outliers seeds 67, 134, 194: 6.4, 7.2, 20.1 times the bound with the default
+    ranking, 0.95, 0.90, 2.2 with 6 starts adjusted in full)."""
 
     max_iterations: int = 50
     robust: bool = True
@@ -127,6 +132,7 @@ class BundleOptions:
     reversal: bool = True
     hold_still: bool = True
     again_without_outliers: bool = True
+    again_starts: int = 6
 
 
 def _state_from(result: Result, frames: np.ndarray, track_ids, tree: KinematicTree) -> tuple[State, np.ndarray, np.ndarray]:
@@ -213,7 +219,9 @@ def _or_without_outliers(result: Result, observations: Observations, camera: Cam
     if not options.again_without_outliers or not (left_out or d["outlier_tracks"] or d["relabelled_tracks"]):
         return result
     kept = _kept_by(result, observations)
-    again = reconstruct_ba(kept, camera, tree, reference_frame, replace(options, again_without_outliers=False))
+    wide = replace(options, again_without_outliers=False, adjusted_starts=max(options.adjusted_starts, options.again_starts),
+                   abandon_ratio=None)
+    again = reconstruct_ba(kept, camera, tree, reference_frame, wide)
     if not again.ok:
         return result
     fitted = _adjusted_or_none(again, observations, camera, tree, options, check=False)
@@ -224,6 +232,17 @@ def _or_without_outliers(result: Result, observations: Observations, camera: Cam
         return result
     if not _costs_less(other, result, observations, camera, tree):
         return result
+    # The first fit's track decisions were made on its way into its basin, the second's from a
+    # start in its own: the second is taken only where it also costs less than the first
+    # adjusted once more over every observation from its solution (outliers seed 40: the
+    # second, in a wrong basin at 3.2 times the bound, cost less than the first, 1.2, as it was
+    # but not once adjusted again).
+    again_first = _adjusted_or_none(result, observations, camera, tree, options, check=False)
+    if again_first is not None:
+        again_first = _grow(again_first[0], observations, camera, tree, options, test=False)
+        if len(again_first.frames) >= len(result.frames) and not _costs_less(other, again_first, observations,
+                                                                             camera, tree):
+            return result
     od = other.diagnostics
     od.update({key: again.diagnostics.get(key) for key in _START_KEYS})
     od["iterations"] += again.diagnostics["iterations"]
