@@ -283,6 +283,19 @@ def test_the_search_again_adjusts_more_starts_in_full():
     assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound.angle_rmse_deg
 
 
+def test_where_no_start_can_be_adjusted_the_top_down_starts_are_tried():
+    """Outliers seed 133: link2's rigid reconstructions are 150-180 deg off in both mirror
+    images, and every closed-form start and the paper's put points behind the camera; the
+    top-down start (link2 through its joint) solves it (1.5 times the bound)."""
+    from artsfm.estimate.crb import cramer_rao
+
+    sc = _outliers_scene(133)
+    bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, 1.0)
+    result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
+    assert result.ok and "top-down" in result.diagnostics["initialization"]
+    assert evaluate(result, sc.truth).angle_rmse_deg < 2.5 * bound.angle_rmse_deg
+
+
 def _misled(sc):
     """The truth dressed as a fit that left out observations, a track and relabelled one."""
     obs = sc.observations

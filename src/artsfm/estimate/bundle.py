@@ -6,7 +6,8 @@
    SCREEN_FRAMES frames and SCREEN_TRACKS tracks per link), the best two a full one; the
    paper's method (:mod:`.paper`) is the start tried where none of them lands near the tracks.
    A later start whose first robust run leaves it far above the best one is left there. Where
-   the cheapest fails the test against free links (:mod:`.model_check`), the top-down starts,
+   the cheapest fails the test against free links (:mod:`.model_check`), or none of them could
+   be adjusted, the top-down starts,
    which take the children's motions from their joints rather than from their own rigid fits,
    are screened and adjusted too; links with too few tracks for a motion of their own are
    fitted again through their joints from the adjusted parents (:func:`.basins.refit_choices`).
@@ -372,15 +373,18 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
         start = _usable_start("paper", paper, observations, camera, tree, attempts, common_px=mirror.noise)
         if start is not None:
             _run(*start, observations, options, attempts, _best_cost(attempts), fits)
-    if _best(attempts) is None:
-        return attempts, fits
-    _, _, cheapest = _best(attempts)
-    if _wrong_basin(_checked(cheapest, fits[id(cheapest)])):
-        # the joints hold the links where their tracks do not agree: the links' own motions
-        # misled every start, so children are fitted through their joints instead (dearer);
-        # each runs to its end, the cost of a wrong basin being no measure to leave one by
+    best = _best(attempts)
+    if best is None or _wrong_basin(_checked(best[2], fits[id(best[2])])):
+        # the joints hold the links where their tracks do not agree, or no start could be
+        # adjusted at all: the links' own motions misled every start, so children are fitted
+        # through their joints instead (dearer); each runs to its end, the cost of a wrong basin
+        # being no measure to leave one by. Outliers seed 133: link2's rigid reconstructions
+        # 150-180 deg off in both mirror images, every closed-form start and the paper's put
+        # points behind the camera; from the top-down start 1.5 times the bound.
         for _, start in screened(mirror.top_down_starts())[:options.adjusted_starts]:
             _run(*start, observations, options, attempts, fits=fits)
+    if _best(attempts) is None:
+        return attempts, fits
     # links fitted through their joints got them from unadjusted parents: again from the adjusted ones
     for _, start in refit_choices(mirror, attempts, score, screened, options.adjusted_starts):
         _run(*start, observations, options, attempts, _best_cost(attempts), fits)
