@@ -296,6 +296,10 @@ def test_where_no_start_can_be_adjusted_the_top_down_starts_are_tried():
     assert evaluate(result, sc.truth).angle_rmse_deg < 2.5 * bound.angle_rmse_deg
 
 
+# the diagnostics of a fit that left nothing out
+KEPT_ALL = {"outlier_observations": 0, "outlier_observation_ids": [], "outlier_tracks": [], "relabelled_tracks": []}
+
+
 def _misled(sc):
     """The truth dressed as a fit that left out observations, a track and relabelled one."""
     obs = sc.observations
@@ -321,7 +325,7 @@ def test_the_search_again_runs_on_what_the_fit_kept_and_is_taken_where_it_costs_
 
     monkeypatch.setattr(bundle, "reconstruct_ba", search)
     monkeypatch.setattr(bundle, "_adjusted_or_none", lambda init, *args, **kwargs: (
-        replace(init, diagnostics={"iterations": 3, "noise_px": 1.0}), 0.0, None))
+        replace(init, diagnostics={"iterations": 3, "noise_px": 1.0, **KEPT_ALL}), 0.0, None))
     monkeypatch.setattr(bundle, "_grow", lambda result, *args, **kwargs: result)
     for costs, taken in (([500.0, 480.0], "again"), ([480.0, 500.0], "first")):
         monkeypatch.setattr(bundle, "_compared_costs", lambda results, *args, c=costs: list(c))
@@ -333,7 +337,8 @@ def test_the_search_again_runs_on_what_the_fit_kept_and_is_taken_where_it_costs_
     assert d["initialization"] == "again" and d["iterations"] == 8
     obs = sc.observations
     n_out = int(np.sum(obs.track == obs.track_ids.index(out_track)))
-    assert d["solved_again_without"] == {"outlier_observations": 2 + n_out, "outlier_tracks": 1, "relabelled_tracks": 1}
+    assert d["solved_again_without"] == {"outlier_observations": 2 + n_out, "outlier_tracks": 1, "relabelled_tracks": 1,
+                                         "searches": 1}
     kept, options = searched[0]
     assert options.again_without_outliers is False
     # the second search adjusts more starts in full and leaves none early
@@ -355,7 +360,7 @@ def test_the_search_again_must_also_beat_the_first_fit_adjusted_once_more(monkey
     from_first = set()
 
     def adjusted(init, *args, **kwargs):
-        out = replace(init, diagnostics={"iterations": 3, "noise_px": 1.0})
+        out = replace(init, diagnostics={"iterations": 3, "noise_px": 1.0, **KEPT_ALL})
         if init is first:
             from_first.add(id(out))
         return out, 0.0, None
@@ -371,6 +376,32 @@ def test_the_search_again_must_also_beat_the_first_fit_adjusted_once_more(monkey
         out = bundle._or_without_outliers(first, sc.observations, sc.camera, sc.tree, None, BundleOptions())
         assert (out is not first) == taken
         assert id(out) not in from_first  # the first fit adjusted again only decides, it is not returned
+
+
+@pytest.mark.parametrize("grows, searches", [(True, bundle.AGAIN_SEARCHES), (False, 1)])
+def test_the_search_again_is_made_from_each_fit_taken_while_it_keeps_other_observations(monkeypatch, grows, searches):
+    sc = simulate_scene(SceneConfig(n_links=3, n_frames=8), 0)
+    first, *_ = _misled(sc)
+    obs = sc.observations
+    again = replace(sc.truth, diagnostics={"initialization": "again", "initializations_tried": ["again"],
+                                           "initializations_left": [], "iterations": 5})
+    searched = []
+    monkeypatch.setattr(bundle, "reconstruct_ba", lambda observations, *args, **kwargs: searched.append(observations) or again)
+
+    def adjusted(init, *args, **kwargs):
+        # each fit taken leaves out one more observation than the last, or what the first did
+        d = dict(first.diagnostics, iterations=3)
+        if grows:
+            rows = np.nonzero(obs.frame == obs.frames[4])[0][:len(searched)]
+            d["outlier_observation_ids"] = d["outlier_observation_ids"] + [
+                [int(obs.frame[k]), obs.track_ids[obs.track[k]]] for k in rows]
+        return replace(init, diagnostics=d), 0.0, None
+
+    monkeypatch.setattr(bundle, "_adjusted_or_none", adjusted)
+    monkeypatch.setattr(bundle, "_grow", lambda result, *args, **kwargs: result)
+    monkeypatch.setattr(bundle, "_compared_costs", lambda *args: [500.0, 480.0])
+    out = bundle._or_without_outliers(first, sc.observations, sc.camera, sc.tree, None, BundleOptions())
+    assert len(searched) == searches and out.diagnostics["solved_again_without"]["searches"] == searches
 
 
 def test_a_fit_that_kept_everything_is_not_solved_again(monkeypatch):

@@ -200,39 +200,65 @@ AGAIN_OUTLIER_FRACTION = 0.01
 
 def _or_without_outliers(result: Result, observations: Observations, camera: Camera, tree: KinematicTree,
                          reference_frame: int | None, options: BundleOptions) -> Result:
-    """``result``, or the solution of the same search over the observations it keeps (its
-    outlier observations and outlier tracks left out, the tracks it relabelled on their new
-    links), adjusted once more over every observation and grown from there, where that solves
-    as many frames and costs less over every track (:func:`_compared_costs`, each turning
-    joint charged as :func:`_accepted` charges it); its diagnostics["solved_again_without"]
-    then counts what that search was made without, and the starts it reports are that search's.
+    """``result``, or the fit of the same search made again over the observations it keeps
+    (:func:`_solved_again`) where that is taken, and so on from each fit taken, at most
+    AGAIN_SEARCHES times: a search over the observations a better fit keeps can find a basin
+    the one before did not (outliers seeds 94 and 75: 4.4 and 2.7 times the bound after one
+    search again, 0.71 and 0.74 after two; the third was not taken);
+    diagnostics["solved_again_without"]["searches"] counts the searches taken."""
+    taken, searched = 0, None
+    while taken < AGAIN_SEARCHES:
+        other, searched = _solved_again(result, observations, camera, tree, reference_frame, options, searched)
+        if other is None:
+            break
+        taken += 1
+        other.diagnostics["solved_again_without"]["searches"] = taken
+        result = other
+    return result
+
+
+# At most this many searches again without the outliers, each from the fit the one before took.
+AGAIN_SEARCHES = 3
+
+
+def _solved_again(result: Result, observations: Observations, camera: Camera, tree: KinematicTree,
+                  reference_frame: int | None, options: BundleOptions,
+                  searched: Observations | None = None) -> tuple[Result | None, Observations | None]:
+    """The solution of the same search over the observations ``result`` keeps (its outlier
+    observations and outlier tracks left out, the tracks it relabelled on their new links),
+    adjusted once more over every observation and grown from there, where that solves as many
+    frames and costs less over every track (:func:`_compared_costs`, each turning joint charged
+    as :func:`_accepted` charges it); its diagnostics["solved_again_without"] then counts what
+    that search was made without, and the starts it reports are that search's. None where it
+    is not made (nothing left out, or the same observations as ``searched``, the last search's)
+    or not taken; and the observations searched.
 
     Outliers and wrong labels mislead the starts (the per-link motions, the joint lines in
     closed form), and the robust adjustment from them can find every outlier and still end in
     a basin near the right one but not in it: on outliers seed 65 the fit kept no outlier and
     moved both wrongly labelled tracks to their links, with residuals of 1.44 px at 1 px of
     noise and 4.4 times the bound; solved again without what it left out, 1.02 times the
-    bound. On outliers seeds 0-99 (benchmarks/RESULTS.md) the trials in a wrong
-    minimum went from 7 to 1 and the RMS of RMSE / CRB (capped at 10) from 2.65 to 1.36; the
-    second fit was taken in 56, 3 of them worse (94: 3.4 -> 4.4, both fits wrong)."""
+    bound (benchmarks/RESULTS.md has the trials it changed)."""
     d = result.diagnostics
     left_out = d["outlier_observations"] > AGAIN_OUTLIER_FRACTION * len(observations.frame)
     if not options.again_without_outliers or not (left_out or d["outlier_tracks"] or d["relabelled_tracks"]):
-        return result
+        return None, searched
     kept = _kept_by(result, observations)
+    if searched is not None and _same_observations(kept, searched):
+        return None, searched
     wide = replace(options, again_without_outliers=False, adjusted_starts=max(options.adjusted_starts, options.again_starts),
                    abandon_ratio=None)
     again = reconstruct_ba(kept, camera, tree, reference_frame, wide)
     if not again.ok:
-        return result
+        return None, kept
     fitted = _adjusted_or_none(again, observations, camera, tree, options, check=False)
     if fitted is None:
-        return result
+        return None, kept
     other = _grow(fitted[0], observations, camera, tree, options, fitted[2])
     if len(other.frames) < len(result.frames):
-        return result
+        return None, kept
     if not _costs_less(other, result, observations, camera, tree):
-        return result
+        return None, kept
     # The first fit's track decisions were made on its way into its basin, the second's from a
     # start in its own: the second is taken only where it also costs less than the first
     # adjusted once more over every observation from its solution (outliers seed 40: the
@@ -243,14 +269,14 @@ def _or_without_outliers(result: Result, observations: Observations, camera: Cam
         again_first = _grow(again_first[0], observations, camera, tree, options, test=False)
         if len(again_first.frames) >= len(result.frames) and not _costs_less(other, again_first, observations,
                                                                              camera, tree):
-            return result
+            return None, kept
     od = other.diagnostics
     od.update({key: again.diagnostics.get(key) for key in _START_KEYS})
     od["iterations"] += again.diagnostics["iterations"]
     od["solved_again_without"] = {"outlier_observations": int(len(observations.frame) - len(kept.frame)),
                                   "outlier_tracks": len(d["outlier_tracks"]),
                                   "relabelled_tracks": len(d["relabelled_tracks"])}
-    return other
+    return other, kept
 
 
 def _costs_less(other: Result, result: Result, observations: Observations, camera: Camera,
@@ -260,6 +286,12 @@ def _costs_less(other: Result, result: Result, observations: Observations, camer
     pair = [result, other]
     costs = np.add(_compared_costs(pair, observations, camera, tree), _turn_charges(pair, _common_noise(pair)))
     return bool(costs[1] < costs[0])
+
+
+def _same_observations(a: Observations, b: Observations) -> bool:
+    """The same observation rows (frame, track, pixels) and track labels."""
+    return (len(a.frame) == len(b.frame) and list(a.track_links) == list(b.track_links)
+            and np.array_equal(a.frame, b.frame) and np.array_equal(a.track, b.track) and np.array_equal(a.uv, b.uv))
 
 
 def _kept_by(result: Result, observations: Observations) -> Observations:
