@@ -249,6 +249,17 @@ def test_a_receded_point_is_fitted_alone_before_the_cost_is_taken():
     assert bundle._receded_points_fitted(state, layout, observed, np.zeros_like(far), start.depth) is state
 
 
+def test_an_angle_the_start_does_not_know_starts_from_the_nearest_frame():
+    # a Result reports NaN for an angle nothing it kept showed; its observations stay in the adjustment
+    sc = simulate_scene(SceneConfig(n_links=3, n_frames=8), 0)
+    angles = sc.truth.angles.copy()
+    angles[5, 2] = np.nan
+    start = bundle._prepare(replace(sc.truth, angles=angles), sc.observations, sc.camera, sc.tree)
+    assert start.behind == 0 and len(start.observed.frame) == len(sc.observations.frame)
+    assert np.isfinite(start.state.angles).all()
+    assert start.state.angles[5, 2] in (sc.truth.angles[4, 2], sc.truth.angles[6, 2])
+
+
 def _outliers_scene(seed=65):
     """The benchmark's outliers scenario: 10% random-pixel observations, 5% wrongly labelled tracks."""
     return simulate_scene(SceneConfig(n_links=3, noise_px=1.0, outlier_fraction=0.10, mislabel_fraction=0.05), seed)

@@ -1086,7 +1086,12 @@ def _prepare(init: Result, observations: Observations, camera: Camera, tree: Kin
     # Frames the initialization could not solve start from their nearest solved neighbour; the
     # adjustment either pulls them in or they are reported as failed below.
     nearest = nearest_index(initialized)
-    state = replace(state, rot=state.rot[nearest], trans=state.trans[nearest], angles=state.angles[nearest])
+    # An angle the start does not know (a Result's angle of a joint nothing it kept showed in
+    # that frame) starts from the nearest frame's: a NaN would put the observations it moves
+    # behind the camera, out of the adjustment for good (chain8 seed 11: a link's only
+    # observation in a frame, left out so by the growth's adjustment, its angle reported NaN).
+    angles = np.stack([fill_nearest(column) for column in state.angles[nearest].T], axis=1)
+    state = replace(state, rot=state.rot[nearest], trans=state.trans[nearest], angles=angles)
     frame_row = np.searchsorted(frames, observations.frame)
     track_link = tree.link_indices(observations.track_links) if labels is None else labels
     on_link = has_point[observations.track] & (track_link[observations.track] >= 0)
