@@ -415,6 +415,14 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
         # points behind the camera; from the top-down start 1.5 times the bound.
         for _, start in screened(mirror.top_down_starts())[:options.adjusted_starts]:
             _run(*start, observations, options, attempts, fits=fits)
+        if best is None:
+            # with no start of the links' own, only a fit at the noise the per-link fits see
+            # stands (a motionless sequence has none to see: its top-down fit would make depths up)
+            attempts[:] = [(name, result, cost) if result is None or _consistent(result) else
+                           (name, None, f"its fit does not explain the tracks at the per-link fits' noise "
+                                        f"({result.diagnostics['noise_px']:.3g} px against "
+                                        f"{result.diagnostics['per_link_noise_px']:.3g})")
+                           for name, result, cost in attempts]
     if _best(attempts) is None:
         return attempts, fits
     # links fitted through their joints got them from unadjusted parents: again from the adjusted ones
