@@ -297,14 +297,16 @@ def test_the_search_again_adjusts_more_starts_in_full():
 def test_where_no_start_can_be_adjusted_the_top_down_starts_are_tried():
     """Outliers seed 133: link2's rigid reconstructions are 150-180 deg off in both mirror
     images, and every closed-form start and the paper's put points behind the camera; the
-    top-down start (link2 through its joint) solves it (1.5 times the bound)."""
+    top-down start (link2 through its joint) gives a fit (4.2 times the bound), which the
+    searches again without its outliers take to 1.06."""
     from artsfm.estimate.crb import cramer_rao
 
     sc = _outliers_scene(133)
+    first = reconstruct_ba(sc.observations, sc.camera, sc.tree, options=BundleOptions(again_without_outliers=False))
+    assert first.ok and "top-down" in first.diagnostics["initialization"]
     bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, 1.0)
     result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
-    assert result.ok and "top-down" in result.diagnostics["initialization"]
-    assert evaluate(result, sc.truth).angle_rmse_deg < 2.5 * bound.angle_rmse_deg
+    assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound.angle_rmse_deg
 
 
 # the diagnostics of a fit that left nothing out
