@@ -412,7 +412,8 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
         # through their joints instead (dearer); each runs to its end, the cost of a wrong basin
         # being no measure to leave one by. Outliers seed 133: link2's rigid reconstructions
         # 150-180 deg off in both mirror images, every closed-form start and the paper's put
-        # points behind the camera; from the top-down start 1.5 times the bound.
+        # points behind the camera; the top-down fit 4.2 times the bound, 1.06 after the
+        # searches again without its outliers.
         for _, start in screened(mirror.top_down_starts())[:options.adjusted_starts]:
             _run(*start, observations, options, attempts, fits=fits)
         if best is None:
