@@ -289,9 +289,9 @@ def _costs_less(other: Result, result: Result, observations: Observations, camer
 
 
 def _same_observations(a: Observations, b: Observations) -> bool:
-    """The same observation rows (frame, track, pixels) and track labels."""
-    return (len(a.frame) == len(b.frame) and list(a.track_links) == list(b.track_links)
-            and np.array_equal(a.frame, b.frame) and np.array_equal(a.track, b.track) and np.array_equal(a.uv, b.uv))
+    """Two subsets of one sequence's observations (:func:`_kept_by`) hold the same rows and labels."""
+    return (list(a.track_links) == list(b.track_links) and np.array_equal(a.frame, b.frame)
+            and np.array_equal(a.track, b.track))
 
 
 def _kept_by(result: Result, observations: Observations) -> Observations:
@@ -419,11 +419,11 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
         if best is None:
             # with no start of the links' own, only a fit at the noise the per-link fits see
             # stands (a motionless sequence has none to see: its top-down fit would make depths up)
-            attempts[:] = [(name, result, cost) if result is None or _consistent(result) else
-                           (name, None, f"its fit does not explain the tracks at the per-link fits' noise "
-                                        f"({result.diagnostics['noise_px']:.3g} px against "
-                                        f"{result.diagnostics['per_link_noise_px']:.3g})")
-                           for name, result, cost in attempts]
+            for k, (name, result, _) in enumerate(attempts):
+                if result is not None and not _consistent(result):
+                    d = result.diagnostics
+                    attempts[k] = (name, None, f"its fit does not explain the tracks at the per-link fits' noise "
+                                               f"({d['noise_px']:.3g} px against {d['per_link_noise_px']:.3g})")
     if _best(attempts) is None:
         return attempts, fits
     # links fitted through their joints got them from unadjusted parents: again from the adjusted ones

@@ -255,8 +255,7 @@ def _refine(parent_rot, parent_trans, rays, seen, ref, axis, point, angles, xyz,
     joint_free: False holds the axis, point and angles (the link rigid to its parent when the
     angles are 0): only the points move. returns axis, point, angles, xyz, cost
     """
-    n_frames, n_tracks = seen.shape
-    free_angles = np.zeros(n_frames, bool)
+    free_angles = np.zeros(seen.shape[0], bool)
     if joint_free:
         free_angles = seen.any(axis=1)
         free_angles[ref] = False
