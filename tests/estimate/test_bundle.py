@@ -370,25 +370,28 @@ def test_the_search_again_must_also_beat_the_first_fit_adjusted_once_more(monkey
     again = replace(sc.truth, diagnostics={"initialization": "again", "initializations_tried": ["again"],
                                            "initializations_left": [], "iterations": 5})
     monkeypatch.setattr(bundle, "reconstruct_ba", lambda *args, **kwargs: again)
-    from_first = set()
+    from_first = []  # the objects themselves: an id() of a freed object can be reused
 
     def adjusted(init, *args, **kwargs):
         out = replace(init, diagnostics={"iterations": 3, "noise_px": 1.0, **KEPT_ALL})
         if init is first:
-            from_first.add(id(out))
+            from_first.append(out)
         return out, 0.0, None
+
+    def is_first_adjusted(r):
+        return any(r is f for f in from_first)
 
     monkeypatch.setattr(bundle, "_adjusted_or_none", adjusted)
     monkeypatch.setattr(bundle, "_grow", lambda result, *args, **kwargs: result)
     # the first fit as it is costs 500, the second 480, the first adjusted once more 470 or 490
     for first_again, taken in ((470.0, False), (490.0, True)):
         def costs(results, *args, c=first_again):
-            return [500.0 if r is first else c if id(r) in from_first else 480.0 for r in results]
+            return [500.0 if r is first else c if is_first_adjusted(r) else 480.0 for r in results]
 
         monkeypatch.setattr(bundle, "_compared_costs", costs)
         out = bundle._or_without_outliers(first, sc.observations, sc.camera, sc.tree, None, BundleOptions())
         assert (out is not first) == taken
-        assert id(out) not in from_first  # the first fit adjusted again only decides, it is not returned
+        assert not is_first_adjusted(out)  # the first fit adjusted again only decides, it is not returned
 
 
 @pytest.mark.parametrize("grows, searches", [(True, bundle.AGAIN_SEARCHES), (False, 1)])
