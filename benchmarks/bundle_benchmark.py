@@ -175,6 +175,11 @@ def run_trial(job: tuple) -> dict:
         return row
     row["time_s"], row["cpu_s"] = time.perf_counter() - start, time.process_time() - start_cpu
     row["iterations"] = result.diagnostics.get("iterations", np.nan)
+    # what the estimator saw of its own fit, to trace failures from the rows alone
+    row["noise_px"] = result.diagnostics.get("noise_px")
+    row["per_link_noise_px"] = result.diagnostics.get("per_link_noise_px")
+    row["free_links_p"] = (result.diagnostics.get("free_links_test") or {}).get("p_value")
+    row["initialization"] = result.diagnostics.get("initialization")
     if kind == "speed" and result.ok:
         _time_start(row, scene, result)
     if not result.ok:

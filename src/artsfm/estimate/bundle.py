@@ -118,7 +118,14 @@ class BundleOptions:
     second search adjusts this many of its best ranked starts in full and leaves none of them
     early (abandon_ratio None): the short screens rank the starts of a contaminated sequence
     poorly (outliers seeds 67, 134, 194: 6.4, 7.2, 20.1 times the bound with the default
-    ranking, 0.95, 0.90, 2.2 with 6 starts adjusted in full)."""
+    ranking, 0.95, 0.90, 2.2 with 6 starts adjusted in full). top_down: adjust the top-down
+    starts (:meth:`.initialize.MirrorStarts.top_down_starts`) too where a start of the links'
+    own gave a fit the test against free links accepts (off: only where none did), each left
+    as abandon_ratio says: such a fit can still be in a wrong basin, at noise and accepted,
+    that the top-down starts are not (missing40 seeds 48, 150: 13.0 times the bound both,
+    0.92 and 1.28 from the top-down starts). Off in the windows a sequence of short tracks
+    starts from, each of which gets a search of its own (tracks-mid seed 9: 78 s against 43 s
+    of CPU with them, its windows' fits 3 s against 0.8 s each)."""
 
     max_iterations: int = 50
     robust: bool = True
@@ -134,6 +141,7 @@ class BundleOptions:
     hold_still: bool = True
     again_without_outliers: bool = True
     again_starts: int = 6
+    top_down: bool = True
 
 
 def _state_from(result: Result, frames: np.ndarray, track_ids, tree: KinematicTree) -> tuple[State, np.ndarray, np.ndarray]:
@@ -349,6 +357,9 @@ def _or_without_short_tracks(result: Result, observations: Observations, camera:
     return other
 
 
+LEFT_OUT = "left out: a higher cost after a short adjustment than the starts adjusted"
+
+
 def _adjusted_starts(observations: Observations, camera: Camera, tree: KinematicTree, reference_frame: int | None,
                      options: BundleOptions) -> tuple[list, dict]:
     """Every start of :func:`reconstruct_ba` adjusted over all frames: ``attempts`` [(name,
@@ -390,7 +401,7 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
     ranked = screened(initializations(observations, camera, tree, reference_frame, score=score, starts=mirror))
     for rank, (cost, (name, start)) in enumerate(ranked):
         if rank >= options.adjusted_starts:
-            attempts.append((name, None, "left out: a higher cost after a short adjustment than the starts adjusted"))
+            attempts.append((name, None, LEFT_OUT))
         elif rank > 0 and options.abandon_ratio is not None and cost > options.abandon_ratio * ranked[0][0]:
             attempts.append((name, None, f"left out: its cost after a short adjustment is above {options.abandon_ratio} "
                                          "times the best start's"))
@@ -406,16 +417,30 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
         if start is not None:
             _run(*start, observations, options, attempts, _best_cost(attempts), fits)
     best = _best(attempts)
-    if best is None or _wrong_basin(_checked(best[2], fits[id(best[2])])):
-        # the joints hold the links where their tracks do not agree, or no start could be
-        # adjusted at all: the links' own motions misled every start, so children are fitted
-        # through their joints instead (dearer); each runs to its end, the cost of a wrong basin
-        # being no measure to leave one by. Outliers seed 133: link2's rigid reconstructions
-        # 150-180 deg off in both mirror images, every closed-form start and the paper's put
-        # points behind the camera; the top-down fit 4.2 times the bound, 1.06 after the
-        # searches again without its outliers.
-        for _, start in screened(mirror.top_down_starts())[:options.adjusted_starts]:
-            _run(*start, observations, options, attempts, fits=fits)
+    misled = best is None or _wrong_basin(_checked(best[2], fits[id(best[2])]))
+    if misled or options.top_down:
+        # children fitted through their joints (dearer) take from a child only its tracks, not
+        # its own motion, which can mislead every start of the links' own. Where the joints
+        # hold the links where their tracks do not agree, or no start could be adjusted at
+        # all, they did: each top-down start runs to its end, the cost of a wrong basin being
+        # no measure to leave one by. Outliers seed 133: link2's rigid reconstructions 150-180
+        # deg off in both mirror images, every closed-form start and the paper's put points
+        # behind the camera; the top-down fit 4.2 times the bound, 1.06 after the searches
+        # again without its outliers.
+        for rank, (_, (name, start)) in enumerate(screened(mirror.top_down_starts())):
+            if rank >= options.adjusted_starts:
+                attempts.append((name, None, LEFT_OUT))
+                continue
+            _run(name, start, observations, options, attempts, None if misled else _best_cost(attempts), fits)
+            held = [] if misled or attempts[-1][1] is None else _held_where_turning(attempts[-1][1], best[2], tree)
+            if held:
+                # beside a fit the test accepts, a top-down fit competes on the links' motions,
+                # not on whether a joint turns: a joint the top-down start (from the base's rigid
+                # reconstruction alone) holds rigid would win by the turn charge where the
+                # accepted fit turns it (chain3-4px seeds 40, 55, 68: joint 1 or 2 reported
+                # undetermined, each turning 40 deg; cost 516-602 above the turning fit's)
+                attempts[-1] = (name, None, f"it holds joint(s) {', '.join(held)} rigid, which the fit of the "
+                                            "links' own motions the test accepts turns")
         if best is None:
             # with no start of the links' own, only a fit at the noise the per-link fits see
             # stands (a motionless sequence has none to see: its top-down fit would make depths up)
@@ -432,6 +457,12 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
     if options.reversal:  # the object's depth reversal of the fit taken: no start above is near it
         _run_reversals(mirror, attempts, fits, screened, observations, options)
     return attempts, fits
+
+
+def _held_where_turning(result: Result, turning: Result, tree: KinematicTree) -> list[str]:
+    """The names of the joints ``result`` holds rigid (a reason given) and ``turning`` does not."""
+    return [tree.names[j] for j in tree.joints
+            if result.joint_reason[j] is not None and turning.joint_reason[j] is None]
 
 
 def _no_start(attempts, observations: Observations, tree: KinematicTree, reference_frame: int | None) -> Result:
@@ -664,11 +695,12 @@ def _window_fits(part: Observations, camera: Camera, tree: KinematicTree, refere
                  options: BundleOptions) -> tuple[list[tuple[str, Result]], dict]:
     """The distinct fits of one window's observations ``part`` to extend, [(name, Result), ...]
     (:func:`_window_candidates`), and its starts' report."""
+    options = replace(options, reversal=False, top_down=False)
     if options.keyframes is not None and len(part.frames) > options.keyframes:  # a long window: on its keyframes
-        solved = reconstruct_ba(part, camera, tree, reference_frame, replace(options, reversal=False))
+        solved = reconstruct_ba(part, camera, tree, reference_frame, options)
         return ([(solved.diagnostics["initialization"], solved)] if solved.ok else [],
                 {key: solved.diagnostics.get(key) for key in _START_KEYS})
-    attempts, fits = _adjusted_starts(part, camera, tree, reference_frame, replace(options, reversal=False))
+    attempts, fits = _adjusted_starts(part, camera, tree, reference_frame, options)
     candidates = [] if _best(attempts) is None else [
         (name, _grow(fit, part, camera, tree, options)) for name, fit in _window_candidates(attempts, fits)]
     return candidates, _starts_report(None, attempts)
