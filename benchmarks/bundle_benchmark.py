@@ -98,18 +98,22 @@ def _speed_config(n_frames: int) -> dict:
 # One trial
 
 
-def _reconstruct(method: str, scene):
-    """The method's Result and a note when the pipeline refused the input and the estimator ran."""
+def _reconstruct(method: str, scene, thorough: bool = False):
+    """The method's Result and a note when the pipeline refused the input and the estimator ran
+    (thorough: ba's thorough search, ``BundleOptions.top_down``)."""
     from artsfm.errors import InputError
+    from artsfm.estimate.bundle import BundleOptions, reconstruct_ba
     from artsfm.pipeline import reconstruct
 
+    thorough = thorough and method == "ba"
     try:
-        return reconstruct(scene.observations, scene.camera, scene.tree, method=method), None
+        return reconstruct(scene.observations, scene.camera, scene.tree, method=method, thorough=thorough), None
     except InputError as exc:
         note = f"pipeline refused: {exc}"
     if method == "ba":
-        from artsfm.estimate.bundle import reconstruct_ba as run
-    elif method == "paper":
+        options = BundleOptions(top_down=thorough)
+        return reconstruct_ba(scene.observations, scene.camera, scene.tree, options=options), note
+    if method == "paper":
         from artsfm.estimate.paper import reconstruct_paper as run
     else:
         from artsfm.estimate.baseline import reconstruct_per_link_opencv as run
@@ -141,7 +145,7 @@ def _angle_errors(result, truth, ev, observable, bound_frames):
 
 def run_trial(job: tuple) -> dict:
     """One reconstruction of one scene, evaluated, with the scene's bound: a flat dict."""
-    kind, name, method, seed = job
+    kind, name, method, seed, thorough = job
     import cv2
 
     from artsfm.estimate.crb import cramer_rao
@@ -151,8 +155,8 @@ def run_trial(job: tuple) -> dict:
     cv2.setNumThreads(1)
     config = SceneConfig(**(SCENARIOS[name][1] if kind == "mc" else
                             SPEED_SMALL[1] if name == "small" else _speed_config(int(name))))
-    row = {"kind": kind, "scenario": name, "method": method, "seed": seed, "cause": None, "message": "",
-           "note": None, "angle_rmse_deg": np.nan, "axis_error_deg": np.nan, "crb_deg": np.nan,
+    row = {"kind": kind, "scenario": name, "method": method, "seed": seed, "thorough": thorough, "cause": None,
+           "message": "", "note": None, "angle_rmse_deg": np.nan, "axis_error_deg": np.nan, "crb_deg": np.nan,
            "crb_axis_deg": np.nan, "time_s": np.nan, "cpu_s": np.nan, "iterations": np.nan,
            "init_time_s": np.nan, "init_cpu_s": np.nan, "inside_1sigma": 0, "n_sigma": 0, "n_obs": 0}
     try:
@@ -168,7 +172,7 @@ def run_trial(job: tuple) -> dict:
 
     start, start_cpu = time.perf_counter(), time.process_time()
     try:
-        result, row["note"] = _reconstruct(method, scene)
+        result, row["note"] = _reconstruct(method, scene, thorough)
     except Exception as exc:  # a crash is one failed trial, not a failed benchmark
         row["time_s"], row["cpu_s"] = time.perf_counter() - start, time.process_time() - start_cpu
         row["cause"], row["message"] = f"raised {type(exc).__name__}", str(exc)[:200]
@@ -639,6 +643,8 @@ def main(argv=None) -> int:
     parser.add_argument("--scenarios", default=",".join(SCENARIOS),
                         help="comma-separated scenario names (default all): " + ", ".join(SCENARIOS))
     parser.add_argument("--speed-trials", type=int, default=3, help="trials per size of the speed section (0: skip)")
+    parser.add_argument("--thorough", action="store_true",
+                        help="ba with its thorough search (reconstruct(..., thorough=True): BundleOptions.top_down)")
     parser.add_argument("--json", type=Path, default=None, help="also write every trial's row to this JSON file")
     parser.add_argument("--out", type=Path, default=Path(__file__).with_name("RESULTS.md"),
                         help="Markdown file whose bundle adjustment section is replaced ('-': write nothing)")
@@ -655,14 +661,15 @@ def main(argv=None) -> int:
 
     jobs = []
     for f in reversed(SPEED_FRAMES):  # the longest first, for the balance of the pool
-        jobs += [("speed", str(f), "ba", args.seed + i) for i in range(args.speed_trials)]
-    jobs += [("speed", "small", "ba", args.seed + i) for i in range(args.speed_trials and max(args.speed_trials, 5))]
+        jobs += [("speed", str(f), "ba", args.seed + i, args.thorough) for i in range(args.speed_trials)]
+    jobs += [("speed", "small", "ba", args.seed + i, args.thorough)
+             for i in range(args.speed_trials and max(args.speed_trials, 5))]
     for i in range(args.trials):
         for name in scenarios:
             for method in METHODS:
                 if method == "paper" and i >= paper_trials:
                     continue
-                jobs.append(("mc", name, method, args.seed + i))
+                jobs.append(("mc", name, method, args.seed + i, args.thorough))
     args.commands = ["python benchmarks/bundle_benchmark.py " + " ".join(shlex.quote(a) for a in sys.argv[1:])]
     if args.from_json:
         rows, elapsed, code = _saved_runs(args)

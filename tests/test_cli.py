@@ -459,6 +459,15 @@ def test_bad_input_exits_2_with_one_line(files, make, existing):
     assert result.stdout == ""
 
 
+def test_thorough_with_another_method_than_ba_exits_2(scene, tmp_path):
+    output = tmp_path / "R.json"
+    result = run("reconstruct", scene / "observations.csv", "--camera", scene / "camera.json",
+                 "--model", scene / "model.json", "-o", output, "--method", "opencv", "--thorough")
+    assert result.exit_code == 2, result.stderr
+    assert stderr_lines(result) == ["artsfm: error: --thorough: applies to --method ba only, not to 'opencv'"]
+    assert not output.exists()
+
+
 def test_output_that_is_a_directory_exits_2(scene, tmp_path):
     output = tmp_path / "R.json"
     output.mkdir()

@@ -206,6 +206,28 @@ def test_unknown_method_is_refused(paper):
         assert method in e.value.what
 
 
+@pytest.mark.parametrize("method", ["paper", "opencv"])
+def test_the_thorough_search_is_refused_for_other_methods(paper, method):
+    with pytest.raises(InputError) as e:
+        reconstruct(paper.observations, paper.camera, paper.tree, method=method, thorough=True)
+    assert e.value.source == "--thorough"
+    assert e.value.what == f"applies to --method ba only, not to '{method}'"
+
+
+@pytest.mark.parametrize("thorough", [False, True])
+def test_the_thorough_search_reaches_the_bundle_adjustment(paper, monkeypatch, thorough):
+    from dataclasses import replace
+
+    import artsfm.pipeline as pipeline
+
+    seen = []
+    monkeypatch.setattr(pipeline, "reconstruct_ba",
+                        lambda *args: seen.append(args[4]) or replace(paper.truth, diagnostics={}))
+    assert reconstruct(paper.observations, paper.camera, paper.tree, thorough=thorough).diagnostics == {
+        "topology": "from the model"}
+    assert [options.top_down for options in seen] == [thorough]
+
+
 def test_method_is_checked_before_the_inputs(paper):
     obs = subset(paper.observations, paper.observations.frame == 0)
     with pytest.raises(InputError, match="unknown method"):

@@ -200,6 +200,9 @@ def simulate(outdir, scenario, seed, n_frames, n_links, points_per_link, noise_p
                    "opencv: each link alone (baseline).")
 @click.option("--reference-frame", type=int, default=None, help="Default: the smallest frame index.")
 @click.option("--structure-frame", type=int, default=None, help="paper: second frame of the structure step (default: automatic).")
+@click.option("--thorough", is_flag=True,
+              help="ba: also fit every link through its joint from the base in every search (fewer wrong "
+                   "solutions on hard sequences, several times slower).")
 @click.option("--report", "report_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Write figures (PNG) and a self-contained index.html to this folder.")
 @click.option("--truth", type=click.Path(path_type=Path), default=None,
@@ -212,9 +215,9 @@ def simulate(outdir, scenario, seed, n_frames, n_links, points_per_link, noise_p
 @_scale_options
 @_export_options
 @_exits
-def reconstruct(observations, camera, model, output, method, reference_frame, structure_frame, report_dir, truth,
-                images_dir, quiet, link_names, colmap_camera_id, scale_track_distance, scale_link_length, scale_depth,
-                urdf, angles_csv, ply, bvh, bvh_fps):
+def reconstruct(observations, camera, model, output, method, reference_frame, structure_frame, thorough, report_dir,
+                truth, images_dir, quiet, link_names, colmap_camera_id, scale_track_distance, scale_link_length,
+                scale_depth, urdf, angles_csv, ply, bvh, bvh_fps):
     """Recover joints, motion and 3D points from point tracks.
 
     OBSERVATIONS is an observations.csv or a tracks.npz of a dense point tracker; --camera a
@@ -249,7 +252,7 @@ def reconstruct(observations, camera, model, output, method, reference_frame, st
         images = _frame_images(images_dir, cam, obs)
         progress("reading inputs", 1.0)
         result = run(obs, cam, tree, method=method, reference_frame=reference_frame,
-                     structure_frame=structure_frame, source=str(observations), progress=progress)
+                     structure_frame=structure_frame, source=str(observations), thorough=thorough, progress=progress)
     if not result.ok:
         click.echo(f"artsfm: estimation failed: {result.message}", err=True)
         sys.exit(EXIT_FAILED)

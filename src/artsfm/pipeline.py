@@ -9,7 +9,7 @@ import numpy as np
 from .camera import Camera
 from .errors import InputError
 from .estimate.baseline import reconstruct_per_link_opencv
-from .estimate.bundle import reconstruct_ba
+from .estimate.bundle import BundleOptions, reconstruct_ba
 from .estimate.init import per_link_motions
 from .estimate.paper import MIN_TRACKS_PER_LINK, PaperOptions, reconstruct_paper
 from .estimate.topology import MIN_FRAMES, infer_tree
@@ -100,7 +100,7 @@ def topology_from_data(observations: Observations, camera: Camera, reference_fra
 
 def reconstruct(observations: Observations, camera: Camera, tree: KinematicTree | None = None,
                 method: str = "ba", reference_frame: int | None = None, *,
-                structure_frame: int | None = None, source: str = "observations",
+                structure_frame: int | None = None, source: str = "observations", thorough: bool = False,
                 progress: Callable[[str, float | None], None] | None = None) -> Result:
     """Joints, motion and points of an articulated object seen by one calibrated camera.
 
@@ -108,6 +108,8 @@ def reconstruct(observations: Observations, camera: Camera, tree: KinematicTree 
     method: "ba" (bundle adjustment over all frames, the default), "paper" (Zhang & Liu) or
         "opencv" (each link alone, the baseline)
     reference_frame: default the smallest observed frame
+    thorough: ba only: the top-down starts in every search too (``BundleOptions.top_down``),
+        which mends some wrong basins at several times the CPU
     progress: called as ``progress(stage, fraction)`` at the stage boundaries ("checking inputs",
         "topology from the motion", "estimating (METHOD)"); fraction is the part of the stage done
         (0 to 1), or None for a stage just begun whose length is unknown
@@ -117,6 +119,8 @@ def reconstruct(observations: Observations, camera: Camera, tree: KinematicTree 
     report = progress or (lambda stage, fraction: None)
     if method not in METHODS:
         raise InputError("--method", None, f"unknown method '{method}'; choose one of {', '.join(METHODS)}")
+    if thorough and method != "ba":
+        raise InputError("--thorough", None, f"applies to --method ba only, not to '{method}'")
     report("checking inputs", 0.0)
     check_inputs(observations, tree, reference_frame, source, method)
     if structure_frame is not None and structure_frame not in observations.frames:
@@ -132,7 +136,7 @@ def reconstruct(observations: Observations, camera: Camera, tree: KinematicTree 
     if method == "paper":
         result = reconstruct_paper(observations, camera, tree, reference_frame, PaperOptions(structure_frame=structure_frame))
     elif method == "ba":
-        result = reconstruct_ba(observations, camera, tree, reference_frame)
+        result = reconstruct_ba(observations, camera, tree, reference_frame, BundleOptions(top_down=thorough))
     else:
         result = reconstruct_per_link_opencv(observations, camera, tree, reference_frame)
     result.diagnostics["topology"] = "from the data" if inferred else "from the model"

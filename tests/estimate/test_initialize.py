@@ -1,6 +1,6 @@
 """The closed-form starts of the bundle adjustment (artsfm.estimate.initialize), and the top-down
-starts the adjustment asks for: always by default, and where its fit fails the test against
-free links in any case."""
+starts the adjustment asks for where its fit fails the test against free links, and in its
+thorough search (BundleOptions.top_down) always."""
 
 from dataclasses import replace
 
@@ -59,15 +59,14 @@ def test_a_fit_that_fails_the_free_links_test_tries_the_top_down_starts(monkeypa
     assert _angle_rmse_deg(result, scene) < 1.5 * bound.angle_rmse_deg
 
 
-def test_without_top_down_a_fit_that_passes_the_free_links_test_needs_no_top_down_start(monkeypatch):
+def test_a_fit_that_passes_the_free_links_test_needs_no_top_down_start(monkeypatch):
     scene = simulate_scene(SceneConfig(n_links=3, noise_px=1.0), seed=0)
     monkeypatch.setattr(MirrorStarts, "top_down_starts", lambda self: pytest.fail("top-down starts asked for"))
-    result = bundle.reconstruct_ba(scene.observations, scene.camera, scene.tree,
-                                   options=bundle.BundleOptions(top_down=False))
+    result = bundle.reconstruct_ba(scene.observations, scene.camera, scene.tree)
     assert result.ok and result.diagnostics["free_links_test"]["p_value"] > 1e-3
 
 
-def test_the_top_down_starts_also_compete_with_a_fit_the_free_links_test_accepts(monkeypatch):
+def test_in_the_thorough_search_the_top_down_starts_compete_with_a_fit_the_test_accepts(monkeypatch):
     # seed 48: every start of the links' own motions ends 13 times the bound away in one
     # minimum the test accepts (p 0.12) at a robust cost of 636; a top-down start (the truth
     # stands in for it) ends at 510, 0.92 times the bound
@@ -75,13 +74,13 @@ def test_the_top_down_starts_also_compete_with_a_fit_the_free_links_test_accepts
     truth = replace(rereference(scene.truth, 0), diagnostics={"method": "closed-form, top-down (the truth)",
                                                                "per_link_noise_px": 1.0})
     monkeypatch.setattr(MirrorStarts, "top_down_starts", lambda self: [truth])
-    result = bundle.reconstruct_ba(scene.observations, scene.camera, scene.tree)
+    result = bundle.reconstruct_ba(scene.observations, scene.camera, scene.tree,
+                                   options=bundle.BundleOptions(top_down=True))
     assert result.ok, result.message
     assert result.diagnostics["initialization"] == "closed-form, top-down (the truth)"
     bound = cramer_rao(scene.truth, scene.observations, scene.camera, scene.tree, 1.0)
     assert _angle_rmse_deg(result, scene) < 1.5 * bound.angle_rmse_deg
-    without = bundle.reconstruct_ba(scene.observations, scene.camera, scene.tree,
-                                    options=bundle.BundleOptions(top_down=False))
+    without = bundle.reconstruct_ba(scene.observations, scene.camera, scene.tree)
     assert without.diagnostics["free_links_test"]["p_value"] > 1e-3  # accepted, and wrong:
     assert _angle_rmse_deg(without, scene) > 5 * bound.angle_rmse_deg
 
@@ -90,7 +89,8 @@ def test_a_top_down_fit_does_not_hold_rigid_a_joint_the_accepted_fit_turns():
     # 4 px, seed 40: a top-down start holds joint 1 (turning 40 deg) rigid; its fit costs 516
     # more than the accepted fit of the links' own motions, less than joint 1's turn charge
     scene = simulate_scene(SceneConfig(n_links=3, noise_px=4.0), seed=40)
-    result = bundle.reconstruct_ba(scene.observations, scene.camera, scene.tree)
+    result = bundle.reconstruct_ba(scene.observations, scene.camera, scene.tree,
+                                   options=bundle.BundleOptions(top_down=True))
     assert result.ok and all(reason is None for reason in result.joint_reason)
     left = [item["why"] for item in result.diagnostics["initializations_left"]]
     assert "it holds joint(s) link1 rigid, which the fit of the links' own motions the test accepts turns" in left

@@ -118,14 +118,16 @@ class BundleOptions:
     second search adjusts this many of its best ranked starts in full and leaves none of them
     early (abandon_ratio None): the short screens rank the starts of a contaminated sequence
     poorly (outliers seeds 67, 134, 194: 6.4, 7.2, 20.1 times the bound with the default
-    ranking, 0.95, 0.90, 2.2 with 6 starts adjusted in full). top_down: adjust the top-down
-    starts (:meth:`.initialize.MirrorStarts.top_down_starts`) too where a start of the links'
-    own gave a fit the test against free links accepts (off: only where none did), each left
-    as abandon_ratio says: such a fit can still be in a wrong basin, at noise and accepted,
-    that the top-down starts are not (missing40 seeds 48, 150: 13.0 times the bound both,
-    0.92 and 1.28 from the top-down starts). Off in the windows a sequence of short tracks
-    starts from, each of which gets a search of its own (tracks-mid seed 9: 78 s against 43 s
-    of CPU with them, its windows' fits 3 s against 0.8 s each)."""
+    ranking, 0.95, 0.90, 2.2 with 6 starts adjusted in full). top_down (the thorough search):
+    adjust the top-down starts (:meth:`.initialize.MirrorStarts.top_down_starts`) also where a
+    start of the links' own gave a fit the test against free links accepts (off: only where
+    none did), each left as abandon_ratio says: such a fit can still be in a wrong basin, at
+    noise and accepted, that the top-down starts are not (missing40 seeds 48, 150: 13.0 times
+    the bound both, 0.92 and 1.28 from the top-down starts). Off by default for its cost:
+    building those starts fits every child through its joint, 3-4 times the CPU of the 20-frame
+    speed problem (0.8-1.2 s against 2.9-4.2 s, seeds 0-4) and 5 times that of the 200-frame one
+    (4.0 s against 19.8 s). Off in the windows a sequence of short tracks starts from, each of
+    which gets a search of its own (tracks-mid seed 9: 78 s against 43 s with them)."""
 
     max_iterations: int = 50
     robust: bool = True
@@ -141,7 +143,7 @@ class BundleOptions:
     hold_still: bool = True
     again_without_outliers: bool = True
     again_starts: int = 6
-    top_down: bool = True
+    top_down: bool = False
 
 
 def _state_from(result: Result, frames: np.ndarray, track_ids, tree: KinematicTree) -> tuple[State, np.ndarray, np.ndarray]:
