@@ -3,6 +3,8 @@ and the topology found from the data."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -216,8 +218,6 @@ def test_the_thorough_search_is_refused_for_other_methods(paper, method):
 
 @pytest.mark.parametrize("thorough", [False, True])
 def test_the_thorough_search_reaches_the_bundle_adjustment(paper, monkeypatch, thorough):
-    from dataclasses import replace
-
     import artsfm.pipeline as pipeline
 
     seen = []

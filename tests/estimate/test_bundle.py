@@ -196,7 +196,7 @@ def test_a_start_far_above_the_best_is_left_after_its_first_robust_run():
 
 def test_the_starts_left_out_are_listed_with_why():
     sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, n_frames=10), 4)
-    result = reconstruct_ba(sc.observations, sc.camera, sc.tree, options=BundleOptions(adjusted_starts=1, top_down=False))
+    result = reconstruct_ba(sc.observations, sc.camera, sc.tree, options=BundleOptions(adjusted_starts=1))
     d = result.diagnostics
     assert d["initializations_tried"] == [d["initialization"]]
     left = d["initializations_left"]

@@ -87,7 +87,8 @@ def test_in_the_thorough_search_the_top_down_starts_compete_with_a_fit_the_test_
 
 def test_a_top_down_fit_does_not_hold_rigid_a_joint_the_accepted_fit_turns():
     # 4 px, seed 40: a top-down start holds joint 1 (turning 40 deg) rigid; its fit costs 516
-    # more than the accepted fit of the links' own motions, less than joint 1's turn charge
+    # more than the accepted fit of the links' own motions, and without the rule it won by
+    # joint 1's turn charge
     scene = simulate_scene(SceneConfig(n_links=3, noise_px=4.0), seed=40)
     result = bundle.reconstruct_ba(scene.observations, scene.camera, scene.tree,
                                    options=bundle.BundleOptions(top_down=True))

@@ -127,7 +127,7 @@ class BundleOptions:
     building those starts fits every child through its joint, 3-4 times the CPU of the 20-frame
     speed problem (0.8-1.2 s against 2.9-4.2 s, seeds 0-4) and 5 times that of the 200-frame one
     (4.0 s against 19.8 s). Off in the windows a sequence of short tracks starts from, each of
-    which gets a search of its own (tracks-mid seed 9: 78 s against 43 s with them)."""
+    which gets a search of its own (tracks-mid seed 9: 78 s of CPU with them, 43 s without)."""
 
     max_iterations: int = 50
     robust: bool = True
@@ -440,7 +440,8 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
                 # not on whether a joint turns: a joint the top-down start (from the base's rigid
                 # reconstruction alone) holds rigid would win by the turn charge where the
                 # accepted fit turns it (chain3-4px seeds 40, 55, 68: joint 1 or 2 reported
-                # undetermined, each turning 40 deg; cost 516-602 above the turning fit's)
+                # undetermined, each turning 40 deg; robust cost 516 and 602 above the accepted
+                # fit's in 40 and 55, 256 above a turning top-down fit's in 68)
                 attempts[-1] = (name, None, f"it holds joint(s) {', '.join(held)} rigid, which the fit of the "
                                             "links' own motions the test accepts turns")
         if best is None:
