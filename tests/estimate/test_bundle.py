@@ -194,6 +194,42 @@ def test_a_start_far_above_the_best_is_left_after_its_first_robust_run():
         assert attempts[-1][1] is not None
 
 
+def test_a_start_clearly_above_the_limit_is_left_in_its_first_robust_run(monkeypatch):
+    sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, n_frames=10), 4)
+    wrong = 0.4 * np.random.default_rng(2).normal(size=sc.truth.angles.shape)
+    start = bundle._prepare(replace(sc.truth, angles=sc.truth.angles + np.where(np.arange(10)[:, None] > 0, wrong, 0.0)),
+                            sc.observations, sc.camera, sc.tree)
+    scale = robust.noise_scale(bundle.residuals(start.state, sc.tree, start.observed.tuple, start.observed.whiten))
+
+    def problem():
+        return bundle.Problem(start.layout, start.observed, scale, start.depth)
+
+    whole = bundle.levenberg_marquardt(problem(), start.state, 50, bundle.ROBUST_TOLERANCE)
+    assert whole.converged and whole.iterations > 4
+    monkeypatch.setattr(bundle, "EARLY_CHECK_FROM", 2)
+    monkeypatch.setattr(bundle, "EARLY_CHECK_EVERY", 1)
+    # checked on the way, the run is the uninterrupted one
+    checked = bundle._first_run(start, problem(), start.state, start.observed, 50, np.inf)
+    assert checked.iterations == whole.iterations and checked.cost == whole.cost
+    assert np.array_equal(checked.state.angles, whole.state.angles) and np.array_equal(checked.state.xyz, whole.state.xyz)
+    # above the margin times the limit after 2 iterations it is left there, below it goes on
+    two = bundle.levenberg_marquardt(problem(), start.state, 2, bundle.ROBUST_TOLERANCE)
+    at_two = bundle._robust_cost(start, two.state, start.observed)
+    final = bundle._robust_cost(start, whole.state, start.observed)
+    assert at_two > 2.0 * final
+    with pytest.raises(bundle._Abandoned) as left:
+        bundle._first_run(start, problem(), start.state, start.observed, 50, 0.99 * at_two / bundle.EARLY_ABANDON_MARGIN)
+    assert left.value.iterations == 2 and left.value.cost == pytest.approx(at_two)
+    assert bundle._first_run(start, problem(), start.state, start.observed, 50, at_two).cost == whole.cost
+    # through a full adjustment, with why
+    attempts = []
+    bundle._run("later", start, sc.observations, BundleOptions(), attempts,
+                best_cost=0.99 * at_two / bundle.EARLY_ABANDON_MARGIN / 1.5)
+    assert attempts[-1][1] is None
+    assert attempts[-1][2].startswith("left after 2 iterations of its first robust run: robust cost")
+    assert "above 1.3 x 1.5 times the best start's" in attempts[-1][2]
+
+
 def test_the_starts_left_out_are_listed_with_why():
     sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, n_frames=10), 4)
     result = reconstruct_ba(sc.observations, sc.camera, sc.tree, options=BundleOptions(adjusted_starts=1))
@@ -203,7 +239,7 @@ def test_the_starts_left_out_are_listed_with_why():
     assert left, "the scene has several closed-form starts"
     # (the depth reversals of the answer are adjusted whatever their screened cost, and left
     # after their first robust run where it is above the answer's)
-    assert all(item["why"].startswith("left after its first robust run" if "depth reversal" in item["initialization"]
+    assert all(item["why"].startswith("left after " if "depth reversal" in item["initialization"]
                                       else "left out: a higher cost") for item in left)
     assert d["initialization"] not in [item["initialization"] for item in left]
 

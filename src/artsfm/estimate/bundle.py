@@ -5,7 +5,8 @@
    (:mod:`.basins`) and the two-view start each get a short robust adjustment (on at most
    SCREEN_FRAMES frames and SCREEN_TRACKS tracks per link), the best two a full one; the
    paper's method (:mod:`.paper`) is the start tried where none of them lands near the tracks.
-   A later start whose first robust run leaves it far above the best one is left there. Where
+   A later start whose first robust run leaves it far above the best one is left there (or
+   in that run, once it is clearly above, :func:`_first_run`). Where
    the cheapest fails the test against free links (:mod:`.model_check`), or none of them could
    be adjusted, the top-down starts,
    which take the children's motions from their joints rather than from their own rigid fits,
@@ -85,7 +86,8 @@ class BundleOptions:
     short adjustment is above this many times the best start's is not adjusted in full, and
     one whose robust cost after its first robust run is above this many times the best
     finished start's is left there (a wrong basin costs most of the time, and the later runs
-    only relabel and re-weight; None: every start runs to the end); screen_stages,
+    only relabel and re-weight; in that run already where it is clearly above,
+    :func:`_first_run`; None: every start runs to the end); screen_stages,
     screen_prune_ratio: the short adjustments stop at these iteration counts, and a start whose
     cost there is above this many times the lowest any start had there is left there (its cost
     stays above it, :func:`_screen`; at least abandon_ratio, so that no start it leaves would
@@ -1005,8 +1007,12 @@ def _run(name, start, observations, options, attempts, best_cost: float | None =
         attempts.append((name, None, f"the adjustment broke down ({exc})"))
         return
     except _Abandoned as left:
-        attempts.append((name, None, f"left after its first robust run: robust cost {left.cost:.4g}, above "
-                                     f"{options.abandon_ratio} times the best start's {best_cost:.4g}"))
+        if left.iterations is None:
+            why = f"left after its first robust run: robust cost {left.cost:.4g}, above"
+        else:
+            why = (f"left after {left.iterations} iterations of its first robust run: robust cost {left.cost:.4g}, "
+                   f"above {EARLY_ABANDON_MARGIN} x")
+        attempts.append((name, None, f"{why} {options.abandon_ratio} times the best start's {best_cost:.4g}"))
         return
     if fits is not None:
         fits[id(result)] = fit
@@ -1065,11 +1071,12 @@ def _checked(result: Result, fit) -> Result:
 
 
 class _Abandoned(Exception):
-    """A start left after its first robust run, its cost far above the best start's."""
+    """A start left in or after its first robust run, its cost far above the best start's;
+    iterations: those of the run where it was left in it (None: after it)."""
 
-    def __init__(self, cost: float):
+    def __init__(self, cost: float, iterations: int | None = None):
         super().__init__(cost)
-        self.cost = cost
+        self.cost, self.iterations = cost, iterations
 
 
 def _wrong_basin(result: Result) -> bool:
@@ -1274,7 +1281,8 @@ def _adjust(start: _Start, observations: Observations, options: BundleOptions, a
             relabel: bool = True, check: bool = True):
     """Robust adjustment, outlier rejection and the final least squares from one start.
 
-    abandon_above: stop after the first robust run if the robust cost is above this
+    abandon_above: stop after the first robust run if the robust cost is above this (or in it,
+    :func:`_first_run`)
     relabel: score the tracks on the links between the robust runs (:func:`_robust_rounds`)
     check: test the fit against free links (else the caller does, :func:`_checked`)
     returns: the Result, the robust cost of its residuals (to compare initializations) and the
@@ -1389,12 +1397,11 @@ def _robust_rounds(start: _Start, state: State, layout: Layout, observed: Observ
         out = bad | held
         use = observed.subset(~out[observed.track])
         problem = Problem(replace(layout, free_points=layout.free_points & ~out), use, scale, start.depth)
-        sol = levenberg_marquardt(problem, state, options.max_iterations, ROBUST_TOLERANCE)
-        state, iterations = sol.state, iterations + sol.iterations
         if round_ == 0 and abandon_above is not None:
-            cost = _robust_cost(start, state, observed)
-            if cost > abandon_above:
-                raise _Abandoned(cost)
+            sol = _first_run(start, problem, state, observed, options.max_iterations, abandon_above)
+        else:
+            sol = levenberg_marquardt(problem, state, options.max_iterations, ROBUST_TOLERANCE)
+        state, iterations = sol.state, iterations + sol.iterations
         r = residuals(state, tree, use.tuple, use.whiten)
         previous, scale = scale, robust.inlier_scale(r)
         n_inliers = int(np.sum(~robust.outlier_observations(r, scale)))
@@ -1418,6 +1425,39 @@ def _robust_rounds(start: _Start, state: State, layout: Layout, observed: Observ
         if not changed and scale > 0.9 * previous:
             break
     return state, observed, link, bad, scale, iterations
+
+
+def _first_run(start: _Start, problem: Problem, state: State, observed: Observed, max_iterations: int,
+               abandon_above: float):
+    """The first robust run of :func:`_robust_rounds` (its Solution) for a start that is left
+    where its robust cost ends above ``abandon_above``, or is already above EARLY_ABANDON_MARGIN
+    times that after EARLY_CHECK_FROM iterations or any EARLY_CHECK_EVERY after them: the run
+    goes on exactly as one uninterrupted run would (:func:`.bundle_solver.levenberg_marquardt`
+    resumed). raises: _Abandoned"""
+    done, sol, chunk = 0, None, EARLY_CHECK_FROM
+    while True:
+        chunk = min(chunk, max_iterations - done)
+        sol = levenberg_marquardt(problem, state, chunk, ROBUST_TOLERANCE, resume=sol)
+        done += chunk
+        finished = sol.converged or done >= max_iterations
+        cost = _robust_cost(start, sol.state, observed)
+        if cost > (1.0 if finished else EARLY_ABANDON_MARGIN) * abandon_above:
+            raise _Abandoned(cost, None if finished else done)
+        if finished:
+            return replace(sol, iterations=done - chunk + sol.iterations)
+        chunk = EARLY_CHECK_EVERY
+
+
+# A start whose robust cost is above EARLY_ABANDON_MARGIN times the limit of its first robust run
+# after EARLY_CHECK_FROM of its iterations (and every EARLY_CHECK_EVERY after them) is left
+# there. Traced on 415 first runs with a limit (138 trials of chain3-1px, 2px, 4px, missing40,
+# chain8, outliers, tree6, static-base, sparse3): after 15 iterations, the runs that ended
+# below their limit were at most 1.29 times it there (chain3-1px seed 1), and those that became
+# the best fit at most 1.04 (outliers seed 1); the rule leaves 25% of those runs' iterations
+# out, none of a run that ended below its limit.
+EARLY_CHECK_FROM = 15
+EARLY_CHECK_EVERY = 5
+EARLY_ABANDON_MARGIN = 1.3
 
 
 def _still_joints(state: State, layout: Layout, cov_frame, sigma2: float):
