@@ -1320,16 +1320,27 @@ def _adjust(start: _Start, observations: Observations, options: BundleOptions, a
     inlier = ~outlier_obs & layout.free_points[observed.track]
     final = Problem(layout, observed.subset(inlier), None, depth)
     reasons = list(reasons)
+    turning = None  # the pass before the last joints were held, and the held joints' extra parameters
     while True:  # each pass holds at least one more joint rigid, or is the last
         sol = levenberg_marquardt(final, state, options.max_iterations)
         state, iterations = sol.state, iterations + sol.iterations
         r = residuals(state, tree, final.observed.tuple, final.observed.whiten)
+        if turning is not None and _turn_shows(r, turning):
+            # the Wald test leaves out the angles' correlations through the axis, and at high
+            # noise its linearization: the cost of holding the joints says they turn after all
+            # (chain3-4px seed 18, truth-started: joint 1 turning 28 deg, Wald 37.9 against
+            # 43.8, and the held fit failed the test against free links at p 7e-7)
+            sol, layout, final, r, sigma2, cov_struct, cov_frame, reasons = turning[0]
+            state = sol.state
+            break
         dof = max(r.size - layout.n_params, 1)
         sigma2 = float(np.sum(r**2) / dof)
         cov_struct, cov_frame = final.covariance(state)
-        still, why = _still_joints(state, layout, cov_frame, sigma2)
+        still, why, n_angles = _still_joints(state, layout, cov_frame, sigma2)
         if not still.any() or not options.hold_still:
             break
+        turning = ((sol, layout, final, r, sigma2, cov_struct, cov_frame, list(reasons)),
+                   int(np.sum(4 + n_angles[still[1:]])))
         # held rigid to its parent and adjusted again: an axis fitted to the noise is no axis
         for i in np.nonzero(still)[0]:
             reasons[i] = why[i]
@@ -1424,6 +1435,11 @@ def _robust_rounds(start: _Start, state: State, layout: Layout, observed: Observ
             observed = replace(observed, link=link[observed.track])
         if not changed and scale > 0.9 * previous:
             break
+    # The tracks held out of the last run kept points fitted to the poses of the run before it
+    # (and to its scale: the depth prior is over the free points, which were others then): on
+    # the last run's poses they would be taken for outliers (chain3-4px seed 3, truth-started:
+    # 64 observations of 5 tracks near joint 2, residuals up to 39 px at 4 px of noise)
+    state = _points_fitted(state, layout, observed, held & layout.free_points, start.depth, scale)
     return state, observed, link, bad, scale, iterations
 
 
@@ -1460,8 +1476,18 @@ EARLY_CHECK_EVERY = 5
 EARLY_ABANDON_MARGIN = 1.3
 
 
+def _turn_shows(r_held, turning) -> bool:
+    """The fit with joints held (its residuals ``r_held`` (n, 2)) costs more than the fit
+    ``turning`` (the pass of :func:`_adjust` before, and the held joints' line and angle
+    parameters) by more than TURN_SIGNIFICANCE of chi-square with those parameters, at its noise."""
+    (_, _, _, r_turning, sigma2, *_), n_params = turning
+    increase = float(np.sum(r_held**2) - np.sum(r_turning**2)) / sigma2
+    return increase > chi2.ppf(TURN_SIGNIFICANCE, n_params)
+
+
 def _still_joints(state: State, layout: Layout, cov_frame, sigma2: float):
-    """(L,) bool: the free joints whose angles are all within the noise of 0, and the reasons.
+    """(L,) bool: the free joints whose angles are all within the noise of 0, the reasons, and
+    the frames (J,) each joint's test was over.
 
     A Wald test: the squared angles over their variances (the diagonal of the frames' covariance
     blocks; their correlations through the axis are left out), summed over the free frames, is
@@ -1482,7 +1508,7 @@ def _still_joints(state: State, layout: Layout, cov_frame, sigma2: float):
     why = [None] + [f"the joint does not turn as far as the data can tell: its angles are within the noise of 0 "
                     f"(Wald statistic {statistic[j]:.1f} over {n[j]} frames; a turn shows above {threshold[j]:.1f})"
                     for j in range(n_joints)]
-    return still, why
+    return still, why, n
 
 
 def _few_per_link(flag, link, has_point, n_links: int, fraction: float = 1.0 / 3.0) -> np.ndarray:
@@ -1510,21 +1536,29 @@ def _angles_not_observed(observable, solved, free_joints, frames, tree) -> dict:
 
 def _receded_points_fitted(state: State, layout: Layout, observed: Observed, far: np.ndarray, depth: float) -> State:
     """``state`` with the points ``far`` (P,) (left out as receding) fitted alone to their
-    observations, everything else held: for the robust cost only, which would otherwise charge
+    observations (:func:`_points_fitted`): for the robust cost only, which would otherwise charge
     a fit for the tracks whose depth it found unobservable (static-base seed 80: two such tracks
     cost 92 and 132 against about 25 for any other, and a wrong fit that kept them won at 906
     against 1035, RMSE 24 against 0.8 times the bound)."""
-    far = far & (state.xyz[:, 2] > 0)  # (one behind the reference camera stays where it is)
-    if not far.any():
+    return _points_fitted(state, layout, observed, far, depth)
+
+
+def _points_fitted(state: State, layout: Layout, observed: Observed, which: np.ndarray, depth: float,
+                   scale_px: float | None = None) -> State:
+    """``state`` with the points ``which`` (P,) fitted alone to their observations, everything
+    else held (Cauchy loss at ``scale_px``; None: least squares). A point behind the reference
+    camera stays where it is."""
+    which = which & (state.xyz[:, 2] > 0)
+    if not which.any():
         return state
-    alone = Layout(layout.tree, np.zeros_like(layout.free_frames), np.zeros_like(layout.free_joints), far)
+    alone = Layout(layout.tree, np.zeros_like(layout.free_frames), np.zeros_like(layout.free_joints), which)
     # no depth prior: the held poses fix the gauge, and the prior would pull the points in
-    problem = Problem(alone, observed.subset(far[observed.track]), None, depth, prior_weight=0.0)
-    return levenberg_marquardt(problem, state, RECEDED_ITERATIONS).state
+    problem = Problem(alone, observed.subset(which[observed.track]), scale_px, depth, prior_weight=0.0)
+    return levenberg_marquardt(problem, state, POINTS_ALONE_ITERATIONS).state
 
 
-# Levenberg-Marquardt iterations of the receded points' fit (each point a 3 x 3 problem of its own).
-RECEDED_ITERATIONS = 20
+# Levenberg-Marquardt iterations of a fit of points alone (each point a 3 x 3 problem of its own).
+POINTS_ALONE_ITERATIONS = 20
 
 
 def _receding(state: State, candidates, factor: float = 20.0) -> np.ndarray:
