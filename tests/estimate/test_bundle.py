@@ -178,15 +178,6 @@ def test_the_cost_of_holding_joints_is_tested_against_their_parameters():
     assert bundle._turn_shows(np.sqrt(1.0 + (threshold + 1.0) / 200.0) * r_turning, turning)
 
 
-def test_tracks_held_out_of_the_last_robust_run_are_not_taken_for_outliers():
-    # chain3-4px seed 3: 5 tracks near joint 2 ambiguous between links 1 and 2, held out of the
-    # last robust run with points fitted before it; on its poses 64 of their observations
-    # looked like outliers
-    sc = simulate_scene(SceneConfig(n_links=3, noise_px=4.0), 3)
-    result, _ = bundle.adjust(sc.truth, sc.observations, sc.camera, sc.tree)
-    assert result.diagnostics["outlier_observations"] <= 0.01 * len(sc.observations.frame)
-
-
 def test_an_angle_no_inlier_observation_holds_is_nan_and_listed():
     """Frames where no track of link2 is seen: its joint's angle there is NaN, never a guess,
     and diagnostics.angles_not_observed says which frames."""

@@ -1435,11 +1435,6 @@ def _robust_rounds(start: _Start, state: State, layout: Layout, observed: Observ
             observed = replace(observed, link=link[observed.track])
         if not changed and scale > 0.9 * previous:
             break
-    # The tracks held out of the last run kept points fitted to the poses of the run before it
-    # (and to its scale: the depth prior is over the free points, which were others then): on
-    # the last run's poses they would be taken for outliers (chain3-4px seed 3, truth-started:
-    # 64 observations of 5 tracks near joint 2, residuals up to 39 px at 4 px of noise)
-    state = _points_fitted(state, layout, observed, held & layout.free_points, start.depth, scale)
     return state, observed, link, bad, scale, iterations
 
 
@@ -1536,29 +1531,21 @@ def _angles_not_observed(observable, solved, free_joints, frames, tree) -> dict:
 
 def _receded_points_fitted(state: State, layout: Layout, observed: Observed, far: np.ndarray, depth: float) -> State:
     """``state`` with the points ``far`` (P,) (left out as receding) fitted alone to their
-    observations (:func:`_points_fitted`): for the robust cost only, which would otherwise charge
+    observations, everything else held: for the robust cost only, which would otherwise charge
     a fit for the tracks whose depth it found unobservable (static-base seed 80: two such tracks
     cost 92 and 132 against about 25 for any other, and a wrong fit that kept them won at 906
     against 1035, RMSE 24 against 0.8 times the bound)."""
-    return _points_fitted(state, layout, observed, far, depth)
-
-
-def _points_fitted(state: State, layout: Layout, observed: Observed, which: np.ndarray, depth: float,
-                   scale_px: float | None = None) -> State:
-    """``state`` with the points ``which`` (P,) fitted alone to their observations, everything
-    else held (Cauchy loss at ``scale_px``; None: least squares). A point behind the reference
-    camera stays where it is."""
-    which = which & (state.xyz[:, 2] > 0)
-    if not which.any():
+    far = far & (state.xyz[:, 2] > 0)  # (one behind the reference camera stays where it is)
+    if not far.any():
         return state
-    alone = Layout(layout.tree, np.zeros_like(layout.free_frames), np.zeros_like(layout.free_joints), which)
+    alone = Layout(layout.tree, np.zeros_like(layout.free_frames), np.zeros_like(layout.free_joints), far)
     # no depth prior: the held poses fix the gauge, and the prior would pull the points in
-    problem = Problem(alone, observed.subset(which[observed.track]), scale_px, depth, prior_weight=0.0)
-    return levenberg_marquardt(problem, state, POINTS_ALONE_ITERATIONS).state
+    problem = Problem(alone, observed.subset(far[observed.track]), None, depth, prior_weight=0.0)
+    return levenberg_marquardt(problem, state, RECEDED_ITERATIONS).state
 
 
-# Levenberg-Marquardt iterations of a fit of points alone (each point a 3 x 3 problem of its own).
-POINTS_ALONE_ITERATIONS = 20
+# Levenberg-Marquardt iterations of the receded points' fit (each point a 3 x 3 problem of its own).
+RECEDED_ITERATIONS = 20
 
 
 def _receding(state: State, candidates, factor: float = 20.0) -> np.ndarray:
