@@ -172,10 +172,9 @@ def test_a_turning_joint_the_wald_test_would_hold_is_kept_turning_by_its_cost():
 
 def test_the_cost_of_holding_joints_is_tested_against_their_parameters():
     r_turning = np.ones((100, 2))
-    turning = ((None, None, None, r_turning, 1.0), 24)  # 4 + 20 angles
-    threshold = bundle.chi2.ppf(bundle.TURN_SIGNIFICANCE, 24)
-    assert not bundle._turn_shows(np.sqrt(1.0 + (threshold - 1.0) / 200.0) * r_turning, turning)
-    assert bundle._turn_shows(np.sqrt(1.0 + (threshold + 1.0) / 200.0) * r_turning, turning)
+    threshold = bundle.chi2.ppf(bundle.TURN_SIGNIFICANCE, 24)  # 4 + 20 angles
+    assert not bundle._turn_shows(np.sqrt(1.0 + (threshold - 1.0) / 200.0) * r_turning, r_turning, 1.0, 24)
+    assert bundle._turn_shows(np.sqrt(1.0 + (threshold + 1.0) / 200.0) * r_turning, r_turning, 1.0, 24)
 
 
 def test_an_angle_no_inlier_observation_holds_is_nan_and_listed():

@@ -1320,17 +1320,17 @@ def _adjust(start: _Start, observations: Observations, options: BundleOptions, a
     inlier = ~outlier_obs & layout.free_points[observed.track]
     final = Problem(layout, observed.subset(inlier), None, depth)
     reasons = list(reasons)
-    turning = None  # the pass before the last joints were held, and the held joints' extra parameters
+    turning, held_params = None, 0  # the pass before the last joints were held, their line and angle parameters
     while True:  # each pass holds at least one more joint rigid, or is the last
         sol = levenberg_marquardt(final, state, options.max_iterations)
         state, iterations = sol.state, iterations + sol.iterations
         r = residuals(state, tree, final.observed.tuple, final.observed.whiten)
-        if turning is not None and _turn_shows(r, turning):
+        if turning is not None and _turn_shows(r, turning[3], turning[4], held_params):
             # the Wald test leaves out the angles' correlations through the axis, and at high
             # noise its linearization: the cost of holding the joints says they turn after all
             # (chain3-4px seed 18, truth-started: joint 1 turning 28 deg, Wald 37.9 against
             # 43.8, and the held fit failed the test against free links at p 7e-7)
-            sol, layout, final, r, sigma2, cov_struct, cov_frame, reasons = turning[0]
+            sol, layout, final, r, sigma2, cov_struct, cov_frame, reasons = turning
             state = sol.state
             break
         dof = max(r.size - layout.n_params, 1)
@@ -1339,8 +1339,8 @@ def _adjust(start: _Start, observations: Observations, options: BundleOptions, a
         still, why, n_angles = _still_joints(state, layout, cov_frame, sigma2)
         if not still.any() or not options.hold_still:
             break
-        turning = ((sol, layout, final, r, sigma2, cov_struct, cov_frame, list(reasons)),
-                   int(np.sum(4 + n_angles[still[1:]])))
+        turning = (sol, layout, final, r, sigma2, cov_struct, cov_frame, list(reasons))
+        held_params = int(np.sum(4 + n_angles[still[1:]]))
         # held rigid to its parent and adjusted again: an axis fitted to the noise is no axis
         for i in np.nonzero(still)[0]:
             reasons[i] = why[i]
@@ -1471,11 +1471,10 @@ EARLY_CHECK_EVERY = 5
 EARLY_ABANDON_MARGIN = 1.3
 
 
-def _turn_shows(r_held, turning) -> bool:
-    """The fit with joints held (its residuals ``r_held`` (n, 2)) costs more than the fit
-    ``turning`` (the pass of :func:`_adjust` before, and the held joints' line and angle
-    parameters) by more than TURN_SIGNIFICANCE of chi-square with those parameters, at its noise."""
-    (_, _, _, r_turning, sigma2, *_), n_params = turning
+def _turn_shows(r_held, r_turning, sigma2: float, n_params: int) -> bool:
+    """The fit with joints held (its residuals ``r_held`` (n, 2)) costs more than the fit with
+    them turning (``r_turning`` (n, 2), noise variance ``sigma2``) by more than TURN_SIGNIFICANCE
+    of chi-square with the held joints' ``n_params`` line and angle parameters."""
     increase = float(np.sum(r_held**2) - np.sum(r_turning**2)) / sigma2
     return increase > chi2.ppf(TURN_SIGNIFICANCE, n_params)
 
