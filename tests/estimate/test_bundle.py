@@ -361,6 +361,24 @@ def test_where_no_start_can_be_adjusted_the_top_down_starts_are_tried():
     assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound.angle_rmse_deg
 
 
+def test_where_no_fit_passes_the_free_links_test_every_link_is_refitted_through_its_joint(monkeypatch):
+    """Missing40 seed 90: no start of the links' own motions or top-down gives a fit the test
+    against free links accepts (the best 20.8 times the bound); link2 refitted through its joint
+    from a fit's own base and link1 poses reaches the truth's basin (0.8)."""
+    from artsfm.estimate import basins
+    from artsfm.estimate.crb import cramer_rao
+
+    sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, missing_fraction=0.4), 90)
+    refitted = []
+    choices = basins.refit_choices
+    monkeypatch.setattr(bundle, "refit_choices", lambda *a: refitted.append(a[-1]) or choices(*a))
+    result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
+    bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, 1.0)
+    assert refitted[0] == [1, 2]  # both joints, though neither link is sparse
+    assert result.diagnostics["initialization"].startswith("joint refit of link2")
+    assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound.angle_rmse_deg
+
+
 # the diagnostics of a fit that left nothing out
 KEPT_ALL = {"outlier_observations": 0, "outlier_observation_ids": [], "outlier_tracks": [], "relabelled_tracks": []}
 

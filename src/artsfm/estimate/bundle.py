@@ -11,7 +11,8 @@
    be adjusted, the top-down starts,
    which take the children's motions from their joints rather than from their own rigid fits,
    are screened and adjusted too; links with too few tracks for a motion of their own are
-   fitted again through their joints from the adjusted parents (:func:`.basins.refit_choices`).
+   fitted again through their joints from the adjusted parents (:func:`.basins.refit_choices`),
+   and every link is where no fit so far passes the test against free links.
    Last, the depth reversal of the fit taken so far, the whole object reflected through a
    plane across the line of sight (:func:`.basins.reversal_choices`), is adjusted too.
    The lowest robust cost among the fits the test accepts wins (else the lowest).
@@ -456,8 +457,12 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
                                                f"({d['noise_px']:.3g} px against {d['per_link_noise_px']:.3g})")
     if _best(attempts) is None:
         return attempts, fits
-    # links fitted through their joints got them from unadjusted parents: again from the adjusted ones
-    for _, start in refit_choices(mirror, attempts, score, screened, options.adjusted_starts):
+    # links fitted through their joints got them from unadjusted parents: again from the adjusted
+    # ones; where no fit passes the test against free links, every link is (missing40 seed 90:
+    # link2's refit from the answer's own base reached the truth's basin, 20.8 -> 0.8 times the
+    # bound, where no start of the links' own or top-down did)
+    refitted = None if not _wrong_basin(_accepted(attempts, fits)[1]) else list(tree.joints)
+    for _, start in refit_choices(mirror, attempts, score, screened, options.adjusted_starts, refitted):
         _run(*start, observations, options, attempts, _best_cost(attempts), fits)
     if options.reversal:  # the object's depth reversal of the fit taken: no start above is near it
         _run_reversals(mirror, attempts, fits, screened, observations, options)
