@@ -215,7 +215,29 @@ def run_trial(job: tuple) -> dict:
         # status "ok" with NaN angles: the RMSE above is over the finite ones only
         row["cause"] = "NaN angles in an ok result"
         row["message"] = f"{err.size - finite_err.size} of {err.size} observable angles are NaN"
+    if method == "ba":
+        row.update(_oracle(scene, result, bound))
     return row
+
+
+def _oracle(scene, result, bound) -> dict:
+    """The maximum-likelihood fit in the truth's basin (adjusted from the true values: an oracle
+    no method has) and its charged cost against ba's over the tracks either keeps
+    (``bundle.charged_costs``, as the search compares its fits). oracle_cost_below > 0: the
+    truth's basin is cheaper and ba's search missed it; <= 0: ba's answer is the better fit of
+    the data (or the truth's own basin), and its error is the estimator's, not the search's."""
+    from artsfm.estimate.bundle import adjust, charged_costs
+    from artsfm.evaluate import evaluate
+
+    try:
+        fit, _ = adjust(scene.truth, scene.observations, scene.camera, scene.tree)
+        err, _ = _angle_errors(fit, scene.truth, evaluate(fit, scene.truth), bound.observable, bound.frames)
+        costs = charged_costs([result, fit], scene.observations, scene.camera, scene.tree)
+    except Exception as exc:  # the oracle is a reference, not a trial: its failure is noted, not raised
+        return {"oracle_rmse_deg": np.nan, "oracle_cost_below": np.nan, "oracle_note": f"{type(exc).__name__}: {exc}"[:200]}
+    err = err[np.isfinite(err)]
+    return {"oracle_rmse_deg": float(np.degrees(np.sqrt(np.mean(err**2)))) if err.size else np.nan,
+            "oracle_cost_below": float(costs[0] - costs[1]), "oracle_noise_px": fit.diagnostics["noise_px"]}
 
 
 def _track_decisions(scene, result) -> dict:
@@ -333,7 +355,26 @@ def summarize(rows: list[dict], scenarios) -> dict:
                 "n_sigma_good": n_sigma_good,
                 "rmse": rmse, "seeds": np.array([r["seed"] for r in mine]),
             }
+            if method == "ba":
+                out[name, method].update(_oracle_summary(mine))
     return out
+
+
+def _oracle_summary(rows: list[dict]) -> dict:
+    """The oracle's numbers over the trials that have them (:func:`_oracle`): its RMSE / CRB
+    (RMS over trials), the search failures (the truth's basin cheaper than ba's fit by more
+    than the noise variance, one unit of chi-square) and ba's RMSE / CRB had the search found
+    the truth's basin in those."""
+    have = [r for r in rows if np.isfinite(r.get("oracle_rmse_deg", np.nan)) and np.isfinite(r["angle_rmse_deg"])
+            and np.isfinite(r["crb_deg"]) and np.isfinite(r.get("oracle_cost_below", np.nan))]
+    if not have:
+        return {"oracle_trials": 0, "oracle_ratio_rms": np.nan, "search_failures": 0, "mended_ratio_rms": np.nan}
+    crb = np.array([r["crb_deg"] for r in have])
+    oracle = np.array([r["oracle_rmse_deg"] for r in have])
+    missed = np.array([r["oracle_cost_below"] > (r.get("noise_px") or 1.0) ** 2 for r in have])
+    mended = np.where(missed, oracle, [r["angle_rmse_deg"] for r in have])
+    return {"oracle_trials": len(have), "oracle_ratio_rms": _rms(oracle) / _rms(crb),
+            "search_failures": int(missed.sum()), "mended_ratio_rms": _rms(mended) / _rms(crb)}
 
 
 def main_table(summary: dict) -> str:
@@ -363,8 +404,10 @@ def _paired(a: dict, b: dict):
 def target_table(summary: dict, scenarios) -> str:
     head = ("| scenario | ba / CRB (RMS) | target | met | ba success | ba <= paper (paired trials) "
             "| paper / ba RMSE, median of paired ratios | opencv / ba RMSE, median of paired ratios "
-            "| ba errors inside 1 sigma (all trials / without gross) |")
-    lines = [head, "|" + "---|" * 9]
+            "| ba errors inside 1 sigma (all trials / without gross) "
+            "| ML from the truth / CRB (oracle, RMS) | search failures (truth's basin cheaper) "
+            "| ba / CRB had the search found it |")
+    lines = [head, "|" + "---|" * 12]
     for name in scenarios:
         if (name, "ba") not in summary:
             continue
@@ -384,6 +427,11 @@ def target_table(summary: dict, scenarios) -> str:
             cells.append(f"{fmt(float(np.median(y / x)), 2)} ({len(x)} trials)" if len(x) else "n/a")
         cells.append(f"{fmt(100.0 * ba['inside'], 1)}% of {ba['n_sigma']} / "
                      f"{fmt(100.0 * ba['inside_good'], 1)}% of {ba['n_sigma_good']}")
+        if ba["oracle_trials"]:
+            cells += [f"{fmt(ba['oracle_ratio_rms'], 3)} ({ba['oracle_trials']} trials)",
+                      f"{ba['search_failures']}/{ba['oracle_trials']}", fmt(ba["mended_ratio_rms"], 3)]
+        else:
+            cells += ["n/a", "n/a", "n/a"]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

@@ -294,11 +294,18 @@ def _solved_again(result: Result, observations: Observations, camera: Camera, tr
 
 def _costs_less(other: Result, result: Result, observations: Observations, camera: Camera,
                 tree: KinematicTree) -> bool:
-    """``other`` costs less than ``result`` over every track either keeps (:func:`_compared_costs`),
-    each turning joint charged its turn threshold at their common noise (:func:`_turn_charges`)."""
-    pair = [result, other]
-    costs = np.add(_compared_costs(pair, observations, camera, tree), _turn_charges(pair, _common_noise(pair)))
+    """``other`` costs less than ``result`` (:func:`charged_costs`)."""
+    costs = charged_costs([result, other], observations, camera, tree)
     return bool(costs[1] < costs[0])
+
+
+def charged_costs(results: list[Result], observations: Observations, camera: Camera, tree: KinematicTree) -> np.ndarray:
+    """(n,) the robust costs (px^2) of ``results`` over every track any of them keeps
+    (:func:`_compared_costs`), each turning joint charged its turn threshold at their common
+    noise (:func:`_turn_charges`), as the search compares its fits: of two fits of one
+    sequence, the one of lower charged cost is the one it would take."""
+    costs = _compared_costs(results, observations, camera, tree) if len(results) > 1 else [0.0]
+    return np.add(costs, _turn_charges(results, _common_noise(results)))
 
 
 def _same_observations(a: Observations, b: Observations) -> bool:
