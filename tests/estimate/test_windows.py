@@ -198,6 +198,16 @@ def test_extended_fits_are_compared_on_every_track_any_of_them_keeps():
     assert on_its_tracks == full
 
 
+def test_charged_costs_add_each_turning_joints_threshold_to_the_compared_cost():
+    sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, n_frames=8), 0)
+    truth = replace(sc.truth, diagnostics={"noise_px": 1.0})
+    held = replace(truth, joint_reason=(None, None, "held"))
+    compared = bundle._compared_costs([truth, held], sc.observations, sc.camera, sc.tree)
+    charged = bundle.charged_costs([truth, held], sc.observations, sc.camera, sc.tree)
+    threshold = bundle.turn_threshold(len(truth.frames) - 1, 1.0)
+    np.testing.assert_allclose(charged, np.add(compared, [2 * threshold, threshold]))
+
+
 def test_the_window_fits_extended_are_distinct_and_the_one_taken_first():
     sc = simulate_scene(SceneConfig(n_links=2, noise_px=1.0, n_frames=6), 0)
     truth = replace(sc.truth, diagnostics={"free_links_test": {"p_value": 0.5}})
