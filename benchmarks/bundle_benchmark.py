@@ -363,15 +363,17 @@ def summarize(rows: list[dict], scenarios) -> dict:
 def _oracle_summary(rows: list[dict]) -> dict:
     """The oracle's numbers over the trials that have them (:func:`_oracle`): its RMSE / CRB
     (RMS over trials), the search failures (the truth's basin cheaper than ba's fit by more
-    than the noise variance, one unit of chi-square) and ba's RMSE / CRB had the search found
-    the truth's basin in those."""
+    than the noise variance, one unit of chi-square, and another basin: the two RMSEs differ
+    by more than half the bound; fits of one basin differ in cost by the tracks they keep) and
+    ba's RMSE / CRB had the search found the truth's basin in those."""
     have = [r for r in rows if np.isfinite(r.get("oracle_rmse_deg", np.nan)) and np.isfinite(r["angle_rmse_deg"])
             and np.isfinite(r["crb_deg"]) and np.isfinite(r.get("oracle_cost_below", np.nan))]
     if not have:
         return {"oracle_trials": 0, "oracle_ratio_rms": np.nan, "search_failures": 0, "mended_ratio_rms": np.nan}
     crb = np.array([r["crb_deg"] for r in have])
     oracle = np.array([r["oracle_rmse_deg"] for r in have])
-    missed = np.array([r["oracle_cost_below"] > (r.get("noise_px") or 1.0) ** 2 for r in have])
+    missed = np.array([r["oracle_cost_below"] > (r.get("noise_px") or 1.0) ** 2
+                       and abs(r["angle_rmse_deg"] - r["oracle_rmse_deg"]) > 0.5 * r["crb_deg"] for r in have])
     mended = np.where(missed, oracle, [r["angle_rmse_deg"] for r in have])
     return {"oracle_trials": len(have), "oracle_ratio_rms": _rms(oracle) / _rms(crb),
             "search_failures": int(missed.sum()), "mended_ratio_rms": _rms(mended) / _rms(crb)}

@@ -170,21 +170,6 @@ def test_a_turning_joint_the_wald_test_would_hold_is_kept_turning_by_its_cost():
     assert np.ptp(result.angles[:, 1]) > np.radians(15.0)
 
 
-def test_a_joint_held_from_its_start_is_fitted_again_turning():
-    """Chain3-4px seed 37: the fit taken comes from a top-down start that holds joint 1 (turning
-    40 deg) from its joint fit, and fails the test against free links (p 1.5e-7); refitted
-    turning from the fit's own base poses, the joint turns and the fit passes."""
-    from artsfm.estimate.crb import cramer_rao
-
-    sc = simulate_scene(SceneConfig(n_links=3, noise_px=4.0), 37)
-    result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
-    assert result.joint_reason == (None, None, None)
-    assert result.diagnostics["initialization"].startswith("joint refit of link1")
-    assert result.diagnostics["free_links_test"]["p_value"] >= bundle.FREE_LINKS_P
-    bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, 4.0)
-    assert evaluate(result, sc.truth).angle_rmse_deg < 2.0 * bound.angle_rmse_deg
-
-
 def test_the_cost_of_holding_joints_is_tested_against_their_parameters():
     r_turning = np.ones((100, 2))
     threshold = bundle.chi2.ppf(bundle.TURN_SIGNIFICANCE, 24)  # 4 + 20 angles
@@ -332,15 +317,11 @@ def _outliers_scene(seed=65):
     return simulate_scene(SceneConfig(n_links=3, noise_px=1.0, outlier_fraction=0.10, mislabel_fraction=0.05), seed)
 
 
-def test_a_fit_misled_by_outliers_is_mended_by_solving_again_without_them(monkeypatch):
+def test_a_fit_misled_by_outliers_is_mended_by_solving_again_without_them():
     """Outliers seed 65: the first fit finds every outlier and both wrong labels but ends in a
-    basin near the right one (4.4 times the bound); solved again without them, about 1. (Its
-    fit fails the test against free links, and refitting its dense links through their joints
-    mends it as well: the refits are left to the sparse links here, as before they were.)"""
-    from artsfm.estimate import basins
+    basin near the right one (4.4 times the bound); solved again without them, about 1."""
     from artsfm.estimate.crb import cramer_rao
 
-    monkeypatch.setattr(bundle, "refit_choices", lambda *args: basins.refit_choices(*args[:5]))
     sc = _outliers_scene()
     bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, 1.0)
     first = reconstruct_ba(sc.observations, sc.camera, sc.tree, options=BundleOptions(again_without_outliers=False))
@@ -377,24 +358,6 @@ def test_where_no_start_can_be_adjusted_the_top_down_starts_are_tried():
     assert first.ok and "top-down" in first.diagnostics["initialization"]
     bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, 1.0)
     result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
-    assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound.angle_rmse_deg
-
-
-def test_where_no_fit_passes_the_free_links_test_every_link_is_refitted_through_its_joint(monkeypatch):
-    """Missing40 seed 90: no start of the links' own motions or top-down gives a fit the test
-    against free links accepts (the best 20.8 times the bound); link2 refitted through its joint
-    from a fit's own base and link1 poses reaches the truth's basin (0.8)."""
-    from artsfm.estimate import basins
-    from artsfm.estimate.crb import cramer_rao
-
-    sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, missing_fraction=0.4), 90)
-    refitted = []
-    choices = basins.refit_choices
-    monkeypatch.setattr(bundle, "refit_choices", lambda *a: refitted.append(a[-1]) or choices(*a))
-    result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
-    bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, 1.0)
-    assert refitted[0] == [1, 2]  # both joints, though neither link is sparse
-    assert result.diagnostics["initialization"].startswith("joint refit of link2")
     assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound.angle_rmse_deg
 
 

@@ -208,15 +208,6 @@ def test_charged_costs_add_each_turning_joints_threshold_to_the_compared_cost():
     np.testing.assert_allclose(charged, np.add(compared, [2 * threshold, threshold]))
 
 
-def test_a_turning_joint_is_charged_for_the_angles_it_has_observed():
-    sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, n_frames=8), 0)
-    seen_early = sc.truth.angles.copy()
-    seen_early[3:, 2] = np.nan  # link2 observed in frames 0-2 only: two angles besides the reference
-    charges = bundle._turn_charges([sc.truth, replace(sc.truth, angles=seen_early)], 1.0)
-    threshold = bundle.turn_threshold
-    assert charges == [2 * threshold(7, 1.0), threshold(7, 1.0) + threshold(2, 1.0)]
-
-
 def test_the_window_fits_extended_are_distinct_and_the_one_taken_first():
     sc = simulate_scene(SceneConfig(n_links=2, noise_px=1.0, n_frames=6), 0)
     truth = replace(sc.truth, diagnostics={"free_links_test": {"p_value": 0.5}})

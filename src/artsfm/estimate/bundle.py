@@ -11,8 +11,7 @@
    be adjusted, the top-down starts,
    which take the children's motions from their joints rather than from their own rigid fits,
    are screened and adjusted too; links with too few tracks for a motion of their own are
-   fitted again through their joints from the adjusted parents (:func:`.basins.refit_choices`),
-   and every link is where no fit so far passes the test against free links.
+   fitted again through their joints from the adjusted parents (:func:`.basins.refit_choices`).
    Last, the depth reversal of the fit taken so far, the whole object reflected through a
    plane across the line of sight (:func:`.basins.reversal_choices`), is adjusted too.
    The lowest robust cost among the fits the test accepts wins (else the lowest).
@@ -199,35 +198,10 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
         return _no_start(attempts, observations, tree, reference_frame)
     name, result = _accepted(attempts, fits)
     result = _grow(result, observations, camera, tree, options)
-    name, result = _or_released(name, result, observations, camera, tree, options)
     result.diagnostics.update(_starts_report(name, attempts))
     result = _or_without_outliers(result, observations, camera, tree, reference_frame, options)
     result.diagnostics["runtime_s"] = time.perf_counter() - clock
     return result
-
-
-def _or_released(name: str, result: Result, observations: Observations, camera: Camera, tree: KinematicTree,
-                 options: BundleOptions) -> tuple[str, Result]:
-    """(name, Result): ``result``, or a refit of it with the joints it holds rigid fitted again
-    turning (:func:`_released`), chosen among them as :func:`_accepted` chooses among the
-    starts (by charged cost, :func:`charged_costs`, the test against free links first). A joint
-    held by its start's joint fit stays held in the adjustment: no other start turns it where
-    the start's test of the turn was made on too little (chain8 seed 65: link7 seen in 3 frames,
-    its joint turning 14 deg, held from the start; chain3-4px seed 37: a top-down start holding
-    joint 1, turning 40 deg, whose fit fails the test against free links at p 1.5e-7)."""
-    untested = {}  # id(Result): its fit, for the test against free links
-    candidates = [(name, result)] + _released(name, result, observations, camera, tree, options, untested)
-    if len(candidates) == 1:
-        return name, result
-    costs = charged_costs([r for _, r in candidates], observations, camera, tree)
-    for k in np.argsort(costs, kind="stable"):
-        n, r = candidates[k]
-        if id(r) in untested:
-            _checked(r, untested[id(r)])
-        p_value = _p_value(r) if "free_links_test" in r.diagnostics else None
-        if p_value is not None and p_value >= FREE_LINKS_P:
-            return n, r
-    return candidates[int(np.argmin(costs))]
 
 
 # A fit that leaves out more than this fraction of the observations, or any track, or moves a
@@ -489,12 +463,8 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
                                                f"({d['noise_px']:.3g} px against {d['per_link_noise_px']:.3g})")
     if _best(attempts) is None:
         return attempts, fits
-    # links fitted through their joints got them from unadjusted parents: again from the adjusted
-    # ones; where no fit passes the test against free links, every link is (missing40 seed 90:
-    # link2's refit from the answer's own base reached the truth's basin, 20.8 -> 0.8 times the
-    # bound, where no start of the links' own or top-down did)
-    refitted = None if not _wrong_basin(_accepted(attempts, fits)[1]) else list(tree.joints)
-    for _, start in refit_choices(mirror, attempts, score, screened, options.adjusted_starts, refitted):
+    # links fitted through their joints got them from unadjusted parents: again from the adjusted ones
+    for _, start in refit_choices(mirror, attempts, score, screened, options.adjusted_starts):
         _run(*start, observations, options, attempts, _best_cost(attempts), fits)
     if options.reversal:  # the object's depth reversal of the fit taken: no start above is near it
         _run_reversals(mirror, attempts, fits, screened, observations, options)
@@ -1086,24 +1056,17 @@ def _accepted(attempts, fits: dict) -> tuple[str, Result]:
 
 def _turn_charges(results: list[Result], noise: float | None = None) -> list[float]:
     """Each of ``results``' turning joints times the turn threshold (:func:`.sparse_links.turn_threshold`,
-    over the frames where its angle is observed) at one noise for all, ``noise`` where given
-    (that of the costs they are added to), else the median of their per-link noises: a joint held
+    over the frames) at one noise for all, ``noise`` where given (that of the costs they are
+    added to), else the median of their per-link noises: a joint held
     rigid fits the noise with 4 + one angle per frame fewer (sparse3 seed 2 with joint 2 never
     turning: a fit turning it 10-19 deg cost 706.7, 28 below the one holding it, less than the
-    threshold's 50), and an angle no observation holds is no parameter (chain8 seed 65: link7,
-    seen in frames 0-2 only, its joint turning 14 deg there, was held at the charge of 19
-    angles, 50.8, against a cost 37.6 lower turning; reported undetermined). One noise, as the costs are at one (the paper's start is compared at the
+    threshold's 50). One noise, as the costs are at one (the paper's start is compared at the
     closed-form starts', not at its own two-view noise: charged at its own 0.64 px against
     their 0.96, it won static-base seed 48 at 7.7 times the bound)."""
     if noise is None:
         noise = _median_noise(results, "per_link_noise_px") or 1.0
-    return [sum(turn_threshold(_observed_angles(r, j), noise) for j in r.tree.joints if r.joint_reason[j] is None)
+    return [sum(reason is None for reason in r.joint_reason[1:]) * turn_threshold(max(len(r.frames) - 1, 0), noise)
             for r in results]
-
-
-def _observed_angles(result: Result, joint: int) -> int:
-    """The angles of ``joint`` the result holds a number for, besides the reference frame's."""
-    return max(int(np.sum(np.isfinite(result.angles[:, joint]))) - 1, 0)
 
 
 def _checked(result: Result, fit) -> Result:
