@@ -21,7 +21,9 @@ joint-angle RMSE over all joints and all non-reference frames of the result whos
 observable (some point of a link the joint moves is seen in that frame), after the sign flip of
 ``artsfm.evaluate``; axis error from ``artsfm.evaluate``, averaged over the joints of a trial.
 The bound is ``artsfm.estimate.crb.cramer_rao`` of the clean scene (true links, no outliers) at
-the scenario's noise, over the same angles.
+the scenario's noise, over the same angles. Every ba trial is also adjusted from the true values
+(an oracle, :func:`_oracle`): the maximum-likelihood fit in the truth's basin tells the
+estimator's own error from the search's failures.
 
     python benchmarks/bundle_benchmark.py --trials 200 --seed 0 --workers 2 --out benchmarks/RESULTS.md
 
@@ -224,8 +226,9 @@ def _oracle(scene, result, bound) -> dict:
     """The maximum-likelihood fit in the truth's basin (adjusted from the true values: an oracle
     no method has) and its charged cost against ba's over the tracks either keeps
     (``bundle.charged_costs``, as the search compares its fits). oracle_cost_below > 0: the
-    truth's basin is cheaper and ba's search missed it; <= 0: ba's answer is the better fit of
-    the data (or the truth's own basin), and its error is the estimator's, not the search's."""
+    truth's basin is cheaper (a search failure where that is by more than the noise and the fits
+    differ, :func:`_oracle_summary`); <= 0: ba's answer is the better fit of the data (or the
+    truth's own basin), and its error is the estimator's, not the search's."""
     from artsfm.estimate.bundle import adjust, charged_costs
     from artsfm.evaluate import evaluate
 
