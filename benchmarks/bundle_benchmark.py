@@ -240,7 +240,7 @@ def _oracle(scene, result, bound) -> dict:
         return {"oracle_rmse_deg": np.nan, "oracle_cost_below": np.nan, "oracle_note": f"{type(exc).__name__}: {exc}"[:200]}
     err = err[np.isfinite(err)]
     return {"oracle_rmse_deg": float(np.degrees(np.sqrt(np.mean(err**2)))) if err.size else np.nan,
-            "oracle_cost_below": float(costs[0] - costs[1]), "oracle_noise_px": fit.diagnostics["noise_px"]}
+            "oracle_cost_below": float(costs[0] - costs[1])}
 
 
 def _track_decisions(scene, result) -> dict:
