@@ -277,6 +277,27 @@ def test_the_cheapest_fit_the_free_links_test_accepts_is_chosen_else_the_cheapes
     assert bundle._accepted(rejected, {})[0] == "worse"
 
 
+def test_where_the_test_accepts_no_fit_the_cheapest_over_every_track_is_chosen():
+    """A fit's own robust cost is over the tracks it has a point of: where no fit passes the
+    test, one that lost a link's tracks and turns its joint off the truth is not taken for it
+    (outliers seed 50), given the observations to compare the fits over."""
+    sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, n_frames=10), 0)
+    right = reconstruct_ba(sc.observations, sc.camera, sc.tree)
+    keep = np.asarray(right.point_links) != 2
+    angles = right.angles.copy()
+    angles[:, 1] += 0.05
+    wrong = replace(right, angles=angles, point_tracks=tuple(np.asarray(right.point_tracks)[keep]),
+                    point_links=right.point_links[keep], points=right.points[keep],
+                    diagnostics=dict(right.diagnostics))
+    for r in (right, wrong):
+        r.diagnostics["free_links_test"] = {"p_value": 1e-9}
+    attempts = [("wrong", wrong, 10.0), ("right", right, 12.0)]
+    assert bundle._accepted(attempts, {})[0] == "wrong"
+    assert bundle._accepted(attempts, {}, (sc.observations, sc.camera, sc.tree))[0] == "right"
+    costs = bundle.charged_costs([wrong, right], sc.observations, sc.camera, sc.tree)
+    assert costs[0] > costs[1]
+
+
 def test_a_receded_point_is_fitted_alone_before_the_cost_is_taken():
     """The robust cost of a fit is taken with the points it left out as receding fitted to its
     final poses: only those points move, and their residuals drop to what a fitted point has."""
@@ -317,11 +338,15 @@ def _outliers_scene(seed=65):
     return simulate_scene(SceneConfig(n_links=3, noise_px=1.0, outlier_fraction=0.10, mislabel_fraction=0.05), seed)
 
 
-def test_a_fit_misled_by_outliers_is_mended_by_solving_again_without_them():
+def test_a_fit_misled_by_outliers_is_mended_by_solving_again_without_them(monkeypatch):
     """Outliers seed 65: the first fit finds every outlier and both wrong labels but ends in a
-    basin near the right one (4.4 times the bound); solved again without them, about 1."""
+    basin near the right one (4.4 times the bound); solved again without them, about 1. (Its
+    fit fails the test against free links, and refitting its dense links through their joints
+    mends it as well: the refits are left to the sparse links here.)"""
+    from artsfm.estimate import basins
     from artsfm.estimate.crb import cramer_rao
 
+    monkeypatch.setattr(bundle, "refit_choices", lambda *args: basins.refit_choices(*args[:5]))
     sc = _outliers_scene()
     bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, 1.0)
     first = reconstruct_ba(sc.observations, sc.camera, sc.tree, options=BundleOptions(again_without_outliers=False))
@@ -358,6 +383,36 @@ def test_where_no_start_can_be_adjusted_the_top_down_starts_are_tried():
     assert first.ok and "top-down" in first.diagnostics["initialization"]
     bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, 1.0)
     result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
+    assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound.angle_rmse_deg
+
+
+def test_where_no_fit_passes_the_free_links_test_every_link_is_refitted_through_its_joint(monkeypatch):
+    """Missing40 seed 90: no start of the links' own motions or top-down gives a fit the test
+    against free links accepts (the best 20.8 times the bound); link2 refitted through its joint
+    from a fit's own base and link1 poses reaches the truth's basin (0.8)."""
+    from artsfm.estimate import basins
+    from artsfm.estimate.crb import cramer_rao
+
+    sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, missing_fraction=0.4), 90)
+    refitted = []
+    choices = basins.refit_choices
+    monkeypatch.setattr(bundle, "refit_choices", lambda *a: refitted.append(a[-1]) or choices(*a))
+    result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
+    bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, 1.0)
+    assert refitted[0] == [1, 2]  # both joints, though neither link is sparse
+    assert result.diagnostics["initialization"].startswith("joint refit of link2")
+    assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound.angle_rmse_deg
+
+
+def test_a_depth_reversal_the_test_rejects_less_than_the_fit_taken_competes_by_cost():
+    """Missing40 seed 88: no fit passes the test against free links; the depth reversal of the
+    fit taken fails it too (p 9e-4) but by less than that fit (7e-11), and is the truth's basin."""
+    from artsfm.estimate.crb import cramer_rao
+
+    sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, missing_fraction=0.4), 88)
+    result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
+    bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, 1.0)
+    assert result.diagnostics["initialization"].startswith("depth reversal of")
     assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound.angle_rmse_deg
 
 

@@ -135,7 +135,7 @@ def test_a_refit_that_turns_a_joint_held_rigid_must_beat_its_turn_threshold(monk
     answer = SimpleNamespace(ok=True, frames=np.arange(20), angles=np.zeros((20, 3)), joint_reason=(None, None, "held"))
     turning = SimpleNamespace(ok=True, joint_reason=(None, None, None))
     rigid = SimpleNamespace(ok=True, joint_reason=(None, None, "held"))
-    monkeypatch.setattr(basins, "joint_refit_starts", lambda starts, sources: [turning, rigid])
+    monkeypatch.setattr(basins, "joint_refit_starts", lambda starts, sources, links: [turning, rigid])
     threshold = turn_threshold(19, 1.0)
 
     def choose(turning_cost):

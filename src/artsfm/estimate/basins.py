@@ -195,7 +195,7 @@ def distinct_answers(answers: list[tuple[str, Result]], most: int) -> list[tuple
     return out
 
 
-def refit_choices(starts, attempts: list, score, screened, most: int) -> list:
+def refit_choices(starts, attempts: list, score, screened, most: int, links: list[int] | None = None) -> list:
     """The joint refits (:func:`joint_refit_starts`) of the best distinct answers worth a
     full adjustment: those whose screened cost is below that of the answer of lowest robust
     cost (the one the adjustment returns, screened as a start), at most ``most``, of distinct
@@ -207,14 +207,15 @@ def refit_choices(starts, attempts: list, score, screened, most: int) -> list:
     attempts: the bundle adjustment's [(name, Result or None, robust cost), ...]; score: the
     screened costs of a list of starts (as ``search_mirrors`` takes it); screened: [(screened
     cost, start), ...] of a list of starts, lowest first, the unusable ones left out (both from
-    the bundle adjustment; a start is (name, its prepared start with the Result as ``init``))
+    the bundle adjustment; a start is (name, its prepared start with the Result as ``init``));
+    links: the links to refit (as :func:`joint_refit_starts` takes them; None: the sparse ones)
     returns: the screened starts to adjust, [(cost, start), ...]
     """
     from .sparse_links import turn_threshold
 
     done = sorted((cost, k) for k, (_, result, cost) in enumerate(attempts) if result is not None)
     sources = distinct_answers([attempts[k][:2] for _, k in done], most)
-    refits = [r for r in joint_refit_starts(starts, sources) if r.ok]
+    refits = [r for r in joint_refit_starts(starts, sources, links) if r.ok]
     if not refits:
         return []
     best = sources[0][1]

@@ -11,10 +11,12 @@
    be adjusted, the top-down starts,
    which take the children's motions from their joints rather than from their own rigid fits,
    are screened and adjusted too; links with too few tracks for a motion of their own are
-   fitted again through their joints from the adjusted parents (:func:`.basins.refit_choices`).
+   fitted again through their joints from the adjusted parents (:func:`.basins.refit_choices`),
+   and every link is where no fit so far passes the test against free links.
    Last, the depth reversal of the fit taken so far, the whole object reflected through a
    plane across the line of sight (:func:`.basins.reversal_choices`), is adjusted too.
-   The lowest robust cost among the fits the test accepts wins (else the lowest).
+   The lowest robust cost among the fits the test accepts wins (else the lowest cost over
+   every track either keeps, :func:`charged_costs`).
 2. Robust refinement: Levenberg-Marquardt on the reprojection error in pixels with a Cauchy loss
    whose scale, the noise of the inliers (:func:`.robust.inlier_scale`), shrinks round by round;
    after each round every track is scored on every link (:mod:`.track_labels`): wrong labels
@@ -196,7 +198,7 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
     attempts, fits = _adjusted_starts(observations, camera, tree, reference_frame, options)
     if _best(attempts) is None:
         return _no_start(attempts, observations, tree, reference_frame)
-    name, result = _accepted(attempts, fits)
+    name, result = _accepted(attempts, fits, (observations, camera, tree))
     result = _grow(result, observations, camera, tree, options)
     result.diagnostics.update(_starts_report(name, attempts))
     result = _or_without_outliers(result, observations, camera, tree, reference_frame, options)
@@ -463,11 +465,15 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
                                                f"({d['noise_px']:.3g} px against {d['per_link_noise_px']:.3g})")
     if _best(attempts) is None:
         return attempts, fits
-    # links fitted through their joints got them from unadjusted parents: again from the adjusted ones
-    for _, start in refit_choices(mirror, attempts, score, screened, options.adjusted_starts):
+    # links fitted through their joints got them from unadjusted parents: again from the adjusted
+    # ones; where no fit passes the test against free links, every link is (missing40 seed 90:
+    # link2's refit from the answer's own base reached the truth's basin, 20.8 -> 0.8 times the
+    # bound, where no start of the links' own or top-down did)
+    refitted = None if not _wrong_basin(_accepted(attempts, fits, (observations, camera, tree))[1]) else list(tree.joints)
+    for _, start in refit_choices(mirror, attempts, score, screened, options.adjusted_starts, refitted):
         _run(*start, observations, options, attempts, _best_cost(attempts), fits)
     if options.reversal:  # the object's depth reversal of the fit taken: no start above is near it
-        _run_reversals(mirror, attempts, fits, screened, observations, options)
+        _run_reversals(mirror, attempts, fits, screened, observations, camera, tree, options)
     return attempts, fits
 
 
@@ -491,11 +497,11 @@ def _starts_report(name: str | None, attempts) -> dict:
             "initializations_left": [{"initialization": n, "why": why} for n, r, why in attempts if r is None]}
 
 
-def _run_reversals(mirror, attempts, fits, screened, observations, options) -> None:
+def _run_reversals(mirror, attempts, fits, screened, observations, camera, tree, options) -> None:
     """Adjust the depth reversals of the fit :func:`_accepted` takes (:func:`.basins.reversal_choices`)
-    into ``attempts``, each kept only where the free-links test accepts its fit, with the signs
-    of the fit it reverses."""
-    taken_name, taken = _accepted(attempts, fits)
+    into ``attempts``, each kept only where the free-links test accepts its fit or rejects it
+    less than the fit taken, with the signs of the fit it reverses."""
+    taken_name, taken = _accepted(attempts, fits, (observations, camera, tree))
     for _, start in reversal_choices(mirror, taken_name, taken, screened):
         _run(*start, observations, replace(options, abandon_ratio=REVERSAL_ABANDON_RATIO), attempts,
              _best_cost(attempts), fits)
@@ -503,13 +509,17 @@ def _run_reversals(mirror, attempts, fits, screened, observations, options) -> N
         if reversal is None:
             continue
         p_value = _p_value(_checked(reversal, fits[id(reversal)]))
-        if p_value is not None and p_value < FREE_LINKS_P:
+        taken_p = _p_value(taken)
+        if p_value is not None and p_value < FREE_LINKS_P and not (taken_p is not None and taken_p < p_value):
             # a fit the test rejects does not replace the one taken: a cheaper fit in a wrong
             # basin would otherwise win where no fit passes (outliers seed 69: p 3e-20, cost
             # 3844 against 4836 for a fit the test cannot be made on, RMSE 17 against 1.0).
             # One the test cannot be made on competes by its cost, as every fit of links too
             # sparsely tracked to fit alone does (sparse3 seeds 67, 70, 88: 1.0, 0.6, 0.6
-            # times the bound so, 8.2, 7.2, 6.1 with such reversals left out)
+            # times the bound so, 8.2, 7.2, 6.1 with such reversals left out). Where the test
+            # rejects the fit taken by more, the reversal competes by its cost: at 40% missing
+            # the truth's basin itself can fail the test (missing40 seed 88: the reversal at p
+            # 9e-4 against 7e-11 for the fit taken, 0.80 times the bound against 8.55)
             attempts[-1] = (name, None, f"its fit fails the test against free links (p-value {p_value})")
         else:
             # the reflection negates the angles (about the reflected axes): where its adjustment
@@ -714,7 +724,7 @@ def _window_fits(part: Observations, camera: Camera, tree: KinematicTree, refere
                 {key: solved.diagnostics.get(key) for key in _START_KEYS})
     attempts, fits = _adjusted_starts(part, camera, tree, reference_frame, options)
     candidates = [] if _best(attempts) is None else [
-        (name, _grow(fit, part, camera, tree, options)) for name, fit in _window_candidates(attempts, fits)]
+        (name, _grow(fit, part, camera, tree, options)) for name, fit in _window_candidates(attempts, fits, (part, camera, tree))]
     return candidates, _starts_report(None, attempts)
 
 
@@ -747,11 +757,11 @@ def _in_reference(result: Result, ref_frame: int, observations: Observations, ca
 WINDOW_CANDIDATES = 3
 
 
-def _window_candidates(attempts, fits: dict) -> list[tuple[str, Result]]:
+def _window_candidates(attempts, fits: dict, over: tuple | None = None) -> list[tuple[str, Result]]:
     """[(name, Result), ...]: the fit :func:`_accepted` takes, then the other adjusted starts by
     robust cost, each only where it is not the same fit as one before it, at most
-    WINDOW_CANDIDATES."""
-    _, taken = _accepted(attempts, fits)
+    WINDOW_CANDIDATES; over: (observations, camera, tree) of the window, as :func:`_accepted` takes it."""
+    _, taken = _accepted(attempts, fits, over)
     done = [k for _, k in sorted((cost, k) for k, (_, result, cost) in enumerate(attempts) if result is not None)]
     first = next(k for k in done if attempts[k][1] is taken)
     out = []
@@ -1026,9 +1036,10 @@ def _run(name, start, observations, options, attempts, best_cost: float | None =
     attempts.append((name, result, cost))
 
 
-def _accepted(attempts, fits: dict) -> tuple[str, Result]:
+def _accepted(attempts, fits: dict, over: tuple | None = None) -> tuple[str, Result]:
     """(name, Result) of the adjusted start with the lowest robust cost among those the test
-    against free links accepts, or where it accepts none, of the lowest robust cost.
+    against free links accepts, or where it accepts none, of the lowest :func:`charged_costs`
+    over ``over`` (observations, camera, tree; None: of the lowest robust cost).
 
     The robust cost compares fits of the same tracks, but also their decisions on the tracks:
     a fit in the right basin that keeps a wrongly labelled track its short adjustment did not
@@ -1041,7 +1052,13 @@ def _accepted(attempts, fits: dict) -> tuple[str, Result]:
     The costs are compared with every turning joint charged its turn threshold
     (:func:`_turn_charges`): a fit that turns a joint another holds rigid has 4 + one angle per
     frame more to fit the noise with, and must beat it by as much as the start's fit of the
-    joint must beat the link held rigid."""
+    joint must beat the link held rigid.
+
+    Where the test accepts none, each fit's own robust cost is over the tracks it has a point
+    of, at the per-link fits' noise, and a fit that lost the base's tracks on the way is cheap
+    by it: outliers seed 50, a joint refit from a top-down fit with 9 tracks left out and
+    angles it could not determine, robust cost 5449 against 6474, charged 16822 against 12858
+    over every track either keeps (RMSE 21.2 against 1.19 times the bound)."""
     adjusted = [k for k, (_, result, _) in enumerate(attempts) if result is not None]
     charges = _turn_charges([attempts[k][1] for k in adjusted])
     done = sorted((attempts[k][2] + charge, k) for k, charge in zip(adjusted, charges))
@@ -1050,6 +1067,10 @@ def _accepted(attempts, fits: dict) -> tuple[str, Result]:
         p_value = _p_value(_checked(result, fits.get(id(result))))
         if p_value is not None and p_value >= FREE_LINKS_P:
             return name, result
+    if over is not None and len(done) > 1:
+        costs = charged_costs([attempts[k][1] for _, k in done], *over)
+        name, result, _ = attempts[done[int(np.argmin(costs))][1]]
+        return name, result
     name, result, _ = attempts[done[0][1]]
     return name, result
 
