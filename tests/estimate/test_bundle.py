@@ -298,6 +298,25 @@ def test_where_the_test_accepts_no_fit_the_cheapest_over_every_track_is_chosen()
     assert costs[0] > costs[1]
 
 
+def test_where_the_test_accepts_no_fit_one_that_leaves_angles_undetermined_loses(monkeypatch):
+    """Outliers seed 143: the fit of least charged cost had rejected every observation of a
+    link in a frame (2 angles NaN; 28.6 times the bound); one that determines every angle the
+    others do ranks first, then the charged cost."""
+    sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, n_frames=6), 0)
+    determined = replace(sc.truth, diagnostics={"free_links_test": {"p_value": 1e-9}})
+    angles = sc.truth.angles.copy()
+    angles[3, 1:] = np.nan
+    undetermined = replace(determined, angles=angles, diagnostics=dict(determined.diagnostics))
+    assert bundle._undetermined_angles([undetermined, determined], 0) == 2
+    assert bundle._undetermined_angles([undetermined, determined], 1) == 0
+    monkeypatch.setattr(bundle, "charged_costs", lambda results, *over: [10.0, 20.0, 5.0][:len(results)])
+    attempts = [("undetermined", undetermined, 1.0), ("determined", determined, 2.0)]
+    assert bundle._accepted(attempts, {}, ("observations", "camera", "tree"))[0] == "determined"
+    # among fits that determine as many angles, the charged cost decides
+    other = replace(determined, diagnostics=dict(determined.diagnostics))
+    assert bundle._accepted(attempts + [("other", other, 3.0)], {}, ("o", "c", "t"))[0] == "other"
+
+
 def test_a_receded_point_is_fitted_alone_before_the_cost_is_taken():
     """The robust cost of a fit is taken with the points it left out as receding fitted to its
     final poses: only those points move, and their residuals drop to what a fitted point has."""
@@ -401,6 +420,25 @@ def test_where_no_fit_passes_the_free_links_test_every_link_is_refitted_through_
     bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, 1.0)
     assert refitted[0] == [1, 2]  # both joints, though neither link is sparse
     assert result.diagnostics["initialization"].startswith("joint refit of link2")
+    assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound.angle_rmse_deg
+
+
+def test_where_the_test_cannot_be_made_on_the_fit_taken_every_link_is_refitted(monkeypatch):
+    """Static-base seed 188: the base's depths are not observable, the fit taken has one base
+    track with a point and the test against free links cannot be made on it (6.1 times the
+    bound); link1 refitted through its joint from a fit's own base poses reaches the truth's
+    basin (0.6)."""
+    from artsfm.estimate import basins
+    from artsfm.estimate.crb import cramer_rao
+
+    sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, static_base=True), 188)
+    refitted = []
+    choices = basins.refit_choices
+    monkeypatch.setattr(bundle, "refit_choices", lambda *a: refitted.append(a[-1]) or choices(*a))
+    result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
+    bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, 1.0)
+    assert refitted[0] == [1, 2]
+    assert result.diagnostics["initialization"].startswith("joint refit of link1")
     assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound.angle_rmse_deg
 
 

@@ -468,8 +468,11 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
     # links fitted through their joints got them from unadjusted parents: again from the adjusted
     # ones; where no fit passes the test against free links, every link is (missing40 seed 90:
     # link2's refit from the answer's own base reached the truth's basin, 20.8 -> 0.8 times the
-    # bound, where no start of the links' own or top-down did)
-    refitted = None if not _wrong_basin(_accepted(attempts, fits, (observations, camera, tree))[1]) else list(tree.joints)
+    # bound, where no start of the links' own or top-down did), also where the test could not
+    # be made (static-base seed 188: the base's depths unobservable, one base track with a
+    # point; the refit of link1 reached the truth's basin, 6.08 -> 0.60)
+    taken = _accepted(attempts, fits, (observations, camera, tree))[1]
+    refitted = None if _passes(taken) else list(tree.joints)
     for _, start in refit_choices(mirror, attempts, score, screened, options.adjusted_starts, refitted):
         _run(*start, observations, options, attempts, _best_cost(attempts), fits)
     if options.reversal:  # the object's depth reversal of the fit taken: no start above is near it
@@ -1056,23 +1059,35 @@ def _accepted(attempts, fits: dict, over: tuple | None = None) -> tuple[str, Res
 
     Where the test accepts none, each fit's own robust cost is over the tracks it has a point
     of, at the per-link fits' noise, and a fit that lost the base's tracks on the way is cheap
-    by it: outliers seed 50, a joint refit from a top-down fit with 9 tracks left out and
+    by it: outliers seed 50, a joint refit from a top-down fit with 9 tracks left out and 4
     angles it could not determine, robust cost 5449 against 6474, charged 16822 against 12858
-    over every track either keeps (RMSE 21.2 against 1.19 times the bound)."""
+    over every track either keeps (RMSE 21.2 against 1.19 times the bound). There, fewer angles
+    left undetermined in the frames all solve ranks first: a fit that rejected every
+    observation of a link in a frame pays only the outlier threshold for each in the charged
+    cost (outliers seed 143: charged 11708 with 2 angles undetermined against 12880 with none,
+    RMSE 28.6 against 1.56)."""
     adjusted = [k for k, (_, result, _) in enumerate(attempts) if result is not None]
     charges = _turn_charges([attempts[k][1] for k in adjusted])
     done = sorted((attempts[k][2] + charge, k) for k, charge in zip(adjusted, charges))
     for _, k in done:
         name, result, _ = attempts[k]
-        p_value = _p_value(_checked(result, fits.get(id(result))))
-        if p_value is not None and p_value >= FREE_LINKS_P:
+        if _passes(_checked(result, fits.get(id(result)))):
             return name, result
     if over is not None and len(done) > 1:
-        costs = charged_costs([attempts[k][1] for _, k in done], *over)
-        name, result, _ = attempts[done[int(np.argmin(costs))][1]]
+        results = [attempts[k][1] for _, k in done]
+        costs = charged_costs(results, *over)
+        best = min(range(len(done)), key=lambda i: (_undetermined_angles(results, i), costs[i]))
+        name, result, _ = attempts[done[best][1]]
         return name, result
     name, result, _ = attempts[done[0][1]]
     return name, result
+
+
+def _undetermined_angles(results: list[Result], i: int) -> int:
+    """How many joint angles ``results[i]`` leaves NaN in the frames every one of ``results`` solved."""
+    common = set.intersection(*(set(int(f) for f in r.frames) for r in results))
+    rows = np.isin(results[i].frames, sorted(common))
+    return int(np.sum(~np.isfinite(results[i].angles[rows, 1:])))
 
 
 def _turn_charges(results: list[Result], noise: float | None = None) -> list[float]:
@@ -1111,6 +1126,12 @@ def _wrong_basin(result: Result) -> bool:
     """The fit fails the test against free links (:mod:`.model_check`) at level FREE_LINKS_P."""
     p_value = _p_value(result)
     return p_value is not None and p_value < FREE_LINKS_P
+
+
+def _passes(result: Result) -> bool:
+    """The test against free links was made on the fit and accepts it at level FREE_LINKS_P."""
+    p_value = _p_value(result)
+    return p_value is not None and p_value >= FREE_LINKS_P
 
 
 def _p_value(result: Result) -> float | None:
