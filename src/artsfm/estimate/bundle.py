@@ -12,11 +12,12 @@
    which take the children's motions from their joints rather than from their own rigid fits,
    are screened and adjusted too; links with too few tracks for a motion of their own are
    fitted again through their joints from the adjusted parents (:func:`.basins.refit_choices`),
-   and every link is where no fit so far passes the test against free links.
+   and every link is where no fit so far passes the test against free links (or it could not
+   be made on the fit taken).
    Last, the depth reversal of the fit taken so far, the whole object reflected through a
    plane across the line of sight (:func:`.basins.reversal_choices`), is adjusted too.
-   The lowest robust cost among the fits the test accepts wins (else the lowest cost over
-   every track either keeps, :func:`charged_costs`).
+   The lowest robust cost among the fits the test accepts wins (else, of those leaving the
+   fewest angles undetermined, the lowest cost over every track any keeps, :func:`charged_costs`).
 2. Robust refinement: Levenberg-Marquardt on the reprojection error in pixels with a Cauchy loss
    whose scale, the noise of the inliers (:func:`.robust.inlier_scale`), shrinks round by round;
    after each round every track is scored on every link (:mod:`.track_labels`): wrong labels
