@@ -405,6 +405,28 @@ def test_where_no_start_can_be_adjusted_the_top_down_starts_are_tried():
     assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound.angle_rmse_deg
 
 
+def test_a_fit_the_test_accepts_at_a_low_p_value_is_doubtful():
+    assert [bundle._doubtful(_tested(p)) for p in (None, 1e-4, bundle.FREE_LINKS_P, 0.05, bundle.DOUBT_P, 0.5)] == [
+        False, False, True, True, False, False]
+
+
+def test_where_the_test_accepts_the_cheapest_fit_at_a_low_p_value_the_top_down_starts_are_tried():
+    """Chain3-2px seed 134: the fit of the links' own motions the test accepts at p 0.03 is
+    11 deg off in joint 1 (3.1 times the bound); a top-down start reaches the truth's basin (0.6)."""
+    from artsfm.estimate.crb import cramer_rao
+
+    sc = simulate_scene(SceneConfig(n_links=3, noise_px=2.0), 134)
+    result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
+    assert "top-down" in result.diagnostics["initialization"]
+    bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, 2.0)
+    assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound.angle_rmse_deg
+    # as the windows of a sequence of short tracks are searched: without them
+    without = reconstruct_ba(sc.observations, sc.camera, sc.tree, options=BundleOptions(top_down_where_doubtful=False))
+    assert not any("top-down" in name for name in without.diagnostics["initializations_tried"])
+    assert 1e-3 <= without.diagnostics["free_links_test"]["p_value"] < bundle.DOUBT_P
+    assert evaluate(without, sc.truth).angle_rmse_deg > 2.0 * bound.angle_rmse_deg
+
+
 def test_where_no_fit_passes_the_free_links_test_every_link_is_refitted_through_its_joint(monkeypatch):
     """Missing40 seed 90: no start of the links' own motions or top-down gives a fit the test
     against free links accepts (the best 20.8 times the bound); link2 refitted through its joint

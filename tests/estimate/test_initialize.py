@@ -80,7 +80,10 @@ def test_in_the_thorough_search_the_top_down_starts_compete_with_a_fit_the_test_
     assert result.diagnostics["initialization"] == "closed-form, top-down (the truth)"
     bound = cramer_rao(scene.truth, scene.observations, scene.camera, scene.tree, 1.0)
     assert _angle_rmse_deg(result, scene) < 1.5 * bound.angle_rmse_deg
-    without = bundle.reconstruct_ba(scene.observations, scene.camera, scene.tree)
+    # without it, and without the refit of the link seen by too few tracks in a frame (which
+    # reaches the truth's basin too, basins.refitted_links)
+    without = bundle.reconstruct_ba(scene.observations, scene.camera, scene.tree,
+                                    options=bundle.BundleOptions(refit_thin_links=False))
     assert without.diagnostics["free_links_test"]["p_value"] > 1e-3  # accepted, and wrong:
     assert _angle_rmse_deg(without, scene) > 5 * bound.angle_rmse_deg
 

@@ -13,6 +13,7 @@ from artsfm.estimate.crb import cramer_rao
 from artsfm.estimate.initialize import MirrorStarts
 from artsfm.estimate.sparse_links import turn_threshold
 from artsfm.evaluate import evaluate
+from artsfm.model import KinematicTree
 from artsfm.result import rereference
 from artsfm.simulate import SceneConfig, simulate_scene
 
@@ -147,3 +148,36 @@ def test_a_refit_that_turns_a_joint_held_rigid_must_beat_its_turn_threshold(monk
 
     assert choose(700.0 - 0.5 * threshold) == ["rigid"]
     assert choose(700.0 - 2.0 * threshold) == ["turning", "rigid"]
+
+
+def _starts_seeing(tree, track_link, seen):
+    """A stand-in for MirrorStarts with the tracks ``track_link`` (P,) seen where ``seen`` (F, P)."""
+    rays = np.where(seen[..., None], 1.0, np.nan) * np.ones(3)
+    return SimpleNamespace(tree=tree, track_link=np.asarray(track_link), fit_rays=rays,
+                           frames=np.arange(len(seen)))
+
+
+def test_refitted_links_are_the_sparse_ones_and_the_thin_ones_with_their_parents():
+    # base - a - b - c and base - d: a, b, d with 6 tracks, c with 3 (sparse)
+    tree = KinematicTree(("base", "a", "b", "c", "d"), (-1, 0, 1, 2, 0))
+    track_link = [0] * 6 + [1] * 6 + [2] * 6 + [3] * 3 + [4] * 6
+    seen = np.ones((5, len(track_link)), bool)
+    assert basins.refitted_links(_starts_seeing(tree, track_link, seen)) == [3]
+    seen[2, 12:14] = False  # b seen by 4 of its 6 tracks in frame 2: thin, and its parent a
+    assert basins.refitted_links(_starts_seeing(tree, track_link, seen)) == [1, 2, 3]
+    assert basins.refitted_links(_starts_seeing(tree, track_link, seen), thin=False) == [3]
+    seen[4, 21:27] = False  # d not seen in frame 4: thin; its parent is the base
+    assert basins.refitted_links(_starts_seeing(tree, track_link, seen)) == [1, 2, 3, 4]
+    seen[:, 18:21] = False  # the sparse link not seen at all adds no parent
+    assert basins.refitted_links(_starts_seeing(tree, track_link, seen)) == [1, 2, 3, 4]
+
+
+def test_a_thin_link_refitted_with_its_parent_reaches_the_truths_basin():
+    # 40% missing, seed 48: link2 seen by 4 of its 12 tracks in one frame, every fit of the
+    # links' own 34-40 deg off in joint 2 and accepted by the test (13 times the bound)
+    scene = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, missing_fraction=0.4), 48)
+    starts = MirrorStarts(scene.observations, scene.camera, scene.tree, None)
+    assert basins.refitted_links(starts) == [1, 2]
+    result = bundle.reconstruct_ba(scene.observations, scene.camera, scene.tree)
+    assert result.diagnostics["initialization"].startswith("joint refit of link1")
+    assert _ratio(result, scene) < 2.0

@@ -16,6 +16,10 @@ reconstructions alone, degrees off on a small base: the fit can then favour a wr
 a turning joint rigid, and the adjustment keeps it. Once adjusted, the parents' poses are better,
 so those links are fitted again from the answers (:func:`joint_refit_starts`), and the refits
 whose short adjustment ends below the answers' own are adjusted in full (:func:`refit_choices`).
+So is a link with tracks enough that is seen by too few of them in some frame (40% of the
+observations missing, or a link leaving the image), with its parent: its rigid reconstruction
+is weak in those frames, and its fit through the joint from the parent's adjusted poses can
+reach a basin no start of the links' own did (:func:`refitted_links`).
 
 Under weak perspective the whole object reflected through a plane across the line of sight
 projects as the object does (its joints reflected with it); the perspective breaks the tie, but
@@ -115,19 +119,18 @@ def joint_refit_starts(starts, answers: list[tuple[str, Result]], links: list[in
     REFIT_MODES), with the answer's link labels.
 
     starts: :class:`.initialize.MirrorStarts` or :class:`.initialize.SequenceRays` of the
-    sequence; answers: (name, adjusted Result) each; links: the links to refit in place of the
-    sparse ones; always_turn: their joints fitted turning, the turn not tested (as
+    sequence; answers: (name, adjusted Result) each; links: the links to refit (None:
+    :func:`refitted_links`); always_turn: their joints fitted turning, the turn not tested (as
     :func:`.initialize.fit_through_joints` takes it)
     returns: the closed-form starts (Result each, "failed" with the reason where a refit
     triangulated nothing), the first answer's first; method "joint refit of <link> (<name><label>)";
     diagnostics["refitted_links"]: the links fitted again
     """
-    from .initialize import MIN_OWN_TRACKS, fit_through_joints
+    from .initialize import fit_through_joints
 
     tree = starts.tree
     n_frames, n_links = len(starts.frames), len(tree)
-    counts = np.bincount(starts.track_link[starts.track_link >= 0], minlength=n_links)
-    sparse = [i for i in tree.joints if counts[i] < MIN_OWN_TRACKS] if links is None else list(links)
+    sparse = refitted_links(starts) if links is None else list(links)
     moves = tree.moved_by()  # (L, L): moves[l, j] joint j moves link l
     index = {t: k for k, t in enumerate(starts.track_ids)}
     out = []
@@ -160,6 +163,35 @@ def joint_refit_starts(starts, answers: list[tuple[str, Result]], links: list[in
                                           f"{label})", solved, track_link, outcome, np.nonzero(~known)[0])
                     for *outcome, label in outcomes]
     return out
+
+
+def refitted_links(starts, thin: bool = True) -> list[int]:
+    """The links :func:`joint_refit_starts` fits again by default: those with fewer than
+    ``MIN_OWN_TRACKS`` tracks (fitted through their joints from the start), and where ``thin``
+    those with more seen by fewer in some frame, with their parents (but the base).
+
+    A thin link's own reconstruction is weak in those frames, the joint pulls its parent with it,
+    and a refit from the parent alone does not undo that: at 40% missing (link2 seen by 4 of its
+    12 tracks in one or two frames, every fit of the links' own 34-40 deg off in joint 2 and
+    accepted by the test), the refit of link1 and link2 from the base reached the truth's basin
+    in seeds 48 and 150 (12.97 -> 0.92 and 1.28 times the bound), that of link2 alone in 48 only.
+
+    starts: as :func:`joint_refit_starts` takes it
+    returns: the links' indices, in increasing order
+    """
+    from .initialize import MIN_OWN_TRACKS
+
+    tree, link, n_links = starts.tree, starts.track_link, len(starts.tree)
+    counts = np.bincount(link[link >= 0], minlength=n_links)
+    frame, track = np.nonzero(np.isfinite(starts.fit_rays).all(axis=-1))
+    on = link[track] >= 0
+    per_frame = np.bincount(frame[on] * n_links + link[track[on]],
+                            minlength=len(starts.frames) * n_links).reshape(-1, n_links)  # (F, L)
+    sparse = {i for i in tree.joints if counts[i] < MIN_OWN_TRACKS}
+    seen_by_few = set()
+    if thin:
+        seen_by_few = {i for i in tree.joints if i not in sparse and (per_frame[:, i] < MIN_OWN_TRACKS).any()}
+    return sorted(sparse | seen_by_few | {tree.parents[i] for i in seen_by_few if tree.parents[i] > 0})
 
 
 # The joint fits' modes of the refits (as initialize.JOINT_FIT_MODES): the parents' poses held
@@ -208,7 +240,7 @@ def refit_choices(starts, attempts: list, score, screened, most: int, links: lis
     screened costs of a list of starts (as ``search_mirrors`` takes it); screened: [(screened
     cost, start), ...] of a list of starts, lowest first, the unusable ones left out (both from
     the bundle adjustment; a start is (name, its prepared start with the Result as ``init``));
-    links: the links to refit (as :func:`joint_refit_starts` takes them; None: the sparse ones)
+    links: the links to refit (as :func:`joint_refit_starts` takes them; None: :func:`refitted_links`)
     returns: the screened starts to adjust, [(cost, start), ...]
     """
     from .sparse_links import turn_threshold

@@ -7,10 +7,11 @@
    paper's method (:mod:`.paper`) is the start tried where none of them lands near the tracks.
    A later start whose first robust run leaves it far above the best one is left there (or
    in that run, once it is clearly above, :func:`_first_run`). Where
-   the cheapest fails the test against free links (:mod:`.model_check`), or none of them could
-   be adjusted, the top-down starts,
+   the cheapest fails the test against free links (:mod:`.model_check`) or passes it at a
+   p-value below DOUBT_P, or none of them could be adjusted, the top-down starts,
    which take the children's motions from their joints rather than from their own rigid fits,
-   are screened and adjusted too; links with too few tracks for a motion of their own are
+   are screened and adjusted too; links with too few tracks for a motion of their own, or seen
+   by too few in some frame (with their parents: :func:`.basins.refitted_links`), are
    fitted again through their joints from the adjusted parents (:func:`.basins.refit_choices`),
    and every link is where no fit so far passes the test against free links (or it could not
    be made on the fit taken).
@@ -62,7 +63,7 @@ from ..result import SCALE_GAUGE, Result, rereference
 from . import robust, track_labels
 from .bundle_model import Layout, State, depths, residuals
 from .bundle_solver import Observed, Problem, levenberg_marquardt
-from .basins import align_signs, joint_refit_starts, refit_choices, reversal_choices
+from .basins import align_signs, joint_refit_starts, refit_choices, refitted_links, reversal_choices
 from .grow import points_on_links, with_new_tracks, with_points
 from .initialize import MirrorStarts, SequenceRays, initializations
 from .keyframes import in_frames, interpolated, select_keyframes
@@ -131,8 +132,12 @@ class BundleOptions:
     the bound both, 0.92 and 1.28 from the top-down starts). Off by default for its cost:
     building those starts fits every child through its joint, 3-4 times the CPU of the 20-frame
     speed problem (0.8-1.2 s against 2.9-4.2 s, seeds 0-4) and 5 times that of the 200-frame one
-    (4.0 s against 19.8 s). Off in the windows a sequence of short tracks starts from, each of
-    which gets a search of its own (tracks-mid seed 9: 78 s of CPU with them, 43 s without)."""
+    (4.0 s against 19.8 s). top_down_where_doubtful: adjust them where the test accepts the
+    fit of lowest cost at a p-value below DOUBT_P, where wrong basins gather. refit_thin_links:
+    fit again the links seen by too few of their tracks in some frame, with their parents
+    (:func:`.basins.refitted_links`). All three off in the windows a sequence of short tracks
+    starts from, each of which gets a search of its own (tracks-mid seed 9: 78 s of CPU with the
+    top-down starts, 43 s without; a window's links are thin at its ends)."""
 
     max_iterations: int = 50
     robust: bool = True
@@ -149,6 +154,8 @@ class BundleOptions:
     again_without_outliers: bool = True
     again_starts: int = 6
     top_down: bool = False
+    top_down_where_doubtful: bool = True
+    refit_thin_links: bool = True
 
 
 def _state_from(result: Result, frames: np.ndarray, track_ids, tree: KinematicTree) -> tuple[State, np.ndarray, np.ndarray]:
@@ -432,7 +439,7 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
             _run(*start, observations, options, attempts, _best_cost(attempts), fits)
     best = _best(attempts)
     misled = best is None or _wrong_basin(_checked(best[2], fits[id(best[2])]))
-    if misled or options.top_down:
+    if misled or options.top_down or (options.top_down_where_doubtful and _doubtful(best[2])):
         # children fitted through their joints (dearer) take from a child only its tracks, not
         # its own motion, which can mislead every start of the links' own. Where the joints
         # hold the links where their tracks do not agree, or no start could be adjusted at
@@ -473,7 +480,7 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
     # be made (static-base seed 188: the base's depths unobservable, one base track with a
     # point; the refit of link1 reached the truth's basin, 6.08 -> 0.60)
     taken = _accepted(attempts, fits, (observations, camera, tree))[1]
-    refitted = None if _passes(taken) else list(tree.joints)
+    refitted = refitted_links(mirror, options.refit_thin_links) if _passes(taken) else list(tree.joints)
     for _, start in refit_choices(mirror, attempts, score, screened, options.adjusted_starts, refitted):
         _run(*start, observations, options, attempts, _best_cost(attempts), fits)
     if options.reversal:  # the object's depth reversal of the fit taken: no start above is near it
@@ -721,7 +728,8 @@ def _window_fits(part: Observations, camera: Camera, tree: KinematicTree, refere
                  options: BundleOptions) -> tuple[list[tuple[str, Result]], dict]:
     """The distinct fits of one window's observations ``part`` to extend, [(name, Result), ...]
     (:func:`_window_candidates`), and its starts' report."""
-    options = replace(options, reversal=False, top_down=False)
+    options = replace(options, reversal=False, top_down=False, top_down_where_doubtful=False,
+                      refit_thin_links=False)
     if options.keyframes is not None and len(part.frames) > options.keyframes:  # a long window: on its keyframes
         solved = reconstruct_ba(part, camera, tree, reference_frame, options)
         return ([(solved.diagnostics["initialization"], solved)] if solved.ok else [],
@@ -1127,6 +1135,23 @@ def _wrong_basin(result: Result) -> bool:
     """The fit fails the test against free links (:mod:`.model_check`) at level FREE_LINKS_P."""
     p_value = _p_value(result)
     return p_value is not None and p_value < FREE_LINKS_P
+
+
+def _doubtful(result: Result) -> bool:
+    """The test against free links accepts the fit, at a p-value below DOUBT_P."""
+    p_value = _p_value(result)
+    return p_value is not None and FREE_LINKS_P <= p_value < DOUBT_P
+
+
+# Where the fit of lowest cost passes the test against free links at a p-value below this, the
+# top-down starts are adjusted too (as ``BundleOptions.top_down`` has them everywhere). A wrong
+# basin accepted by the test is often at a low p-value: of the trials over 2 times the bound at
+# 28e12a2-bea17a9, chain3-2px 5 of 7 below 0.1, chain3-4px 30 of 51, tracks-mid 8 of 11, and
+# the top-down starts mend some (chain3-2px seeds 10, 134, 161: 2.2, 3.13, 8.46 -> 0.50, 0.60,
+# 2.22 times the bound; chain3-4px 48, 68: 3.19, 3.62 -> 0.59, 1.00). Fits at a higher p-value
+# are spared the cost. Below 0.1 are 14-23% of the fits of the clean 1 px scenarios, not 10%
+# (the fits are not exactly the maximum-likelihood ones the test's distribution is of), 46% at 4 px.
+DOUBT_P = 0.1
 
 
 def _passes(result: Result) -> bool:
