@@ -474,7 +474,8 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
     if _best(attempts) is None:
         return attempts, fits
     # links fitted through their joints got them from unadjusted parents: again from the adjusted
-    # ones; where no fit passes the test against free links, every link is (missing40 seed 90:
+    # ones, and so are links seen by too few tracks in some frame, with their parents
+    # (:func:`.basins.refitted_links`); where no fit passes the test against free links, every link is (missing40 seed 90:
     # link2's refit from the answer's own base reached the truth's basin, 20.8 -> 0.8 times the
     # bound, where no start of the links' own or top-down did), also where the test could not
     # be made (static-base seed 188: the base's depths unobservable, one base track with a
