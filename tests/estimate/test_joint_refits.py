@@ -168,8 +168,9 @@ def test_refitted_links_are_the_sparse_ones_and_the_thin_ones_with_their_parents
     assert basins.refitted_links(_starts_seeing(tree, track_link, seen), thin=False) == [3]
     seen[4, 21:27] = False  # d not seen in frame 4: thin; its parent is the base
     assert basins.refitted_links(_starts_seeing(tree, track_link, seen)) == [1, 2, 3, 4]
-    seen[:, 18:21] = False  # the sparse link not seen at all adds no parent
-    assert basins.refitted_links(_starts_seeing(tree, track_link, seen)) == [1, 2, 3, 4]
+    seen[2, 12:14] = True
+    seen[:, 18:21] = False  # the sparse link never seen stays sparse (its tracks count) and adds no parent
+    assert basins.refitted_links(_starts_seeing(tree, track_link, seen)) == [3, 4]
 
 
 def test_a_thin_link_refitted_with_its_parent_reaches_the_truths_basin():

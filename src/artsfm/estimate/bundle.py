@@ -475,11 +475,12 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
         return attempts, fits
     # links fitted through their joints got them from unadjusted parents: again from the adjusted
     # ones, and so are links seen by too few tracks in some frame, with their parents
-    # (:func:`.basins.refitted_links`); where no fit passes the test against free links, every link is (missing40 seed 90:
-    # link2's refit from the answer's own base reached the truth's basin, 20.8 -> 0.8 times the
-    # bound, where no start of the links' own or top-down did), also where the test could not
-    # be made (static-base seed 188: the base's depths unobservable, one base track with a
-    # point; the refit of link1 reached the truth's basin, 6.08 -> 0.60)
+    # (:func:`.basins.refitted_links`); where no fit passes the test against free links, every
+    # link is (missing40 seed 90: link2's refit from the answer's own base reached the truth's
+    # basin, 20.8 -> 0.8 times the bound, where no start of the links' own or top-down did),
+    # also where the test could not be made (static-base seed 188: the base's depths
+    # unobservable, one base track with a point; the refit of link1 reached the truth's basin,
+    # 6.08 -> 0.60)
     taken = _accepted(attempts, fits, (observations, camera, tree))[1]
     refitted = refitted_links(mirror, options.refit_thin_links) if _passes(taken) else list(tree.joints)
     for _, start in refit_choices(mirror, attempts, score, screened, options.adjusted_starts, refitted):
