@@ -232,8 +232,8 @@ def test_jacobian_blocks_match_central_differences():
     parent_rot, parent_trans, rays, seen, axis, point, angles, xyz = random_child(rng)
     scale, eps = 800.0, 1e-6
     basis = across_basis(axis[None])[0]
-    _, y, rv = _residuals(parent_rot, parent_trans, rays, seen, axis, point, angles, xyz, scale)
-    analytic = dense_jacobian(_jacobian_blocks(parent_rot, seen, axis, angles, y, rv, scale, basis),
+    _, y, rv, rot = _residuals(parent_rot, parent_trans, rays, seen, axis, point, angles, xyz, scale)
+    analytic = dense_jacobian(_jacobian_blocks(parent_rot, seen, axis, angles, y, rv, rot, scale, basis),
                               np.ones(len(angles), bool))
 
     def moved(k, h):
@@ -257,8 +257,9 @@ def test_jacobian_blocks_match_central_differences():
 def test_damped_step_with_the_points_eliminated_is_the_dense_solve(joint_free):
     rng = np.random.default_rng(5)
     parent_rot, parent_trans, rays, seen, axis, point, angles, xyz = random_child(rng)
-    r, y, rv = _residuals(parent_rot, parent_trans, rays, seen, axis, point, angles, xyz, 800.0)
-    blocks = _jacobian_blocks(parent_rot, seen, axis, angles, y, rv, 800.0, across_basis(axis[None])[0])
+    r, y, rv, rot = _residuals(parent_rot, parent_trans, rays, seen, axis, point, angles, xyz, 800.0)
+    blocks = _jacobian_blocks(parent_rot, seen, axis, angles, y, rv, rot, 800.0, across_basis(axis[None])[0],
+                              joint_free)
     free_angles = seen.any(axis=1) & joint_free
     free_angles[0] = False
     weight = seen * rng.uniform(0.2, 1.0, size=seen.shape)

@@ -17,8 +17,8 @@ sphere ((n, theta) and (-n, -theta) are one motion), each one scored by the repr
 of the model it gives, and the best few refined by a robust Levenberg-Marquardt over the
 axis, the point, the angles and the 3D points with the parent held fixed. A link with many tracks
 (the fit is also a start for links that have their own motion, :mod:`.initialize`) is searched on
-at most ``GRID_TRACKS`` of them, those seen in the most frames: the lifted system grows with the
-square of the tracks, and a few already fix the circle's axis; every track is triangulated on the
+at most ``GRID_TRACKS`` of them, those seen in the most frames: a few already fix the circle's
+axis, and every axis' model costs in proportion to its tracks; every track is triangulated on the
 model found and the refinements take them all.
 
 A joint whose fit does not explain the tracks significantly better than the link held rigid
@@ -88,15 +88,15 @@ def half_sphere(n: int) -> np.ndarray:
 
 
 def _residuals(parent_rot, parent_trans, rays, seen, axis, point, angles, xyz, pixel_scale):
-    """Pixel residuals (F, K, 2) (0 where unseen) and camera points (F, K, 3)."""
+    """Pixel residuals (F, K, 2) (0 where unseen), camera points y (F, K, 3), the points turned
+    about the axis rv (F, K, 3) and the turns rot (F, 3, 3)."""
     rot = so3.exp(axis * angles[:, None])  # (F, 3, 3)
-    v = xyz[None] - point  # (1, K, 3)
-    rv = np.einsum("fij,fkj->fki", rot, np.broadcast_to(v, (len(angles),) + xyz.shape))
-    y = np.einsum("fij,fkj->fki", parent_rot, rv + point) + parent_trans[:, None]
+    rv = (xyz - point)[None] @ np.swapaxes(rot, 1, 2)  # (F, K, 3)
+    y = (rv + point) @ np.swapaxes(parent_rot, 1, 2) + parent_trans[:, None]
     with np.errstate(divide="ignore", invalid="ignore"):
         x = y[..., :2] / y[..., 2:3]
     r = np.where(seen[..., None], (x - rays[..., :2]) * pixel_scale, 0.0)
-    return r, y, rv
+    return r, y, rv, rot
 
 
 def _cost(r, y, seen, scale):
@@ -104,22 +104,25 @@ def _cost(r, y, seen, scale):
     s = np.sum(r**2, axis=-1)
     ok = seen & (y[..., 2] > 0) & np.isfinite(s)
     rho = robust.cauchy(np.where(ok, s, 0.0), scale)[0]
-    far = robust.cauchy(np.array([1e6]), scale)[0][0]
-    return float(np.sum(np.where(ok, rho, 0.0)) + far * np.sum(seen & ~ok))
+    return float(np.sum(rho, where=ok) + _far_cost(scale) * np.count_nonzero(seen & ~ok))
+
+
+def _far_cost(scale) -> float:
+    """The robust cost of a 1000 px residual."""
+    return float(robust.cauchy(np.array([1e6]), scale)[0][0])
 
 
 def _grid_costs(parent_rot, parent_trans, rays, seen, axes, points, angles, xyz, pixel_scale, scale):
     """(N,) robust cost of the model of every axis: axes, points (N, 3), angles (N, F), xyz (N, K, 3)."""
     rot = so3.exp(axes[:, None] * angles[..., None])  # (N, F, 3, 3)
-    rv = np.einsum("nfij,nkj->nfki", rot, xyz - points[:, None])
-    y = np.einsum("fij,nfkj->nfki", parent_rot, rv + points[:, None, None]) + parent_trans[None, :, None]
+    rv = (xyz - points[:, None])[:, None] @ np.swapaxes(rot, 2, 3)  # (N, F, K, 3)
+    y = (rv + points[:, None, None]) @ np.swapaxes(parent_rot, 1, 2) + parent_trans[None, :, None]
     with np.errstate(divide="ignore", invalid="ignore"):
         r = np.where(seen[..., None], (y[..., :2] / y[..., 2:3] - np.nan_to_num(rays[..., :2])) * pixel_scale, 0.0)
     sq = np.sum(r**2, axis=-1)
     ok = seen & (y[..., 2] > 0) & np.isfinite(sq)
     rho = robust.cauchy(np.where(ok, sq, 0.0).ravel(), scale)[0].reshape(sq.shape)
-    far = robust.cauchy(np.array([1e6]), scale)[0][0]
-    return np.sum(np.where(ok, rho, 0.0), axis=(1, 2)) + far * np.sum(seen & ~ok, axis=(1, 2))
+    return np.sum(np.where(ok, rho, 0.0), axis=(1, 2)) + _far_cost(scale) * np.sum(seen & ~ok, axis=(1, 2))
 
 
 def _lifted_circles(c, d, seen, axes):
@@ -128,49 +131,57 @@ def _lifted_circles(c, d, seen, axes):
     c: (F, 3) camera centres, d: (F, K, 3) unit ray directions, parent reference coordinates
     returns: p (N, 2) the axis' point in the across basis, s (N, K) heights, rho (N, K) radii
     """
-    n_axes, (n_frames, n_tracks) = len(axes), seen.shape
     basis = across_basis(axes)  # (N, 3, 2)
-    w = np.einsum("fkj,nj->nfk", d, axes)  # (N, F, K)
-    e = np.einsum("fj,nj->nf", c, axes)  # (N, F)
-    bc = np.einsum("fj,njm->nfm", c, basis)  # (N, F, 2)
-    bd = np.einsum("fkj,njm->nfkm", d, basis)  # (N, F, K, 2)
+    n_axes, (n_frames, n_tracks) = len(axes), seen.shape
+    w = (axes @ d.reshape(-1, 3).T).reshape(n_axes, n_frames, n_tracks)
+    e = axes @ c.T  # (N, F)
+    bc = c @ basis  # (N, F, 2)
+    bd = (d.reshape(-1, 3) @ basis).reshape(n_axes, n_frames, n_tracks, 2)
     alpha = w[..., None] * bc[:, :, None] - bd * e[:, :, None, None]  # (N, F, K, 2)
     beta = bd
     # w^2 (|u - p|^2 - rho^2) = |alpha + s beta - w p|^2 - w^2 rho^2 = 0; divided by |w| (the
     # residual's sensitivity to the ray) so that each observation weighs about the same
     weight = np.where(seen[None], 1.0 / np.maximum(np.abs(w), 0.05), 0.0)
-    m = 2 + 5 * n_tracks
-    a = np.zeros((n_axes, n_frames, n_tracks, m))
-    a[..., 0:2] = -2.0 * w[..., None] * alpha
-    cols = 2 + 5 * np.arange(n_tracks)
-    k = np.arange(n_tracks)
-    a[:, :, k, cols] = 2.0 * np.sum(alpha * beta, axis=-1)[:, :, k]
-    a[:, :, k, cols + 1] = np.sum(beta * beta, axis=-1)[:, :, k]
-    a[:, :, k, cols + 2] = (-2.0 * w[..., None] * beta)[:, :, k, 0]
-    a[:, :, k, cols + 3] = (-2.0 * w[..., None] * beta)[:, :, k, 1]
-    a[:, :, k, cols + 4] = (w**2)[:, :, k]
-    b = -np.sum(alpha * alpha, axis=-1)
-    a = (a * weight[..., None]).reshape(n_axes, -1, m)
-    b = (b * weight).reshape(n_axes, -1)
-    normal = np.swapaxes(a, 1, 2) @ a  # batched BLAS: an einsum here cost 10 times as much
-    rhs = (np.swapaxes(a, 1, 2) @ b[..., None])[..., 0]
-    normal += 1e-12 * np.trace(normal, axis1=1, axis2=2)[:, None, None] * np.eye(m)
-    z = np.linalg.solve(normal, rhs[..., None])[..., 0]
-    p = z[:, 0:2]
-    s = z[:, cols]
-    rho2 = np.sum(p * p, axis=1)[:, None] - z[:, cols + 4]
+    # the rows' coefficients of p (N, F, K, 2) and of each row's own track's unknowns (s, s^2,
+    # s p, |p|^2 - rho^2) (N, F, K, 5): the normal equations are block-arrow, the tracks' blocks
+    # eliminated one by one (a dense solve of all 2 + 5 K unknowns costs ~K^2 times as much)
+    w_weight = w * weight
+    g = -2.0 * w_weight[..., None] * alpha
+    l = np.empty(w.shape + (5,))
+    l[..., 0] = 2.0 * (alpha[..., 0] * beta[..., 0] + alpha[..., 1] * beta[..., 1]) * weight
+    l[..., 1] = (beta[..., 0] ** 2 + beta[..., 1] ** 2) * weight
+    l[..., 2:4] = -2.0 * w_weight[..., None] * beta
+    l[..., 4] = w * w_weight
+    b = -(alpha[..., 0] ** 2 + alpha[..., 1] ** 2) * weight
+    g_t, l_t = np.moveaxis(g, 1, 3), np.moveaxis(l, 1, 3)  # (N, K, 2 | 5, F)
+    g_rows = g.reshape(n_axes, -1, 2)
+    u = np.swapaxes(g_rows, 1, 2) @ g_rows
+    w_pk = g_t @ np.moveaxis(l_t, 2, 3)  # (N, K, 2, 5)
+    v = l_t @ np.moveaxis(l_t, 2, 3)  # (N, K, 5, 5)
+    rhs_p = (np.swapaxes(g_rows, 1, 2) @ b.reshape(n_axes, -1, 1))[..., 0]
+    rhs_k = (l_t @ np.moveaxis(b, 1, 2)[..., None])[..., 0]  # (N, K, 5)
+    # the small ridge of a dense solve, 1e-12 of the whole normal matrix's trace
+    ridge = 1e-12 * (np.trace(u, axis1=1, axis2=2) + np.trace(v, axis1=2, axis2=3).sum(axis=1))
+    u += ridge[:, None, None] * np.eye(2)
+    v += ridge[:, None, None, None] * np.eye(5)
+    v_inv_wt = np.linalg.solve(v, np.concatenate([np.moveaxis(w_pk, 2, 3), rhs_k[..., None]], axis=-1))  # (N, K, 5, 3)
+    reduced = u - np.sum(w_pk @ v_inv_wt[..., :2], axis=1)
+    p = np.linalg.solve(reduced, (rhs_p - np.sum(w_pk @ v_inv_wt[..., 2:], axis=1)[..., 0])[..., None])[..., 0]
+    z_k = v_inv_wt[..., 2] - (v_inv_wt[..., :2] @ p[:, None, :, None])[..., 0]  # (N, K, 5)
+    s = z_k[..., 0]
+    rho2 = np.sum(p * p, axis=1)[:, None] - z_k[..., 4]
     return p, s, np.sqrt(np.maximum(rho2, 0.0)), basis
 
 
 def _models_from_circles(c, d, seen, ref, axes, p, s, basis):
     """Angles (N, F) and points (N, K, 3) of the circle models of every axis."""
-    w = np.einsum("fkj,nj->nfk", d, axes)
-    e = np.einsum("fj,nj->nf", c, axes)
+    w = (axes @ d.reshape(-1, 3).T).reshape((len(axes),) + seen.shape)  # (N, F, K)
+    e = axes @ c.T  # (N, F)
     with np.errstate(divide="ignore", invalid="ignore"):
         lam = (s[:, None, :] - e[:, :, None]) / w  # (N, F, K)
         z = c[None, :, None] + lam[..., None] * d[None]  # (N, F, K, 3)
-    q = np.einsum("nim,nm->ni", basis, p)  # (N, 3)
-    u = np.einsum("nfki,nim->nfkm", z - q[:, None, None], basis)  # (N, F, K, 2)
+    q = (basis @ p[..., None])[..., 0]  # (N, 3)
+    u = ((z - q[:, None, None]).reshape(len(axes), -1, 3) @ basis).reshape(z.shape[:3] + (2,))  # (N, F, K, 2)
     phi = np.arctan2(u[..., 1], u[..., 0])
     ok = seen[None] & np.isfinite(phi) & (lam > 0)
     turn = np.exp(1j * (phi - phi[:, ref:ref + 1]))
@@ -181,11 +192,11 @@ def _models_from_circles(c, d, seen, ref, axes, p, s, basis):
     return angles, np.where(np.isfinite(xyz), xyz, 0.0), q
 
 
-def _jacobian_blocks(parent_rot, seen, axis, angles, y, rv, pixel_scale, basis):
-    """The Jacobian of the residuals of :func:`_residuals` by block (0 on unseen rows): j_line
-    (F, K, 2, 4) by the axis (a_1, a_2: n <- exp(B a) n) and the point (b_1, b_2: q <- q + B b);
-    j_angle (F, K, 2) by each row's own frame's angle; j_point (F, K, 2, 3) by each row's own
-    track's point."""
+def _jacobian_blocks(parent_rot, seen, axis, angles, y, rv, rot, pixel_scale, basis, joint_free: bool = True):
+    """The Jacobian of the residuals of :func:`_residuals` (y, rv, rot its outputs) by block (0
+    on unseen rows): j_line (F, K, 2, 4) by the axis (a_1, a_2: n <- exp(B a) n) and the point
+    (b_1, b_2: q <- q + B b), None where not ``joint_free``; j_angle (F, K, 2) by each row's
+    own frame's angle; j_point (F, K, 2, 3) by each row's own track's point."""
     z = np.where(seen, y[..., 2], 1.0)
     x = y[..., :2] / z[..., None]
     j_y = np.zeros(seen.shape + (2, 3))
@@ -193,7 +204,10 @@ def _jacobian_blocks(parent_rot, seen, axis, angles, y, rv, pixel_scale, basis):
     j_y[..., :, 2] = -x * (pixel_scale / z)[..., None]
     j_y *= seen[..., None, None]
     jp = j_y @ parent_rot[:, None]  # (F, K, 2, 3): by the point in parent coordinates
-    rot = so3.exp(axis * angles[:, None])
+    # angles: n x R v
+    j_angle = (jp @ (rv @ so3.skew(axis).T)[..., None])[..., 0]
+    if not joint_free:
+        return None, j_angle, jp @ rot[:, None]
     j_line = np.empty(seen.shape + (2, 4))
     # axis n <- exp(B a) n: d(R v) = (J_l theta dn) x R v with dn = -[n]x B a
     jl = so3.left_jacobian(axis * angles[:, None])  # (F, 3, 3)
@@ -202,8 +216,6 @@ def _jacobian_blocks(parent_rot, seen, axis, angles, y, rv, pixel_scale, basis):
     np.matmul(jp, d_axis, out=j_line[..., :2])
     # point q <- q + B b: (I - R) B
     np.matmul(jp, ((np.eye(3) - rot) @ basis)[:, None], out=j_line[..., 2:])
-    # angles: n x R v
-    j_angle = (jp @ np.cross(axis, rv)[..., None])[..., 0]
     return j_line, j_angle, jp @ rot[:, None]
 
 
@@ -215,36 +227,44 @@ def _normal_blocks(j_line, j_angle, j_point, weight, r, joint_free: bool, free_a
     weight (F, K), r (F, K, 2); returns U (n_u, n_u), W (n_u, K, 3), V (K, 3, 3), g_u (n_u,),
     g_point (K, 3)
     """
-    wr = weight[..., None] * r  # (F, K, 2)
-    jp_w = weight[..., None, None] * j_point
-    v = np.einsum("fkri,fkrj->kij", jp_w, j_point)
-    g_point = np.einsum("fkri,fkr->ki", j_point, wr)
-    w_angle = np.einsum("fkr,fkrj->fkj", j_angle, jp_w)[free_angles]  # (F_free, K, 3)
-    g_angle = np.einsum("fkr,fkr->f", j_angle, wr)[free_angles]
-    u_angle = np.diag(np.einsum("fkr,fk,fkr->f", j_angle, weight, j_angle)[free_angles])
-    if not joint_free:
-        return u_angle, w_angle, v, g_angle, g_point
-    jl_w = weight[..., None, None] * j_line
-    u_line = np.einsum("fkri,fkrj->ij", jl_w, j_line)
-    u_cross = np.einsum("fkri,fkr->if", jl_w, j_angle)[:, free_angles]
-    u = np.block([[u_line, u_cross], [u_cross.T, u_angle]])
-    w = np.concatenate([np.einsum("fkri,fkrj->ikj", jl_w, j_point), w_angle])
-    g = np.concatenate([np.einsum("fkri,fkr->i", j_line, wr), g_angle])
+    n_frames, n_tracks = weight.shape
+    n_free = int(free_angles.sum())
+    # one Gram matrix per observation of its Jacobian row pair [line | angle | point]
+    jac = np.concatenate(([j_line] if joint_free else []) + [j_angle[..., None], j_point], axis=-1)
+    gram = np.swapaxes(jac * weight[..., None, None], 2, 3) @ jac  # (F, K, n, n)
+    grad = np.einsum("fkri,fkr->fki", jac, weight[..., None] * r)  # (F, K, n)
+    a = 4 if joint_free else 0  # the angle's column
+    v = gram[..., a + 1:, a + 1:].sum(axis=0)
+    g_point = grad[..., a + 1:].sum(axis=0)
+    n_u = a + n_free
+    u = np.zeros((n_u, n_u))
+    u[a:, a:][np.diag_indices(n_free)] = gram[..., a, a].sum(axis=1)[free_angles]
+    w = np.empty((n_u, n_tracks, 3))
+    w[a:] = gram[free_angles, :, a, a + 1:]
+    g = np.empty(n_u)
+    g[a:] = grad[..., a].sum(axis=1)[free_angles]
+    if joint_free:
+        u[:4, :4] = gram[..., :4, :4].sum(axis=(0, 1))
+        u[:4, 4:] = gram[free_angles, :, :4, 4].sum(axis=1).T
+        u[4:, :4] = u[:4, 4:].T
+        w[:4] = np.moveaxis(gram[..., :4, 5:].sum(axis=0), 1, 0)
+        g[:4] = grad[..., :4].sum(axis=(0, 1))
     return u, w, v, g, g_point
 
 
 def _damped_step(u, w, v, g_u, g_point, damping: float):
     """Step of ``(H + damping (diag(H) + 1e-9)) d = -g`` (:func:`_normal_blocks`' H), the points
     eliminated block by block: (d_u (n_u,), d_point (K, 3))."""
-    u = u + damping * (np.diag(np.diag(u)) + 1e-9 * np.eye(len(u)))
-    v = v + damping * (np.einsum("kii->ki", v)[:, :, None] * np.eye(3) + 1e-9 * np.eye(3))
+    u, v = u.copy(), v.copy()
+    u.flat[::len(u) + 1] += damping * (np.diagonal(u) + 1e-9)
+    v.reshape(len(v), 9)[:, ::4] += damping * (np.diagonal(v, axis1=1, axis2=2) + 1e-9)
     v_inv = np.linalg.inv(v)
     if not len(u):  # only the points move
-        return np.zeros(0), -np.einsum("kij,kj->ki", v_inv, g_point)
-    w_v_inv = np.einsum("ukj,kji->uki", w, v_inv).reshape(len(u), -1)
+        return np.zeros(0), -(v_inv @ g_point[..., None])[..., 0]
+    w_v_inv = (w[:, :, None] @ v_inv).reshape(len(u), -1)  # (n_u, K 3)
     reduced = u - w_v_inv @ w.reshape(len(u), -1).T
     d_u = -np.linalg.solve(reduced, g_u - w_v_inv @ g_point.ravel())
-    d_point = -np.einsum("kij,kj->ki", v_inv, g_point + np.einsum("ukj,u->kj", w, d_u))
+    d_point = -(v_inv @ (g_point + (d_u @ w.reshape(len(u), -1)).reshape(-1, 3))[..., None])[..., 0]
     return d_u, d_point
 
 
@@ -263,16 +283,17 @@ def _refine(parent_rot, parent_trans, rays, seen, ref, axis, point, angles, xyz,
     state = (axis, point, angles, xyz)
 
     def evaluate(st):
-        r, y, rv = _residuals(parent_rot, parent_trans, rays, seen, *st, pixel_scale)
-        return r, y, rv, _cost(r, y, seen, scale)
+        r, y, rv, rot = _residuals(parent_rot, parent_trans, rays, seen, *st, pixel_scale)
+        return (r, y, rv, rot), _cost(r, y, seen, scale)
 
-    r, y, rv, cost = evaluate(state)
+    residuals, cost = evaluate(state)
     damping = 1e-3
     c2 = (robust.CAUCHY_C * max(scale, robust.MIN_SCALE_PX)) ** 2
     for _ in range(iterations):
         ax, pt, an, pts = state
         basis = across_basis(ax[None])[0]
-        blocks = _jacobian_blocks(parent_rot, seen, ax, an, y, rv, pixel_scale, basis)
+        r, y, rv, rot = residuals
+        blocks = _jacobian_blocks(parent_rot, seen, ax, an, y, rv, rot, pixel_scale, basis, joint_free)
         weight = seen / (1.0 + np.sum(r**2, axis=-1) / c2)
         normal = _normal_blocks(*blocks, weight, r, joint_free, free_angles)
         improved = False
@@ -285,10 +306,10 @@ def _refine(parent_rot, parent_trans, rays, seen, ref, axis, point, angles, xyz,
             new_angles = an.copy()
             new_angles[free_angles] += d_u[n_line:]
             trial = (new_axis, new_point, new_angles, pts + d_point)
-            r_t, y_t, rv_t, cost_t = evaluate(trial)
+            residuals_t, cost_t = evaluate(trial)
             if cost_t < cost:
                 done = cost - cost_t < tolerance * max(cost, 1e-3)
-                state, r, y, rv, cost = trial, r_t, y_t, rv_t, cost_t
+                state, residuals, cost = trial, residuals_t, cost_t
                 damping = max(damping / 3.0, 1e-9)
                 improved = True
                 break
