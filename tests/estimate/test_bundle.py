@@ -277,10 +277,12 @@ def test_the_cheapest_fit_the_free_links_test_accepts_is_chosen_else_the_cheapes
     assert bundle._accepted(rejected, {})[0] == "worse"
 
 
-def test_where_the_test_accepts_no_fit_the_cheapest_over_every_track_is_chosen():
-    """A fit's own robust cost is over the tracks it has a point of: where no fit passes the
-    test, one that lost a link's tracks and turns its joint off the truth is not taken for it
-    (outliers seed 50), given the observations to compare the fits over."""
+@pytest.mark.parametrize("p_value", [1e-9, 0.5])
+def test_the_cheapest_fit_over_every_track_is_chosen(p_value):
+    """A fit's own robust cost is over the tracks it has a point of: one that lost a link's
+    tracks and turns its joint off the truth is not taken for it, given the observations to
+    compare the fits over, whether the test accepts both fits (static-base seed 101) or
+    neither (outliers seed 50)."""
     sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, n_frames=10), 0)
     right = reconstruct_ba(sc.observations, sc.camera, sc.tree)
     keep = np.asarray(right.point_links) != 2
@@ -290,7 +292,7 @@ def test_where_the_test_accepts_no_fit_the_cheapest_over_every_track_is_chosen()
                     point_links=right.point_links[keep], points=right.points[keep],
                     diagnostics=dict(right.diagnostics))
     for r in (right, wrong):
-        r.diagnostics["free_links_test"] = {"p_value": 1e-9}
+        r.diagnostics["free_links_test"] = {"p_value": p_value}
     attempts = [("wrong", wrong, 10.0), ("right", right, 12.0)]
     assert bundle._accepted(attempts, {})[0] == "wrong"
     assert bundle._accepted(attempts, {}, (sc.observations, sc.camera, sc.tree))[0] == "right"

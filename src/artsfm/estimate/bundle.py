@@ -17,8 +17,8 @@
    be made on the fit taken).
    Last, the depth reversal of the fit taken so far, the whole object reflected through a
    plane across the line of sight (:func:`.basins.reversal_choices`), is adjusted too.
-   The lowest robust cost among the fits the test accepts wins (else, of those leaving the
-   fewest angles undetermined, the lowest cost over every track any keeps, :func:`charged_costs`).
+   The lowest cost over every track any fit keeps (:func:`charged_costs`) among the fits the
+   test accepts wins (else, among those leaving the fewest angles undetermined).
 2. Robust refinement: Levenberg-Marquardt on the reprojection error in pixels with a Cauchy loss
    whose scale, the noise of the inliers (:func:`.robust.inlier_scale`), shrinks round by round;
    after each round every track is scored on every link (:mod:`.track_labels`): wrong labels
@@ -184,7 +184,7 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
 
     Initial values come from :func:`.initialize.initializations` (closed form over all frames)
     and, where no adjustment from them is consistent with the tracks, from the paper's method;
-    the adjustment with the lowest robust cost wins.
+    the adjustment of lowest cost the test against free links accepts wins (:func:`_accepted`).
     """
     clock = time.perf_counter()
     if options.windows:
@@ -1051,47 +1051,47 @@ def _run(name, start, observations, options, attempts, best_cost: float | None =
 
 
 def _accepted(attempts, fits: dict, over: tuple | None = None) -> tuple[str, Result]:
-    """(name, Result) of the adjusted start with the lowest robust cost among those the test
-    against free links accepts, or where it accepts none, of the lowest :func:`charged_costs`
-    over ``over`` (observations, camera, tree; None: of the lowest robust cost).
+    """(name, Result) of the adjusted start of lowest cost among those the test against free
+    links accepts, or where it accepts none, of the lowest cost with the fewest angles left
+    undetermined; the costs are the :func:`charged_costs` over ``over`` (observations, camera,
+    tree; None: the robust costs, each turning joint charged as there).
 
-    The robust cost compares fits of the same tracks, but also their decisions on the tracks:
-    a fit in the right basin that keeps a wrongly labelled track its short adjustment did not
-    move pays for it (outliers seed 10: robust cost 5789 against 5216, the test's p-value 0.16
-    against 6e-10, RMSE 0.65 against 2.85 times the bound). The test's verdict on the joints
-    ranks first; a fit it cannot test (a link with too few tracks to fit alone) is not taken
-    for accepted (chain8 seed 51: a top-down fit that left a link too few tracks, robust cost
-    5730 against 2525 and RMSE 15.4 against 2.0 times the bound, won as untested).
+    The test's verdict on the joints ranks first: the robust cost compares fits of the same
+    tracks, but also their decisions on the tracks, and a fit in the right basin that keeps a
+    wrongly labelled track its short adjustment did not move pays for it (outliers seed 10:
+    robust cost 5789 against 5216, the test's p-value 0.16 against 6e-10, RMSE 0.65 against
+    2.85 times the bound). A fit it cannot test (a link with too few tracks to fit alone) is
+    not taken for accepted (chain8 seed 51: a top-down fit that left a link too few tracks,
+    robust cost 5730 against 2525 and RMSE 15.4 against 2.0 times the bound, won as untested).
 
-    The costs are compared with every turning joint charged its turn threshold
-    (:func:`_turn_charges`): a fit that turns a joint another holds rigid has 4 + one angle per
-    frame more to fit the noise with, and must beat it by as much as the start's fit of the
-    joint must beat the link held rigid.
+    Every turning joint is charged its turn threshold (:func:`_turn_charges`): a fit that turns
+    a joint another holds rigid has 4 + one angle per frame more to fit the noise with, and must
+    beat it by as much as the start's fit of the joint must beat the link held rigid.
 
-    Where the test accepts none, each fit's own robust cost is over the tracks it has a point
-    of, at the per-link fits' noise, and a fit that lost the base's tracks on the way is cheap
-    by it: outliers seed 50, a joint refit from a top-down fit with 9 tracks left out and 4
-    angles it could not determine, robust cost 5449 against 6474, charged 16822 against 12858
-    over every track either keeps (RMSE 21.2 against 1.19 times the bound). There, fewer angles
-    left undetermined in the frames all solve ranks first: a fit that rejected every
-    observation of a link in a frame pays only the outlier threshold for each in the charged
-    cost (outliers seed 143: charged 11708 with 2 angles undetermined against 12880 with none,
-    RMSE 28.6 against 1.56)."""
+    Each fit's own robust cost is over the tracks it has a point of, at its own noise, so the
+    fits are compared over the same observations: a fit that lost tracks on the way is cheap
+    by it. Among fits the test accepts, a static base's fit with its base points' depths not
+    observed won by its own cost, 998.2 against 1001.0, at 18.9 times the bound; over the same
+    observations it costs 1101.2 against 1098.9 for the fit at 0.63 (static-base seed 101).
+    Where the test accepts none: outliers seed 50, a joint refit from a top-down fit with 9
+    tracks left out and 4 angles it could not determine, robust cost 5449 against 6474, charged
+    16822 against 12858 over every track either keeps (RMSE 21.2 against 1.19 times the bound).
+    There, fewer angles left undetermined in the frames all solve ranks first: a fit that
+    rejected every observation of a link in a frame pays only the outlier threshold for each in
+    the charged cost (outliers seed 143: charged 11708 with 2 angles undetermined against 12880
+    with none, RMSE 28.6 against 1.56)."""
     adjusted = [k for k, (_, result, _) in enumerate(attempts) if result is not None]
     charges = _turn_charges([attempts[k][1] for k in adjusted])
-    done = sorted((attempts[k][2] + charge, k) for k, charge in zip(adjusted, charges))
-    for _, k in done:
-        name, result, _ = attempts[k]
-        if _passes(_checked(result, fits.get(id(result)))):
-            return name, result
+    done = [k for _, k in sorted((attempts[k][2] + charge, k) for k, charge in zip(adjusted, charges))]
+    results = [attempts[k][1] for k in done]
+    costs = charged_costs(results, *over) if over is not None and len(done) > 1 else np.arange(len(done))
+    ranked = sorted(range(len(done)), key=lambda i: costs[i])
+    for i in ranked:
+        if _passes(_checked(results[i], fits.get(id(results[i])))):
+            return attempts[done[i]][:2]
     if over is not None and len(done) > 1:
-        results = [attempts[k][1] for _, k in done]
-        costs = charged_costs(results, *over)
-        best = min(range(len(done)), key=lambda i: (_undetermined_angles(results, i), costs[i]))
-        name, result, _ = attempts[done[best][1]]
-        return name, result
-    name, result, _ = attempts[done[0][1]]
-    return name, result
+        ranked = sorted(ranked, key=lambda i: _undetermined_angles(results, i))
+    return attempts[done[ranked[0]]][:2]
 
 
 def _undetermined_angles(results: list[Result], i: int) -> int:

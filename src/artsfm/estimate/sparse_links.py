@@ -227,7 +227,7 @@ def _normal_blocks(j_line, j_angle, j_point, weight, r, joint_free: bool, free_a
     weight (F, K), r (F, K, 2); returns U (n_u, n_u), W (n_u, K, 3), V (K, 3, 3), g_u (n_u,),
     g_point (K, 3)
     """
-    n_frames, n_tracks = weight.shape
+    n_tracks = weight.shape[1]
     n_free = int(free_angles.sum())
     # one Gram matrix per observation of its Jacobian row pair [line | angle | point]
     jac = np.concatenate(([j_line] if joint_free else []) + [j_angle[..., None], j_point], axis=-1)
