@@ -11,8 +11,8 @@ import pytest
 from artsfm.estimate.bundle import reconstruct_ba
 from artsfm.estimate.crb import cramer_rao
 from artsfm.estimate.bundle_model import across_basis
-from artsfm.estimate.sparse_links import (GRID_TRACKS, _damped_step, _grid_tracks, _jacobian_blocks, _normal_blocks,
-                                          _residuals, fill_nearest, fit_sparse_link, half_sphere)
+from artsfm.estimate.sparse_links import (GRID_TRACKS, _damped_step, _grid_tracks, _jacobian_blocks, _lifted_circles,
+                                          _normal_blocks, _residuals, fill_nearest, fit_sparse_link, half_sphere)
 from artsfm.geometry import se3, so3
 from artsfm.observations import Observations
 from artsfm.simulate import SceneConfig, simulate_scene
@@ -213,6 +213,28 @@ def random_child(rng, n_frames=5, n_tracks=4):
     seen = rng.random((n_frames, n_tracks)) < 0.8
     rays = np.concatenate([rng.normal(scale=0.1, size=(n_frames, n_tracks, 2)), np.ones((n_frames, n_tracks, 1))], -1)
     return parent_rot, parent_trans, np.where(seen[..., None], rays, np.nan), seen, axis, point, angles, xyz
+
+
+def test_the_lifted_circles_of_exact_rays_are_the_true_circles():
+    """Noise-free rays of points turning about the true axis: its lifted linear system (solved
+    with the tracks eliminated one by one) gives the axis' point, every track's height along
+    the axis and its radius; another axis does not."""
+    rng = np.random.default_rng(7)
+    parent_rot, parent_trans, _, _, axis, point, angles, xyz = random_child(rng, n_frames=8, n_tracks=4)
+    turned = (xyz - point)[None] @ np.swapaxes(so3.exp(axis * angles[:, None]), 1, 2) + point  # (F, K, 3)
+    centres = -np.einsum("fji,fj->fi", parent_rot, parent_trans)
+    rays = turned - centres[:, None]
+    rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+    other = np.cross(axis, [0.0, 0.0, 1.0])
+    p, heights, radii, basis = _lifted_circles(centres, rays, np.ones((8, 4), bool),
+                                               np.stack([axis, other / np.linalg.norm(other)]))
+    across = point - axis * (point @ axis)
+    off_axis = (xyz - point) - np.outer((xyz - point) @ axis, axis)
+    # (to the bias of the small ridge on the normal equations, ~1e-5 here)
+    assert np.allclose(basis[0] @ p[0], across, atol=1e-4)
+    assert np.allclose(heights[0], xyz @ axis, atol=1e-4)
+    assert np.allclose(radii[0], np.linalg.norm(off_axis, axis=1), atol=1e-4)
+    assert not np.allclose(heights[1], xyz @ other / np.linalg.norm(other), atol=1e-2)
 
 
 def dense_jacobian(blocks, free_angles, joint_free=True):

@@ -1068,9 +1068,9 @@ def _accepted(attempts, fits: dict, over: tuple | None = None) -> tuple[str, Res
     a joint another holds rigid has 4 + one angle per frame more to fit the noise with, and must
     beat it by as much as the start's fit of the joint must beat the link held rigid.
 
-    Each fit's own robust cost is over the tracks it has a point of, at its own noise, so the
-    fits are compared over the same observations: a fit that lost tracks on the way is cheap
-    by it. Among fits the test accepts, a static base's fit with its base points' depths not
+    Each fit's own robust cost is over the tracks it has a point of, at its own noise: a fit
+    that lost tracks on the way is cheap by it, so the fits are compared over the same
+    observations. Among fits the test accepts, a static base's fit with its base points' depths not
     observed won by its own cost, 998.2 against 1001.0, at 18.9 times the bound; over the same
     observations it costs 1101.2 against 1098.9 for the fit at 0.63 (static-base seed 101).
     Where the test accepts none: outliers seed 50, a joint refit from a top-down fit with 9
@@ -1084,6 +1084,7 @@ def _accepted(attempts, fits: dict, over: tuple | None = None) -> tuple[str, Res
     charges = _turn_charges([attempts[k][1] for k in adjusted])
     done = [k for _, k in sorted((attempts[k][2] + charge, k) for k, charge in zip(adjusted, charges))]
     results = [attempts[k][1] for k in done]
+    # without observations to compare over, the robust costs' order (that of ``done``)
     costs = charged_costs(results, *over) if over is not None and len(done) > 1 else np.arange(len(done))
     ranked = sorted(range(len(done)), key=lambda i: costs[i])
     for i in ranked:
