@@ -1068,11 +1068,11 @@ def _accepted(attempts, fits: dict, over: tuple | None = None) -> tuple[str, Res
     a joint another holds rigid has 4 + one angle per frame more to fit the noise with, and must
     beat it by as much as the start's fit of the joint must beat the link held rigid.
 
-    Each fit's own robust cost is over the tracks it has a point of, at its own noise: a fit
-    that lost tracks on the way is cheap by it, so the fits are compared over the same
-    observations. Among fits the test accepts, a static base's fit with its base points' depths not
-    observed won by its own cost, 998.2 against 1001.0, at 18.9 times the bound; over the same
-    observations it costs 1101.2 against 1098.9 for the fit at 0.63 (static-base seed 101).
+    Each fit's own robust cost is over the tracks and observations it kept, at the starts'
+    common noise, so the fits are compared over the same observations (:func:`charged_costs`).
+    Among fits the test accepts, static-base seed 101's fit at 18.9 times the bound was the
+    cheaper by its own cost, 998.2 against 1001.0, and the dearer over the same observations,
+    1101.2 against 1098.9, against the fit at 0.63.
     Where the test accepts none: outliers seed 50, a joint refit from a top-down fit with 9
     tracks left out and 4 angles it could not determine, robust cost 5449 against 6474, charged
     16822 against 12858 over every track either keeps (RMSE 21.2 against 1.19 times the bound).
@@ -1151,7 +1151,8 @@ def _doubtful(result: Result) -> bool:
 # basin accepted by the test is often at a low p-value: of the trials over 2 times the bound at
 # 28e12a2-bea17a9, chain3-2px 5 of 7 below 0.1, chain3-4px 30 of 51, tracks-mid 8 of 11, and
 # the top-down starts mend some (chain3-2px seeds 10, 134, 161: 2.2, 3.13, 8.46 -> 0.50, 0.60,
-# 2.22 times the bound; chain3-4px 48, 68: 3.19, 3.62 -> 0.59, 1.00). Fits at a higher p-value
+# 2.22 times the bound; chain3-4px 48, 68: 3.19, 3.62 -> 0.59, 1.00, 68 back at 3.62 since the
+# fits the test accepts are compared over the same observations). Fits at a higher p-value
 # are spared the cost. Below 0.1 are 14-23% of the fits of the clean 1 px scenarios, not 10%
 # (the fits are not exactly the maximum-likelihood ones the test's distribution is of), 46% at 4 px.
 DOUBT_P = 0.1
