@@ -82,3 +82,22 @@ def test_tracks_that_end_mid_sequence_are_followed_to_its_end():
     assert result.diagnostics["growth_rounds"] >= 1
     assert not evaluate(result, sc.truth).missing_frames
     assert len(result.point_tracks) >= 0.9 * len(sc.observations.track_ids)
+
+
+def test_tracks_without_parallax_are_placed_in_front_of_the_camera():
+    # a fixed camera watching a static base: each base track's rays coincide, so its point is
+    # anywhere along them; its linear triangulation lands behind the camera about half the time
+    from artsfm.estimate.grow import points_on_links
+
+    sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, static_base=True), 170)
+    truth, obs = sc.truth, sc.observations
+    base = [k for k, t in enumerate(obs.track_ids) if obs.track_links[k] == sc.tree.names[0]]
+    kept = [t for t in truth.point_tracks if t not in {obs.track_ids[k] for k in base}]
+    points, inside = points_on_links(_without_tracks(truth, set(truth.point_tracks) - set(kept)), obs, sc.camera,
+                                     sc.tree, np.array(base), 1.0)
+    seen = np.bincount(obs.track, minlength=len(obs.track_ids))[base]
+    # in front in every frame and within 3 sigmas in nearly all: inside counts them (0 if behind)
+    assert (inside[0] >= 0.9 * seen).all()
+    cam_from_base = truth.link_poses()[:, 0]
+    depth = np.einsum("fj,pj->fp", cam_from_base[:, 2, :3], points[0]) + cam_from_base[:, None, 2, 3]
+    assert (depth > 0).all()

@@ -84,16 +84,58 @@ def points_on_links(result: Result, observations: Observations, camera: Camera, 
     rays = np.concatenate([x, np.ones(x.shape[:2] + (1,))], axis=-1)
     cam_from_ref_link = result.link_poses()
     seen = np.isfinite(x[..., 0])
+    depth = _median_depth(result, cam_from_ref_link)
     points = np.full((len(tree), len(tracks), 3), np.nan)
     inside = np.zeros((len(tree), len(tracks)), np.int64)
     for link in range(len(tree)):
         poses = cam_from_ref_link[:, link]
         linear, _ = triangulate_tracks(rays, np.zeros(len(tracks), np.int64), poses[:, None])
         xyz = robust_points(poses, np.where(np.isfinite(linear), linear, 0.0), x, whiten, noise_px)
-        r, _ = point_residuals(poses, xyz, x, whiten)
-        error = np.linalg.norm(r, axis=-1)
-        behind = (seen & ~np.isfinite(error)).any(axis=0)
+        error, behind = _errors(poses, xyz, x, whiten, seen)
+        # Rays without parallax (a static link's, seen by a fixed camera) hold the point
+        # anywhere along them, and their linear triangulation as often behind the camera as in
+        # front: such a point starts again on its first ray at the solution's depth (static-base
+        # seed 170: one base track, put behind the camera, charged a fit 100 that explains it)
+        again = behind | ~np.isfinite(xyz).all(axis=1)
+        if again.any():
+            retry = robust_points(poses, _on_first_rays(poses, rays, seen, depth), x, whiten, noise_px)
+            retry_error, retry_behind = _errors(poses, retry, x, whiten, seen)
+            better = again & ~retry_behind & np.isfinite(retry).all(axis=1)
+            xyz = np.where(better[:, None], retry, xyz)
+            error = np.where(better, retry_error, error)
+            behind = np.where(better, False, behind)
         count = (seen & (np.nan_to_num(error, nan=np.inf) < 3.0 * noise_px)).sum(axis=0)
         inside[link] = np.where((count >= 2) & ~behind & np.isfinite(xyz).all(axis=1), count, 0)
         points[link] = xyz
     return points, inside
+
+
+def _errors(cam_from_link, xyz, x, whiten, seen):
+    """Pixel errors (F, P) of points xyz (P, 3) on poses (F, 4, 4), and (P,) whether a frame
+    that sees the point (seen (F, P)) has it behind the camera."""
+    r, _ = point_residuals(cam_from_link, xyz, x, whiten, jacobian=False)
+    error = np.linalg.norm(r, axis=-1)
+    return error, (seen & ~np.isfinite(error)).any(axis=0)
+
+
+def _median_depth(result: Result, cam_from_ref_link) -> float:
+    """The median camera depth of the result's points over its frames (1 where it has none in front)."""
+    links = np.asarray(result.point_links, np.int64)
+    points = np.asarray(result.points, float).reshape(-1, 3)
+    if not len(points):
+        return 1.0
+    third_row = cam_from_ref_link[:, links][..., 2, :]  # (F, P, 4): the depth of a point
+    z = np.einsum("fpj,pj->fp", third_row[..., :3], points) + third_row[..., 3]
+    z = z[np.isfinite(z) & (z > 0)]
+    return float(np.median(z)) if len(z) else 1.0
+
+
+def _on_first_rays(cam_from_link, rays, seen, depth: float):
+    """(P, 3) the point of each track on its ray in the first frame that sees it, at ``depth``
+    in that camera, in link coordinates (0 where none sees it). cam_from_link: (F, 4, 4);
+    rays: (F, P, 3) homogeneous normalized; seen: (F, P)."""
+    first = np.argmax(seen, axis=0)
+    ray = np.nan_to_num(rays[first, np.arange(rays.shape[1])])
+    pose = np.nan_to_num(cam_from_link[first])
+    # X = R^T (d ray - T)
+    return np.einsum("pji,pj->pi", pose[:, :3, :3], depth * ray - pose[:, :3, 3])
