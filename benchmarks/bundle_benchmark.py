@@ -47,6 +47,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import argparse
 import json
 import datetime
+import gzip
 import multiprocessing
 import platform
 import shlex
@@ -459,7 +460,7 @@ def failure_lines(summary: dict) -> str:
 def speed_table(rows: list[dict]):
     """Markdown table, and per size: frames, observations, median wall, median CPU."""
     sizes = [("small", SPEED_SMALL[0], 20)] + [(str(f), f"6 links x 30 tracks/link x {f} frames", f) for f in SPEED_FRAMES]
-    head = ("| problem | observations | trials | ok | wall time median (s) | CPU time median (s) "
+    head = ("| problem | observations | trials | ok | wall time median (s) | CPU time median / max (s) "
             "| keyframes | of which the start, median CPU (s) | BA iterations median, all (on all frames) "
             "| (CPU - start) / iteration on all frames, median (s) | initialization used |")
     lines = [head, "|" + "---|" * 11]
@@ -471,6 +472,7 @@ def speed_table(rows: list[dict]):
         ok = [r for r in mine if r["cause"] is None]
         wall = stat([r["time_s"] for r in mine], np.median)
         cpu = stat([r["cpu_s"] for r in mine], np.median)
+        cpu_max = stat([r["cpu_s"] for r in mine], np.max)
         init = stat([r["init_cpu_s"] for r in mine], np.median)
         inits = sorted({str(r.get("initialization")) for r in mine if r.get("initialization")})
         after = [r["iterations"] - r.get("init_iterations", 0) for r in mine]
@@ -478,7 +480,8 @@ def speed_table(rows: list[dict]):
                          if n and np.isfinite(n)], np.median)
         keys = sorted({r.get("keyframes", 0) for r in mine})
         lines.append(f"| {label} | {int(np.median([r['n_obs'] for r in mine]))} | {len(mine)} | {len(ok)} "
-                     f"| {fmt(wall, 3)} | {fmt(cpu, 3)} | {', '.join(str(k) if k else '-' for k in keys)} "
+                     f"| {fmt(wall, 3)} | {fmt(cpu, 3)} / {fmt(cpu_max, 3)} "
+                     f"| {', '.join(str(k) if k else '-' for k in keys)} "
                      f"| {fmt(init, 3)} | {fmt(stat([r['iterations'] for r in mine], np.median), 0)} "
                      f"({fmt(stat(after, np.median), 0)}) | {fmt(per_iter, 4)} | {', '.join(inits) or 'n/a'} |")
         if key != "small":
@@ -523,7 +526,8 @@ def _saved_runs(args):
     different commits are rendered together with the note saying which commit measured which
     rows: the reader, not this script, judges whether the code between them differs where
     those rows go (``git diff``)."""
-    runs = [json.loads(path.read_text()) for path in args.from_json]
+    runs = [json.loads(gzip.decompress(path.read_bytes()) if path.suffix == ".gz" else path.read_text())
+            for path in args.from_json]
     taken = {}  # (kind, scenario, method, seed): (run index, row)
     for k, run in enumerate(runs):
         for row in run["rows"]:
@@ -674,7 +678,9 @@ the keyframes, and for the small problem that of the closed-form initialization
 (`artsfm.estimate.initialize.initialize`) alone. The iterations in brackets, and the time per
 iteration, are those after the start (for the small problem the start has none of its own: the
 adjustments' iterations are all of them). Judge the speed by the CPU times: wall times include waiting for the cores
-whenever other jobs share the machine (see the load average above).
+whenever other jobs share the machine (see the load average above). The maximum is that of a sequence
+whose fit the test against free links passes at a low p-value (`bundle.DOUBT_P`: about one in ten of
+the correct fits), for which the search adjusts the top-down starts too.
 Plot: `benchmarks/ba_scaling.png`.
 
 {tables["speed"]}
@@ -698,7 +704,8 @@ def main(argv=None) -> int:
     parser.add_argument("--speed-trials", type=int, default=3, help="trials per size of the speed section (0: skip)")
     parser.add_argument("--thorough", action="store_true",
                         help="ba with its thorough search (reconstruct(..., thorough=True): BundleOptions.top_down)")
-    parser.add_argument("--json", type=Path, default=None, help="also write every trial's row to this JSON file")
+    parser.add_argument("--json", type=Path, default=None,
+                        help="also write every trial's row to this JSON file (gzipped where it ends in .gz)")
     parser.add_argument("--out", type=Path, default=Path(__file__).with_name("RESULTS.md"),
                         help="Markdown file whose bundle adjustment section is replaced ('-': write nothing)")
     parser.add_argument("--from-json", type=Path, nargs="+", default=None,
@@ -741,7 +748,8 @@ def main(argv=None) -> int:
         code = _code_note(commit_start, commit())
     if args.json:
         saved = {"command": args.commands[0], "commit": code, "elapsed_s": elapsed, "rows": rows}
-        args.json.write_text(json.dumps(saved, default=lambda o: o.item() if hasattr(o, "item") else str(o), indent=0))
+        text = json.dumps(saved, default=lambda o: o.item() if hasattr(o, "item") else str(o), indent=0)
+        args.json.write_bytes(gzip.compress(text.encode()) if args.json.suffix == ".gz" else text.encode())
 
     summary = summarize(rows, scenarios)
     speed, points = speed_table(rows)

@@ -62,9 +62,11 @@ def _dense(problem, state):
     return jac, res
 
 
+@pytest.mark.parametrize("points_first", [False, True])
 @pytest.mark.parametrize("seed,scale_px", [(0, None), (1, 2.0), (2, None)])
-def test_normal_equations_and_step_match_dense_linear_algebra(seed, scale_px):
+def test_normal_equations_and_step_match_dense_linear_algebra(seed, scale_px, points_first):
     problem, state = _problem(seed, scale_px)
+    problem.points_first = points_first  # either elimination gives the same step
     jac, res = _dense(problem, state)
     h, g = jac.T @ jac, jac.T @ res
     ne = problem.normal_equations(state)
@@ -134,13 +136,15 @@ def test_a_continued_run_is_the_longer_run():
     np.testing.assert_array_equal(rest.state.angles, whole.state.angles)
 
 
-def test_a_problem_without_free_frames_steps_its_structure_alone():
+@pytest.mark.parametrize("points_first", [False, True])
+def test_a_problem_without_free_frames_steps_its_structure_alone(points_first):
     """Every frame held (a free link seen in too few frames to free one, as the free-links test
     can ask): the step is the dense one over the joints and points."""
     problem, state = _problem(5, None)
     layout = problem.layout
     held = Problem(bm.Layout(layout.tree, np.zeros_like(layout.free_frames), layout.free_joints, layout.free_points),
                    problem.observed, None, depth_target=5.0)
+    held.points_first = points_first
     jac, res = _dense(held, state)
     ne = held.normal_equations(state)
     assert ne.a.shape[0] == 0

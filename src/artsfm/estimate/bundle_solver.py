@@ -1,10 +1,12 @@
-"""Levenberg-Marquardt for articulated bundle adjustment, with the frames eliminated.
+"""Levenberg-Marquardt for articulated bundle adjustment, with the frames or the points eliminated.
 
 The normal equations couple every frame's 6 + N parameters only to the structure (joint lines
-and points), never to another frame, so the frames are eliminated block by block and the
-reduced system over the structure is solved densely; one BLAS product forms it. The global
-scale is fixed by a prior on the mean depth of the points (the only gauge left once the
-reference frame is the identity).
+and points), never to another frame, and every point only to the frames and joint lines,
+never to another point (but through the gauge prior, of rank one). Either block diagonal is
+eliminated and the reduced system solved densely, whichever is smaller: the frames on long
+sequences (a reduced system over the structure), the points on a few frames of many tracks
+(the keyframes: over the frames and joint lines). The global scale is fixed by a prior on the
+mean depth of the points (the only gauge left once the reference frame is the identity).
 """
 
 from __future__ import annotations
@@ -46,7 +48,9 @@ class NormalEquations:
     """Gauss-Newton normal equations ``H delta = -g`` in blocks.
 
     a: (nF, fs, fs) frame blocks; b: (nF, fs, S) frame-structure coupling; c: (S, S) structure
-    block; g_frame (nF, fs), g_struct (S,); cost: robust cost at the linearization point
+    block; g_frame (nF, fs), g_struct (S,); cost: robust cost at the linearization point;
+    prior_row: (S,) the gauge prior's Jacobian row, whose outer product c holds (the only
+    coupling of one point to another)
     """
 
     a: np.ndarray
@@ -55,6 +59,7 @@ class NormalEquations:
     g_frame: np.ndarray
     g_struct: np.ndarray
     cost: float
+    prior_row: np.ndarray
 
 
 # Below this, relative to the largest, an eigenvalue of the (reduced) information matrix is a
@@ -148,6 +153,16 @@ class Problem:
         cols = nj + 3 * np.arange(layout.n_points)[:, None] + np.arange(3)
         self._point_index = (cols[:, :, None] * size + cols[:, None, :]).ravel()
         self._depth_index = (cols[:, 2, None] * size + cols[None, :, 2]).ravel()
+        # the multiply-adds of the two eliminations (the blocks' inverses applied, the reduced
+        # matrix's rank-k update and its factorization); the points' batched 3 x 3 products cost
+        # more per multiply-add than BLAS: timed on 20 frames, points-first took 0.55 of the
+        # time at 0.26 of the multiply-adds (6 links x 30 tracks), 0.79 at 0.44 (3 x 30) and
+        # 1.28 at 0.92 (6 x 12)
+        n_free = int(layout.free_frames.sum())
+        n_x = n_free * fs + nj
+        frames_first = n_free * fs**2 * size + n_free * fs * size**2 / 2 + size**3 / 6
+        points_first = 9 * n_x * layout.n_points + 3 * layout.n_points * n_x**2 / 2 + n_x**3 / 6
+        self.points_first = n_x > 0 and points_first < 0.5 * frames_first
         # the projection of the last state whose cost was asked (Levenberg-Marquardt linearizes
         # next at an accepted one): (state, Projection) or None
         self._projected = None
@@ -246,22 +261,36 @@ class Problem:
         prior, dprior = self._prior(state)
         c.reshape(-1)[self._depth_index] += np.outer(dprior, dprior).ravel()
         g_struct[nj + 2::3] += dprior * prior
+        prior_row = np.zeros(size)
+        prior_row[nj + 2::3] = dprior
         return NormalEquations(np.ascontiguousarray(a), b, c, np.ascontiguousarray(g_frame), g_struct,
-                               0.5 * float(rho.sum() + prior**2))
+                               0.5 * float(rho.sum() + prior**2), prior_row)
 
     def solve(self, ne: NormalEquations, damping: float):
         """Step of ``(H + damping diag(H)) delta = -g``; None where the damped system is singular.
 
-        With the frame blocks factored ``a = L L^T``, the reduced matrix is ``c - M^T M`` with
-        ``M = L^-1 b`` stacked over the frames: one symmetric rank-k update (half a product).
+        The frames eliminated (:meth:`_frames_first`) or the points (:meth:`_points_first`),
+        whichever costs fewer operations (``self.points_first``); the steps are the same.
         """
-        fs, size = ne.a.shape[1], ne.b.shape[2]
+        fs = ne.a.shape[1]
         a = ne.a.copy()
         diagonal = a.reshape(len(a), fs * fs)[:, ::fs + 1]  # views of the diagonals (none without free frames)
         diagonal += damping * diagonal + 1e-12
+        c_damping = damping * np.diag(ne.c) + 1e-12
+        if self.points_first:
+            # silent on non-finite values (a point at the camera), as LAPACK is in the other:
+            # the step is not finite and Levenberg-Marquardt rejects it
+            with np.errstate(all="ignore"):
+                return self._points_first(ne, a, c_damping)
         c = np.array(ne.c, order="F")  # as BLAS wants it
-        diagonal = c.reshape(-1, order="F")[::size + 1]
-        diagonal += damping * diagonal + 1e-12
+        c.reshape(-1, order="F")[::c.shape[0] + 1] += c_damping
+        return self._frames_first(ne, a, c)
+
+    def _frames_first(self, ne: NormalEquations, a, c):
+        """With the damped frame blocks ``a`` factored ``a = L L^T``, the reduced matrix is
+        ``c - M^T M`` (c the damped structure block) with ``M = L^-1 b`` stacked over the
+        frames: one symmetric rank-k update (half a product)."""
+        fs, size = a.shape[1], c.shape[0]
         try:
             l_inv = np.linalg.inv(np.linalg.cholesky(a))  # (nF, fs, fs), lower triangular
         except np.linalg.LinAlgError:
@@ -278,6 +307,51 @@ class Problem:
         d_struct, _ = sla.lapack.dpotrs(chol, rhs, lower=False)
         d_frame = -np.swapaxes(l_inv, 1, 2) @ (m_g + m @ d_struct).reshape(-1, fs, 1)
         return np.concatenate([d_frame.ravel(), d_struct])
+
+    def _points_first(self, ne: NormalEquations, a, c_damping):
+        """The points eliminated. Without the gauge prior's rank-one term ``u u^T`` the damped
+        matrix couples no two points: with its point blocks factored ``V = L L^T`` (P, 3, 3)
+        one by one, the reduced matrix over the frames and joint lines x is ``H_xx - M M^T``
+        with ``M = H_xp L^-T`` (one symmetric rank-k update, as :meth:`_frames_first`). The
+        prior comes back by Sherman-Morrison, ``(H0 + u u^T)^-1 = H0^-1 - H0^-1 u u^T H0^-1 /
+        (1 + u^T H0^-1 u)``: one more right-hand side of the same factorization.
+        c_damping: (S,) what the damping adds to the diagonal of the structure block"""
+        n_free, fs = a.shape[:2]
+        nj, n_points = self.layout.n_joint_params, self.layout.n_points
+        n_frame_rows = n_free * fs
+        cols = nj + 3 * np.arange(n_points)[:, None] + np.arange(3)  # (P, 3)
+        u_p = ne.prior_row[cols]
+        v = ne.c[cols[:, :, None], cols[:, None, :]] - u_p[:, :, None] * u_p[:, None, :]
+        v[:, np.arange(3), np.arange(3)] += c_damping[cols]
+        try:
+            l_inv = np.linalg.inv(np.linalg.cholesky(v))  # (P, 3, 3), lower triangular
+        except np.linalg.LinAlgError:
+            return None
+        b = ne.b.reshape(n_frame_rows, len(ne.c))
+        h_xp = np.concatenate([b[:, nj:], ne.c[:nj, nj:]])  # (n_x, 3 P)
+        n_x = len(h_xp)
+        # M per point: (P, n_x, 3) @ (P, 3, 3), batched over the points
+        m = np.swapaxes(np.swapaxes(h_xp.reshape(n_x, n_points, 3), 0, 1) @ np.swapaxes(l_inv, 1, 2), 0, 1)
+        m = m.reshape(n_x, 3 * n_points)
+        h_xx = np.zeros((n_x, n_x), order="F")
+        frame_rows = np.arange(n_frame_rows).reshape(n_free, fs)
+        h_xx[frame_rows[:, :, None], frame_rows[:, None, :]] = a
+        h_xx[:n_frame_rows, n_frame_rows:] = b[:, :nj]
+        h_xx[n_frame_rows:, n_frame_rows:] = ne.c[:nj, :nj] + np.diag(c_damping[:nj])
+        # upper triangle of H_xx - M M^T (m.T is Fortran-ordered, as BLAS wants)
+        reduced = sla.blas.dsyrk(-1.0, m.T, beta=1.0, c=h_xx, trans=1, lower=0, overwrite_c=True)
+        chol, info = sla.lapack.dpotrf(reduced, lower=False, overwrite_a=True, clean=False)
+        if info != 0:
+            return None
+        # right-hand sides: -g, and the prior's row u (on the points only)
+        rhs_x = np.stack([-np.concatenate([ne.g_frame.ravel(), ne.g_struct[:nj]]), np.zeros(n_x)], axis=1)
+        rhs_p = np.stack([-ne.g_struct[nj:], ne.prior_row[nj:]], axis=1).reshape(n_points, 3, 2)
+        q_p = (l_inv @ rhs_p).reshape(3 * n_points, 2)  # L^-1 rhs_p
+        d_x, _ = sla.lapack.dpotrs(chol, rhs_x - m @ q_p, lower=False)
+        d_p = np.swapaxes(l_inv, 1, 2) @ (q_p - m.T @ d_x).reshape(n_points, 3, 2)
+        step, y = np.concatenate([d_x, d_p.reshape(3 * n_points, 2)]).T
+        u = np.concatenate([np.zeros(n_frame_rows), ne.prior_row])
+        return step - y * (u @ step) / (1.0 + u @ y)
 
     def covariance(self, state: State, rcond: float = COVARIANCE_RCOND):
         """Structure covariance (S, S) and per-frame covariance (nF, fs, fs) of (J^T J)^-1.
