@@ -312,6 +312,18 @@ def _rms(values) -> float:
     return stat(values, lambda v: np.sqrt(np.mean(v**2)))
 
 
+def _ratio_interval(rmse, crb, resamples: int = 2000) -> tuple[float, float]:
+    """68% interval of the RMS ratio over the trials, by resampling the trials (bootstrap,
+    seeded): the Monte Carlo uncertainty of a ratio over 200 trials, to which a few gross
+    trials contribute most of the spread."""
+    if len(rmse) < 2:
+        return np.nan, np.nan
+    pick = np.random.default_rng(0).integers(0, len(rmse), (resamples, len(rmse)))
+    ratios = np.sqrt(np.mean(rmse[pick] ** 2, axis=1) / np.mean(crb[pick] ** 2, axis=1))
+    lo, hi = np.percentile(ratios, [16.0, 84.0])
+    return float(lo), float(hi)
+
+
 def summarize(rows: list[dict], scenarios) -> dict:
     out = {}
     for name in scenarios:
@@ -349,6 +361,7 @@ def summarize(rows: list[dict], scenarios) -> dict:
                 "axis_median": stat(col["axis_error_deg"], np.median),
                 "crb_median": stat(crb, np.median), "crb_axis_median": stat(col["crb_axis_deg"], np.median),
                 "ratio_rms": _rms(rmse[has]) / _rms(crb[has]) if has.any() else np.nan,
+                "ratio_interval": _ratio_interval(rmse[has], crb[has]),
                 "ratio_rms_good": (_rms(rmse[has & (rmse <= GROSS_FACTOR * crb)])
                                    / _rms(crb[has & (rmse <= GROSS_FACTOR * crb)])) if (has & (rmse <= GROSS_FACTOR * crb)).any() else np.nan,
                 "ratio_median": stat(rmse[has] / crb[has], np.median),
@@ -408,18 +421,20 @@ def _paired(a: dict, b: dict):
 
 
 def target_table(summary: dict, scenarios) -> str:
-    head = ("| scenario | ba / CRB (RMS) | target | met | ba success | ba <= paper (paired trials) "
+    head = ("| scenario | ba / CRB (RMS) | its 68% interval (bootstrap over the trials) | target | met "
+            "| ba success | ba <= paper (paired trials) "
             "| paper / ba RMSE, median of paired ratios | opencv / ba RMSE, median of paired ratios "
             "| ba errors inside 1 sigma (all trials / without gross) "
             "| ML from the truth / CRB (oracle, RMS) | search failures (truth's basin cheaper) "
             "| ba / CRB had the search found it |")
-    lines = [head, "|" + "---|" * 12]
+    lines = [head, "|" + "---|" * 13]
     for name in scenarios:
         if (name, "ba") not in summary:
             continue
         ba = summary[name, "ba"]
         target = SCENARIOS[name][2]
-        cells = [name, fmt(ba["ratio_rms"], 3), f"<= {target:g}",
+        lo, hi = ba["ratio_interval"]
+        cells = [name, fmt(ba["ratio_rms"], 3), f"{fmt(lo, 3)} - {fmt(hi, 3)}", f"<= {target:g}",
                  "yes" if ba["ratio_rms"] <= target else "no",
                  f"{100.0 * ba['success'] / max(ba['trials'], 1):.1f}%"]
         for other in ("paper", "opencv"):
@@ -640,7 +655,9 @@ initialization (no ground truth).
 - **RMSE / CRB (RMS over trials)**: sqrt(mean over trials of RMSE^2) / sqrt(mean over trials of
   CRB^2), over the trials with angles; "without gross" leaves out trials whose RMSE exceeds
   {GROSS_FACTOR:g} x their CRB (the adjustment ended in a wrong basin). The per-trial median of
-  RMSE / CRB is the column after it.
+  RMSE / CRB is the column after it. Its 68% interval in the targets' table resamples the
+  trials (2000 bootstrap draws): a ratio over 200 trials moves by that much with other seeds,
+  mostly through its few gross trials.
 - **ba errors inside 1 sigma**: fraction of |angle error| < `angles_std` over all trials, frames
   and joints of ba (Gaussian calibration: 68.3%), and the same without the gross trials.
 - **time**: one reconstruction, wall (`time.perf_counter`) and CPU of the worker process

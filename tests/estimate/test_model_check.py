@@ -32,6 +32,8 @@ def test_the_fit_in_the_basin_of_the_truth_passes():
         assert got["p_value"] > 1e-3 and got["reason"] is None
         # the statistic is chi-square(dof): within 5 sigma of its mean
         assert abs(got["statistic"] - got["dof"]) < 5 * np.sqrt(2 * got["dof"])
+        # the noise estimate's: the inliers' residuals less the free links' parameters
+        assert got["dof"] < got["residual_dof"] < 2 * len(scene.observations.frame)
 
 
 def test_a_wrong_basin_fails():

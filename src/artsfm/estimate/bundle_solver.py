@@ -151,6 +151,7 @@ class Problem:
         self._b_index = ((f * fs + np.arange(fs)[:, None]) * size + nj + 3 * p + np.arange(3)).ravel()
         # where each point's (3, 3) block and the depth prior's (P, P) outer product go in c, flattened
         cols = nj + 3 * np.arange(layout.n_points)[:, None] + np.arange(3)
+        self._point_cols = cols  # (P, 3)
         self._point_index = (cols[:, :, None] * size + cols[:, None, :]).ravel()
         self._depth_index = (cols[:, 2, None] * size + cols[None, :, 2]).ravel()
         # the multiply-adds of the two eliminations (the blocks' inverses applied, the reduced
@@ -319,7 +320,7 @@ class Problem:
         n_free, fs = a.shape[:2]
         nj, n_points = self.layout.n_joint_params, self.layout.n_points
         n_frame_rows = n_free * fs
-        cols = nj + 3 * np.arange(n_points)[:, None] + np.arange(3)  # (P, 3)
+        cols = self._point_cols
         u_p = ne.prior_row[cols]
         v = ne.c[cols[:, :, None], cols[:, None, :]] - u_p[:, :, None] * u_p[:, None, :]
         v[:, np.arange(3), np.arange(3)] += c_damping[cols]

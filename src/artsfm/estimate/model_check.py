@@ -34,16 +34,19 @@ FREE_LINKS_P = 1e-3
 @dataclass(frozen=True)
 class FreeLinksTest:
     """statistic: (RSS articulated - RSS free links) / sigma^2 of the free links; dof: the
-    parameters the free links add; p_value: of the statistic under chi-square(dof); None
-    everywhere with ``reason`` where the test is not defined."""
+    parameters the free links add; p_value: of the statistic under chi-square(dof);
+    residual_dof: the residuals less the free links' parameters, the degrees of freedom of
+    sigma^2; None everywhere with ``reason`` where the test is not defined."""
 
     statistic: float | None
     dof: int | None
     p_value: float | None
     reason: str | None = None
+    residual_dof: int | None = None
 
     def as_dict(self) -> dict:
-        return {"statistic": self.statistic, "dof": self.dof, "p_value": self.p_value, "reason": self.reason}
+        return {"statistic": self.statistic, "dof": self.dof, "p_value": self.p_value, "reason": self.reason,
+                "residual_dof": self.residual_dof}
 
 
 def free_links_test(state: State, layout: Layout, observed: Observed) -> FreeLinksTest:
@@ -81,4 +84,4 @@ def free_links_test(state: State, layout: Layout, observed: Observed) -> FreeLin
                                                f"no more freedom than the articulated model ({n_articulated})")
     sigma2 = rss_free / (n_res - n_free)
     statistic = max(rss_articulated - rss_free, 0.0) / sigma2
-    return FreeLinksTest(float(statistic), int(dof), float(chi2.sf(statistic, dof)))
+    return FreeLinksTest(float(statistic), int(dof), float(chi2.sf(statistic, dof)), residual_dof=int(n_res - n_free))
