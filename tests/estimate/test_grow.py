@@ -84,7 +84,7 @@ def test_tracks_that_end_mid_sequence_are_followed_to_its_end():
     assert len(result.point_tracks) >= 0.9 * len(sc.observations.track_ids)
 
 
-def test_tracks_without_parallax_are_placed_in_front_of_the_camera():
+def test_tracks_without_parallax_can_be_placed_in_front_of_the_camera():
     # a fixed camera watching a static base: each base track's rays coincide, so its point is
     # anywhere along them; its linear triangulation lands behind the camera about half the time
     from artsfm.estimate.grow import points_on_links
@@ -93,11 +93,13 @@ def test_tracks_without_parallax_are_placed_in_front_of_the_camera():
     truth, obs = sc.truth, sc.observations
     base = [k for k, t in enumerate(obs.track_ids) if obs.track_links[k] == sc.tree.names[0]]
     kept = [t for t in truth.point_tracks if t not in {obs.track_ids[k] for k in base}]
-    points, inside = points_on_links(_without_tracks(truth, set(truth.point_tracks) - set(kept)), obs, sc.camera,
-                                     sc.tree, np.array(base), 1.0)
+    without_base = _without_tracks(truth, set(truth.point_tracks) - set(kept))
+    points, inside = points_on_links(without_base, obs, sc.camera, sc.tree, np.array(base), 1.0, again_in_front=True)
     seen = np.bincount(obs.track, minlength=len(obs.track_ids))[base]
     # in front in every frame and within 3 sigmas in nearly all: inside counts them (0 if behind)
     assert (inside[0] >= 0.9 * seen).all()
+    _, once = points_on_links(without_base, obs, sc.camera, sc.tree, np.array(base), 1.0)
+    assert (once[0] == 0).any()  # triangulated once, some are behind the camera
     cam_from_base = truth.link_poses()[:, 0]
     depth = np.einsum("fj,pj->fp", cam_from_base[:, 2, :3], points[0]) + cam_from_base[:, None, 2, 3]
     assert (depth > 0).all()

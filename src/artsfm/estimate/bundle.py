@@ -847,8 +847,10 @@ def _compared_costs(results: list[Result], observations: Observations, camera: C
     motion it does not have). Compared on the tracks all of them keep, a fit that left out the
     tracks of a link it holds rigid would cost as little as the base's tracks (tracks-mid seed
     22: both joints held, robust cost 302.9 against 322.3, RMSE 1.75 times the bound for the
-    dearer one). An observation of a track that cannot be triangulated there, or behind the
-    camera, costs what one at the outlier threshold does: as the 1000 px residual of
+    dearer one). The triangulation starts again in front of the camera where it lands behind
+    (:func:`.grow.points_on_links`: rays without parallax). An observation of a track that
+    cannot be triangulated there, or still behind the camera, costs what one at the outlier
+    threshold does: as the 1000 px residual of
     :func:`_robust_cost` it decided against the right fit where a few of its tracks had no
     parallax (tracks-mid seed 23: 2494 against 775, RMSE 1.6 against 7.2 times the bound). Of
     tracks-mid seeds 0-49, the 36 with several fits: 13 gross with the window's first fit, 11
@@ -880,7 +882,7 @@ def _compared_costs(results: list[Result], observations: Observations, camera: C
         lost = 0
         if len(missing):
             links = np.array([link_of[observations.track_ids[k]] for k in missing], dtype=np.int64)
-            points, _ = points_on_links(result, common, camera, tree, missing, noise)
+            points, _ = points_on_links(result, common, camera, tree, missing, noise, again_in_front=True)
             xyz = points[links, np.arange(len(missing))]
             ok = np.isfinite(xyz).all(axis=1)
             lost = int(seen[missing[~ok]].sum())

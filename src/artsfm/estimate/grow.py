@@ -68,11 +68,21 @@ def with_points(result: Result, track_ids, links: np.ndarray, xyz: np.ndarray) -
 
 
 def points_on_links(result: Result, observations: Observations, camera: Camera, tree: KinematicTree,
-                    tracks: np.ndarray, noise_px: float) -> tuple[np.ndarray, np.ndarray]:
+                    tracks: np.ndarray, noise_px: float, again_in_front: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """The robust triangulation of each of ``tracks`` (T,) (indices into the observations'
     tracks) on each link's motion in ``result``, from its observations in the result's frames:
     points (L, T, 3) (NaN where undetermined) and inside (L, T), how many observations fit
-    within 3 noise sigmas (0 where fewer than two do or the point is behind a camera)."""
+    within 3 noise sigmas (0 where fewer than two do or the point is behind a camera).
+
+    again_in_front: where the triangulation is behind a camera or undetermined, start it again
+    on its first ray at the solution's median depth, and take that where it is in front. Rays
+    without parallax (a static link's, seen by a fixed camera) hold the point anywhere along
+    them, and their linear triangulation is as often behind the camera as in front: the cost
+    of such a track on the motion is that of a point in front (static-base seed 170: one base
+    track put behind the camera charged a fit 100 that explains it; :func:`.bundle._compared_costs`).
+    Not for growing a solution (:func:`with_new_tracks`): a wrongly labelled track started
+    again on its label's link fits two of its observations there, enough to be added to it
+    (outliers seed 194: 1.32 -> 4.82 times the bound, a joint left undetermined)."""
     in_result = np.isin(observations.frame, result.frames)
     rows = in_result & np.isin(observations.track, tracks)
     frame_row = np.searchsorted(result.frames, observations.frame[rows])
@@ -92,11 +102,7 @@ def points_on_links(result: Result, observations: Observations, camera: Camera, 
         linear, _ = triangulate_tracks(rays, np.zeros(len(tracks), np.int64), poses[:, None])
         xyz = robust_points(poses, np.where(np.isfinite(linear), linear, 0.0), x, whiten, noise_px)
         error, behind = _errors(poses, xyz, x, whiten, seen)
-        # Rays without parallax (a static link's, seen by a fixed camera) hold the point
-        # anywhere along them, and their linear triangulation as often behind the camera as in
-        # front: such a point starts again on its first ray at the solution's depth (static-base
-        # seed 170: one base track, put behind the camera, charged a fit 100 that explains it)
-        again = behind | ~np.isfinite(xyz).all(axis=1)
+        again = (behind | ~np.isfinite(xyz).all(axis=1)) & again_in_front
         if again.any():
             retry = robust_points(poses, _on_first_rays(poses, rays, seen, depth), x, whiten, noise_px)
             retry_error, retry_behind = _errors(poses, retry, x, whiten, seen)
