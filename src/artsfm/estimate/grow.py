@@ -78,8 +78,9 @@ def points_on_links(result: Result, observations: Observations, camera: Camera, 
     on its first ray at the solution's median depth, and take that where it is in front. Rays
     without parallax (a static link's, seen by a fixed camera) hold the point anywhere along
     them, and their linear triangulation is as often behind the camera as in front: the cost
-    of such a track on the motion is that of a point in front (static-base seed 170: one base
-    track put behind the camera charged a fit 100 that explains it; :func:`.bundle._compared_costs`).
+    of such a track on the motion is that of a point in front (static-base seed 170: a base
+    track put behind the camera charged the better fit 137 instead of about 36, and it lost;
+    :func:`.bundle._compared_costs`).
     Not for growing a solution (:func:`with_new_tracks`): a wrongly labelled track started
     again on its label's link fits two of its observations there, enough to be added to it
     (outliers seed 194: 1.32 -> 4.82 times the bound, a joint left undetermined)."""
@@ -94,7 +95,7 @@ def points_on_links(result: Result, observations: Observations, camera: Camera, 
     rays = np.concatenate([x, np.ones(x.shape[:2] + (1,))], axis=-1)
     cam_from_ref_link = result.link_poses()
     seen = np.isfinite(x[..., 0])
-    depth = _median_depth(result, cam_from_ref_link)
+    depth = _median_depth(result, cam_from_ref_link) if again_in_front else None
     points = np.full((len(tree), len(tracks), 3), np.nan)
     inside = np.zeros((len(tree), len(tracks)), np.int64)
     for link in range(len(tree)):
