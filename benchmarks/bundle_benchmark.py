@@ -695,9 +695,9 @@ the keyframes, and for the small problem that of the closed-form initialization
 (`artsfm.estimate.initialize.initialize`) alone. The iterations in brackets, and the time per
 iteration, are those after the start (for the small problem the start has none of its own: the
 adjustments' iterations are all of them). Judge the speed by the CPU times: wall times include waiting for the cores
-whenever other jobs share the machine (see the load average above). The maximum is that of a sequence
-whose fit the test against free links passes at a low p-value (`bundle.DOUBT_P`: about one in ten of
-the correct fits), for which the search adjusts the top-down starts too.
+whenever other jobs share the machine (see the load average above). A sequence whose fit the test
+against free links passes at a low p-value (`bundle.DOUBT_P`: about one in ten of the correct fits)
+gets the top-down starts too, several times the CPU: the maximum shows it where one is among the trials.
 Plot: `benchmarks/ba_scaling.png`.
 
 {tables["speed"]}

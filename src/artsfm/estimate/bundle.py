@@ -1155,8 +1155,9 @@ def _doubtful(result: Result) -> bool:
 # the top-down starts mend some (chain3-2px seeds 10, 134, 161: 2.2, 3.13, 8.46 -> 0.50, 0.60,
 # 2.22 times the bound; chain3-4px 48, 68: 3.19, 3.62 -> 0.59, 1.00, 68 back at 3.62 since the
 # fits the test accepts are compared over the same observations). Fits at a higher p-value
-# are spared the cost. Below 0.1 are 14-23% of the fits of the clean 1 px scenarios, not 10%
-# (the fits are not exactly the maximum-likelihood ones the test's distribution is of), 46% at 4 px.
+# are spared the cost. Below 0.1 are 14-23% of the fits of the clean 1 px scenarios, not 10%,
+# and 46% at 4 px; the truth-started maximum-likelihood fits too (15% of chain3-1px seeds 0-99
+# and of 6-link seeds 0-39): the chi-square leaves out the noise estimate's own variance.
 DOUBT_P = 0.1
 
 
