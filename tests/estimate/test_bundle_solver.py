@@ -1,6 +1,8 @@
 """Articulated bundle adjustment solver: the block normal equations, the reduced solve and the
 covariance against dense linear algebra on the stacked Jacobian, and Levenberg-Marquardt's stop."""
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -109,6 +111,25 @@ def test_levenberg_marquardt_stops_at_the_minimum():
     polished = levenberg_marquardt(problem, sol.state, 200, tolerance=0.0)
     sigma2 = 2.0 * sol.cost / (2 * len(problem.observed.frame))
     assert sol.cost - polished.cost < 1e-4 * sigma2
+
+
+def test_normal_equations_too_large_to_be_finite_stop_no_run_and_warn_nothing():
+    """Rows of the Jacobian that overflow when squared (a point nearly at a camera, as a start
+    can triangulate one; here an observation fitted exactly, whitened by 1e160) make normal
+    equations that are not finite: the run takes no step from them, silently."""
+    problem, state = _problem(4, None)
+    obs = problem.observed
+    k = int(np.nonzero(problem.layout.free_frames[obs.frame])[0][0])
+    y, _ = bm.project(state, problem.layout.tree, obs.frame[k:k + 1], obs.track[k:k + 1], obs.link[k:k + 1])
+    x, whiten = obs.x.copy(), obs.whiten.copy()
+    x[k], whiten[k] = y[0, :2] / y[0, 2], 1e160 * np.eye(2)
+    huge = Problem(problem.layout, Observed(obs.frame, obs.track, obs.link, x, whiten), None, depth_target=5.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ne = huge.normal_equations(state)
+        sol = levenberg_marquardt(huge, state, 5)
+    assert np.isfinite(ne.cost) and not np.isfinite(ne.a).all()
+    np.testing.assert_array_equal(sol.state.xyz, state.xyz)
 
 
 def test_a_joint_that_is_not_free_holds_its_angles():

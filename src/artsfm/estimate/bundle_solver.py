@@ -216,6 +216,14 @@ class Problem:
         return retract(state, self.layout, delta)
 
     def normal_equations(self, state: State) -> NormalEquations:
+        # silent where a point sits (nearly) at a camera, as a start can triangulate one (seen:
+        # missing40 seed 150): its Jacobian rows of ~1/z^2 overflow when squared, the matrices
+        # are not finite, no step from them is taken (:meth:`solve`) and Levenberg-Marquardt
+        # stays where it is
+        with np.errstate(over="ignore", invalid="ignore"):
+            return self._normal_equations(state)
+
+    def _normal_equations(self, state: State) -> NormalEquations:
         lay, obs = self.layout, self._sorted
         if self._projected is not None and self._projected[0] is state:
             p = self._projected[1]
@@ -278,14 +286,14 @@ class Problem:
         diagonal = a.reshape(len(a), fs * fs)[:, ::fs + 1]  # views of the diagonals (none without free frames)
         diagonal += damping * diagonal + 1e-12
         c_damping = damping * np.diag(ne.c) + 1e-12
-        if self.points_first:
-            # silent on non-finite values (a point at the camera), as LAPACK is in the other:
-            # the step is not finite and Levenberg-Marquardt rejects it
-            with np.errstate(all="ignore"):
+        # silent on non-finite values (a point at the camera, :meth:`normal_equations`), as
+        # LAPACK is: the step is not finite and Levenberg-Marquardt rejects it
+        with np.errstate(all="ignore"):
+            if self.points_first:
                 return self._points_first(ne, a, c_damping)
-        c = np.array(ne.c, order="F")  # as BLAS wants it
-        c.reshape(-1, order="F")[::c.shape[0] + 1] += c_damping
-        return self._frames_first(ne, a, c)
+            c = np.array(ne.c, order="F")  # as BLAS wants it
+            c.reshape(-1, order="F")[::c.shape[0] + 1] += c_damping
+            return self._frames_first(ne, a, c)
 
     def _frames_first(self, ne: NormalEquations, a, c):
         """With the damped frame blocks ``a`` factored ``a = L L^T``, the reduced matrix is
