@@ -260,7 +260,7 @@ def _solved_again(result: Result, observations: Observations, camera: Camera, tr
     a basin near the right one but not in it: on outliers seed 65 the fit kept no outlier and
     moved both wrongly labelled tracks to their links, with residuals of 1.44 px at 1 px of
     noise and 4.4 times the bound; solved again without what it left out, 1.02 times the
-    bound (benchmarks/RESULTS.md has the trials it changed)."""
+    bound (benchmarks/HISTORY.md has the trials it changed)."""
     d = result.diagnostics
     left_out = d["outlier_observations"] > AGAIN_OUTLIER_FRACTION * len(observations.frame)
     if not options.again_without_outliers or not (left_out or d["outlier_tracks"] or d["relabelled_tracks"]):
