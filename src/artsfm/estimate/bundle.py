@@ -1157,7 +1157,9 @@ def _doubtful(result: Result) -> bool:
 # fits the test accepts are compared over the same observations). Fits at a higher p-value
 # are spared the cost. Below 0.1 are 14-23% of the fits of the clean 1 px scenarios, not 10%,
 # and 46% at 4 px; the truth-started maximum-likelihood fits too (15% of chain3-1px seeds 0-99
-# and of 6-link seeds 0-39): the chi-square leaves out the noise estimate's own variance.
+# and of 6-link seeds 0-39), partly as the chi-square leaves out the noise estimate's own
+# variance: under F(dof, residual dof), which counts it, 12%. F's p-values in the decisions,
+# with this threshold, lost chain3-2px seed 161's mend (2.22 -> 8.47; benchmarks/RESULTS.md).
 DOUBT_P = 0.1
 
 
