@@ -407,9 +407,38 @@ def test_where_no_start_can_be_adjusted_the_top_down_starts_are_tried():
     assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound.angle_rmse_deg
 
 
-def test_a_fit_the_test_accepts_at_a_low_p_value_is_doubtful():
-    assert [bundle._doubtful(_tested(p)) for p in (None, 1e-4, bundle.FREE_LINKS_P, 0.05, bundle.DOUBT_P, 0.5)] == [
+def _with_sigmas(result, sigma_deg):
+    """``result`` with joint-angle sigmas ``sigma_deg`` in frame 1 (frame 0 the reference)."""
+    return replace(result, angles_std=np.radians(np.array([[0.0, 0.0], [0.0, sigma_deg]])))
+
+
+def test_a_fit_the_test_accepts_at_a_low_p_value_with_uncertain_angles_is_doubtful():
+    uncertain = np.degrees(bundle.DOUBT_SIGMA) * 1.01
+    assert [bundle._doubtful(_with_sigmas(_tested(p), uncertain))
+            for p in (None, 1e-4, bundle.FREE_LINKS_P, 0.05, bundle.DOUBT_P, 0.5)] == [
         False, False, True, True, False, False]
+    # angles known to better than DOUBT_SIGMA: no wrong basin was found accepted so near
+    assert not bundle._doubtful(_with_sigmas(_tested(0.05), np.degrees(bundle.DOUBT_SIGMA) * 0.99))
+    assert not bundle._doubtful(_tested(0.05))  # no sigmas at all
+
+
+def test_the_angle_sigma_is_the_rms_over_the_turning_joints_and_estimated_frames():
+    result = replace(_tested(0.05), angles_std=np.array([[0.0, 0.0, np.nan], [0.0, 0.03, np.nan], [0.0, 0.04, np.nan]]))
+    assert bundle._angle_sigma(result) == pytest.approx(np.sqrt((0.03 ** 2 + 0.04 ** 2) / 2))
+    held = replace(result, angles_std=np.full((3, 3), np.nan))
+    assert bundle._angle_sigma(held) == 0.0
+
+
+def test_a_refit_where_the_fit_is_doubted_may_not_hold_a_joint_the_doubted_fit_turns():
+    tree = KinematicTree(("b", "a"), (-1, 0))
+    turning = replace(_tested(0.05), joint_reason=(None, None))
+    holding = replace(_tested(0.05), joint_reason=(None, "held rigid"))
+    attempts = [("turning", turning, 10.0), ("holding", holding, 9.0)]
+    bundle._leave_out_if_held(attempts, turning, tree)
+    assert attempts[-1][1] is None and "holds joint(s) a rigid" in attempts[-1][2]
+    attempts = [("turning", turning, 10.0)]
+    bundle._leave_out_if_held(attempts, holding, tree)
+    assert attempts[-1][1] is turning
 
 
 def test_where_the_test_accepts_the_cheapest_fit_at_a_low_p_value_the_top_down_starts_are_tried():
@@ -427,6 +456,22 @@ def test_where_the_test_accepts_the_cheapest_fit_at_a_low_p_value_the_top_down_s
     assert not any("top-down" in name for name in without.diagnostics["initializations_tried"])
     assert 1e-3 <= without.diagnostics["free_links_test"]["p_value"] < bundle.DOUBT_P
     assert evaluate(without, sc.truth).angle_rmse_deg > 2.0 * bound.angle_rmse_deg
+
+
+def test_where_the_fit_is_doubted_every_link_is_refitted_through_its_joint():
+    """Chain3-2px seed 161: the fit of the links' own motions, accepted at p 0.086 with angle
+    sigmas of 2.4 deg, is 8.3 times the bound; the top-down fit 2.2, and link2 refitted through
+    its joint from that fit's poses of link1 reaches the truth's basin (0.93)."""
+    from artsfm.estimate.crb import cramer_rao
+
+    sc = simulate_scene(SceneConfig(n_links=3, noise_px=2.0), 161)
+    result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
+    bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, 2.0)
+    assert result.diagnostics["initialization"].startswith("joint refit of link2")
+    assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound.angle_rmse_deg
+    without = reconstruct_ba(sc.observations, sc.camera, sc.tree, options=BundleOptions(top_down_where_doubtful=False))
+    assert bundle._doubtful(without)
+    assert evaluate(without, sc.truth).angle_rmse_deg > 5.0 * bound.angle_rmse_deg
 
 
 def test_where_no_fit_passes_the_free_links_test_every_link_is_refitted_through_its_joint(monkeypatch):

@@ -8,13 +8,14 @@
    A later start whose first robust run leaves it far above the best one is left there (or
    in that run, once it is clearly above, :func:`_first_run`). Where
    the cheapest fails the test against free links (:mod:`.model_check`) or passes it at a
-   p-value below DOUBT_P, or none of them could be adjusted, the top-down starts,
+   p-value below DOUBT_P with its angles uncertain to DOUBT_SIGMA or more (doubted), or none
+   of them could be adjusted, the top-down starts,
    which take the children's motions from their joints rather than from their own rigid fits,
    are screened and adjusted too; links with too few tracks for a motion of their own, or seen
    by too few in some frame (with their parents: :func:`.basins.refitted_links`), are
    fitted again through their joints from the adjusted parents (:func:`.basins.refit_choices`),
    and every link is where no fit so far passes the test against free links (or it could not
-   be made on the fit taken).
+   be made on the fit taken) or the first was doubted.
    Last, the depth reversal of the fit taken so far, the whole object reflected through a
    plane across the line of sight (:func:`.basins.reversal_choices`), is adjusted too.
    The lowest cost over every track any fit keeps (:func:`charged_costs`) among the fits the
@@ -132,12 +133,13 @@ class BundleOptions:
     the bound both, 0.92 and 1.28 from the top-down starts). Off by default for its cost:
     building those starts fits every child through its joint, 3-4 times the CPU of the 20-frame
     speed problem (0.8-1.2 s against 2.9-4.2 s, seeds 0-4) and 5 times that of the 200-frame one
-    (4.0 s against 19.8 s). top_down_where_doubtful: adjust them where the test accepts the
-    fit of lowest cost at a p-value below DOUBT_P, where wrong basins gather. refit_thin_links:
-    fit again the links seen by too few of their tracks in some frame, with their parents
-    (:func:`.basins.refitted_links`). All three off in the windows a sequence of short tracks
-    starts from, each of which gets a search of its own (tracks-mid seed 9: 78 s of CPU with the
-    top-down starts, 43 s without; a window's links are thin at its ends)."""
+    (4.0 s against 19.8 s). top_down_where_doubtful: adjust them, and refit every link
+    through its joint, where the test accepts the fit of lowest cost at a p-value below DOUBT_P
+    with angle sigmas of DOUBT_SIGMA or more (:func:`_doubtful`), where wrong basins gather.
+    refit_thin_links: fit again the links seen by too few of their tracks in some frame, with
+    their parents (:func:`.basins.refitted_links`). All three off in the windows a sequence of
+    short tracks starts from, each of which gets a search of its own (tracks-mid seed 9: 78 s of
+    CPU with the top-down starts, 43 s without; a window's links are thin at its ends)."""
 
     max_iterations: int = 50
     robust: bool = True
@@ -439,7 +441,8 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
             _run(*start, observations, options, attempts, _best_cost(attempts), fits)
     best = _best(attempts)
     misled = best is None or _wrong_basin(_checked(best[2], fits[id(best[2])]))
-    if misled or options.top_down or (options.top_down_where_doubtful and _doubtful(best[2])):
+    doubted = not misled and options.top_down_where_doubtful and _doubtful(best[2])
+    if misled or options.top_down or doubted:
         # children fitted through their joints (dearer) take from a child only its tracks, not
         # its own motion, which can mislead every start of the links' own. Where the joints
         # hold the links where their tracks do not agree, or no start could be adjusted at
@@ -453,16 +456,14 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
                 attempts.append((name, None, LEFT_OUT))
                 continue
             _run(name, start, observations, options, attempts, None if misled else _best_cost(attempts), fits)
-            held = [] if misled or attempts[-1][1] is None else _held_where_turning(attempts[-1][1], best[2], tree)
-            if held:
+            if not misled:
                 # beside a fit the test accepts, a top-down fit competes on the links' motions,
                 # not on whether a joint turns: a joint the top-down start (from the base's rigid
                 # reconstruction alone) holds rigid would win by the turn charge where the
                 # accepted fit turns it (chain3-4px seeds 40, 55, 68: joint 1 or 2 reported
                 # undetermined, each turning 40 deg; robust cost 516 and 602 above the accepted
                 # fit's in 40 and 55, 256 above a turning top-down fit's in 68)
-                attempts[-1] = (name, None, f"it holds joint(s) {', '.join(held)} rigid, which the fit of the "
-                                            "links' own motions the test accepts turns")
+                _leave_out_if_held(attempts, best[2], tree)
         if best is None:
             # with no start of the links' own, only a fit at the noise the per-link fits see
             # stands (a motionless sequence has none to see: its top-down fit would make depths up)
@@ -480,11 +481,15 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
     # basin, 20.8 -> 0.8 times the bound, where no start of the links' own or top-down did),
     # also where the test could not be made (static-base seed 188: the base's depths
     # unobservable, one base track with a point; the refit of link1 reached the truth's basin,
-    # 6.08 -> 0.60)
+    # 6.08 -> 0.60), and where the first fit is doubted (chain3-4px seeds 119, 122, 131, 132, 142,
+    # 158, 175: 1.5-7.0 -> 0.9-1.3 times the bound; chain3-2px 161: 2.22 -> 0.95), each refit
+    # there competing on the links' motions as the top-down fits do
     taken = _accepted(attempts, fits, (observations, camera, tree))[1]
-    refitted = refitted_links(mirror, options.refit_thin_links) if _passes(taken) else list(tree.joints)
+    refitted = list(tree.joints) if doubted or not _passes(taken) else refitted_links(mirror, options.refit_thin_links)
     for _, start in refit_choices(mirror, attempts, score, screened, options.adjusted_starts, refitted):
         _run(*start, observations, options, attempts, _best_cost(attempts), fits)
+        if doubted:
+            _leave_out_if_held(attempts, best[2], tree)
     if options.reversal:  # the object's depth reversal of the fit taken: no start above is near it
         _run_reversals(mirror, attempts, fits, screened, observations, camera, tree, options)
     return attempts, fits
@@ -494,6 +499,18 @@ def _held_where_turning(result: Result, turning: Result, tree: KinematicTree) ->
     """The names of the joints ``result`` holds rigid (a reason given) and ``turning`` does not."""
     return [tree.names[j] for j in tree.joints
             if result.joint_reason[j] is not None and turning.joint_reason[j] is None]
+
+
+def _leave_out_if_held(attempts: list, accepted: Result, tree: KinematicTree) -> None:
+    """The last attempt left out (with the reason) where it holds rigid a joint the fit
+    ``accepted`` by the test turns."""
+    name, result, _ = attempts[-1]
+    if result is None:
+        return
+    held = _held_where_turning(result, accepted, tree)
+    if held:
+        attempts[-1] = (name, None, f"it holds joint(s) {', '.join(held)} rigid, which the fit of the "
+                                    "links' own motions the test accepts turns")
 
 
 def _no_start(attempts, observations: Observations, tree: KinematicTree, reference_frame: int | None) -> Result:
@@ -1143,9 +1160,21 @@ def _wrong_basin(result: Result) -> bool:
 
 
 def _doubtful(result: Result) -> bool:
-    """The test against free links accepts the fit, at a p-value below DOUBT_P."""
+    """The test against free links accepts the fit, at a p-value below DOUBT_P, and the fit's
+    own angle sigmas are at least DOUBT_SIGMA (RMS over its joints and frames)."""
     p_value = _p_value(result)
-    return p_value is not None and FREE_LINKS_P <= p_value < DOUBT_P
+    return (p_value is not None and FREE_LINKS_P <= p_value < DOUBT_P
+            and _angle_sigma(result) >= DOUBT_SIGMA)
+
+
+def _angle_sigma(result: Result) -> float:
+    """RMS of the result's joint-angle sigmas (rad) over the turning joints and the frames where
+    they are estimated; 0 where it has none."""
+    if result.angles_std is None:
+        return 0.0
+    sigmas = result.angles_std[:, 1:]
+    sigmas = sigmas[np.isfinite(sigmas) & (sigmas > 0.0)]
+    return float(np.sqrt(np.mean(sigmas ** 2))) if sigmas.size else 0.0
 
 
 # Where the fit of lowest cost passes the test against free links at a p-value below this, the
@@ -1161,6 +1190,11 @@ def _doubtful(result: Result) -> bool:
 # variance: under F(dof, residual dof), which counts it, 12%. F's p-values in the decisions,
 # with this threshold, lost chain3-2px seed 161's mend (2.22 -> 8.47; benchmarks/RESULTS.md).
 DOUBT_P = 0.1
+# ... and where the fit's angles are this uncertain (rad; the RMS of its sigmas): where they
+# are known to a degree the doubt gained nothing measured (chain8 and tree6, 73 doubted trials
+# of 400, sigmas 0.67-1.56 deg but one: no answer moved, at twice the CPU), and every fit it
+# mended had 1.58 deg or more (chain3-2px 10, 94: 1.58, 1.79; static-base 37, 101: 1.78, 3.69).
+DOUBT_SIGMA = np.radians(1.5)
 
 
 def _passes(result: Result) -> bool:
