@@ -1163,8 +1163,8 @@ def _doubtful(result: Result) -> bool:
     """The test against free links accepts the fit, at a p-value below DOUBT_P, and the fit's
     own angle sigmas are at least DOUBT_SIGMA (RMS over its joints and frames)."""
     p_value = _p_value(result)
-    return (p_value is not None and FREE_LINKS_P <= p_value < DOUBT_P
-            and _angle_sigma(result) >= DOUBT_SIGMA)
+    return bool(p_value is not None and FREE_LINKS_P <= p_value < DOUBT_P
+                and _angle_sigma(result) >= DOUBT_SIGMA)
 
 
 def _angle_sigma(result: Result) -> float:
