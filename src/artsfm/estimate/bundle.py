@@ -1191,9 +1191,9 @@ def _angle_sigma(result: Result) -> float:
 # with this threshold, lost chain3-2px seed 161's mend (2.22 -> 8.47; benchmarks/RESULTS.md).
 DOUBT_P = 0.1
 # ... and where the fit's angles are this uncertain (rad; the RMS of its sigmas): where they
-# are known to a degree the doubt gained nothing measured (chain8 and tree6, 73 doubted trials
-# of 400, sigmas 0.67-1.56 deg but one: no answer moved, at twice the CPU), and every fit it
-# mended had 1.58 deg or more (chain3-2px 10, 94: 1.58, 1.79; static-base 37, 101: 1.78, 3.69).
+# are known to a degree the doubt gained nothing measured (chain8 and tree6: 70 doubted fits of
+# 400, 67 of them at 0.67-1.48 deg; no answer moved, at twice the CPU), and every fit it mended
+# had 1.58 deg or more (chain3-2px 10, 94: 1.58, 1.79; static-base 37, 101: 1.78, 3.69).
 DOUBT_SIGMA = np.radians(1.5)
 
 
