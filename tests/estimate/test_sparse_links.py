@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import replace
 
 import numpy as np
@@ -12,7 +13,7 @@ from artsfm.estimate.bundle import reconstruct_ba
 from artsfm.estimate.crb import cramer_rao
 from artsfm.estimate.bundle_model import across_basis
 from artsfm.estimate.sparse_links import (GRID_TRACKS, _damped_step, _grid_tracks, _jacobian_blocks, _lifted_circles,
-                                          _normal_blocks, _residuals, fill_nearest, fit_sparse_link, half_sphere)
+                                          _cost, _normal_blocks, _refine, _residuals, fill_nearest, fit_sparse_link, half_sphere)
 from artsfm.geometry import se3, so3
 from artsfm.observations import Observations
 from artsfm.simulate import SceneConfig, simulate_scene
@@ -292,3 +293,28 @@ def test_damped_step_with_the_points_eliminated_is_the_dense_solve(joint_free):
         dense = -np.linalg.solve(h + damping * (np.diag(np.diag(h)) + 1e-9 * np.eye(len(h))), g)
         d_u, d_point = _damped_step(*_normal_blocks(*blocks, weight, r, joint_free, free_angles), damping)
         assert np.allclose(np.concatenate([d_u, d_point.ravel()]), dense, rtol=1e-7, atol=1e-10 * np.abs(dense).max())
+
+
+def test_refinement_moves_a_point_off_the_reference_camera_centre():
+    """A start with a point at the reference camera's centre (a circle model through it) has no
+    finite residual there: the refinement steps without it (no division by its depth of 0) and
+    brings the point back in front of the camera."""
+    rng = np.random.default_rng(11)
+    parent_rot, parent_trans, _, _, axis, point, angles, xyz = random_child(rng, n_frames=6, n_tracks=3)
+    parent_rot[0], parent_trans[0], angles[0] = np.eye(3), 0.0, 0.0  # the reference frame
+    xyz = xyz + np.array([0.0, 0.0, 5.0])
+    _, y, _, _ = _residuals(parent_rot, parent_trans, np.zeros((6, 3, 3)), np.ones((6, 3), bool), axis, point,
+                            angles, xyz, 800.0)
+    rays = y / y[..., 2:3]
+    seen = np.ones((6, 3), bool)
+    start = xyz.copy()
+    start[0] = 0.0
+    r0, y0, *_ = _residuals(parent_rot, parent_trans, rays, seen, axis, point, angles, start, 800.0)
+    assert y0[0, 0, 2] == 0.0 and not np.isfinite(r0[0, 0]).all()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        *_, moved, cost = _refine(parent_rot, parent_trans, rays, seen, 0, axis, point, angles, start, 800.0, 1.0,
+                                  joint_free=False)
+    assert np.isfinite(moved).all() and moved[0, 2] > 0.0
+    assert np.allclose(moved[1:], xyz[1:], atol=1e-6)
+    assert cost < _cost(r0, y0, seen, 1.0)

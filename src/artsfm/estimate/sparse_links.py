@@ -293,8 +293,13 @@ def _refine(parent_rot, parent_trans, rays, seen, ref, axis, point, angles, xyz,
         ax, pt, an, pts = state
         basis = across_basis(ax[None])[0]
         r, y, rv, rot = residuals
-        blocks = _jacobian_blocks(parent_rot, seen, ax, an, y, rv, rot, pixel_scale, basis, joint_free)
-        weight = seen / (1.0 + np.sum(r**2, axis=-1) / c2)
+        # a point at a camera's centre (depth 0: a circle model through the reference camera, or
+        # a parent's poses far off) has no finite residual there; it costs the far cost whatever
+        # the step, so it takes no part in the step
+        rows = seen & np.isfinite(r).all(axis=-1)
+        r = np.where(rows[..., None], r, 0.0)
+        blocks = _jacobian_blocks(parent_rot, rows, ax, an, y, rv, rot, pixel_scale, basis, joint_free)
+        weight = rows / (1.0 + np.sum(r**2, axis=-1) / c2)
         normal = _normal_blocks(*blocks, weight, r, joint_free, free_angles)
         improved = False
         for _ in range(10):
