@@ -7,6 +7,7 @@ import pytest
 
 from artsfm.estimate import bundle, bundle_model as bm, robust
 from artsfm.estimate.bundle import BundleOptions, reconstruct_ba
+from artsfm.estimate.keyframes import interpolated
 from artsfm.estimate.paper import reconstruct_paper
 from artsfm.evaluate import evaluate
 from artsfm.geometry import so3
@@ -662,3 +663,16 @@ def test_a_search_again_that_fails_or_solves_fewer_frames_is_not_taken(monkeypat
     monkeypatch.setattr(bundle, "_adjusted_or_none", lambda *args, **kwargs: None)
     monkeypatch.setattr(bundle, "reconstruct_ba", lambda *args, **kwargs: sc.truth)
     assert bundle._or_without_outliers(first, sc.observations, sc.camera, sc.tree, None, BundleOptions()) is first
+
+
+def test_a_fit_without_residual_degrees_of_freedom_is_no_fit():
+    """Two points seen in one frame are met exactly whatever the noise: the adjustment raises
+    instead of reporting a noise of 0, and the searches drop such a fit as one that broke down."""
+    sc = simulate_scene(SceneConfig(n_links=3, n_frames=8), 0)
+    ref = int(sc.truth.frames[0])
+    two = np.isin(sc.observations.track, [0, 1]) & (sc.observations.frame == ref)
+    part = sc.observations.subset(two)
+    start = interpolated(sc.truth, part.frames)
+    with pytest.raises(ValueError, match=r"4 residual coordinates for \d+ parameters: no degree of freedom"):
+        bundle.adjust(start, part, sc.camera, sc.tree)
+    assert bundle._adjusted_or_none(start, part, sc.camera, sc.tree, BundleOptions()) is None

@@ -1013,6 +1013,19 @@ def _grow(result: Result, observations: Observations, camera: Camera, tree: Kine
     return result
 
 
+def _residual_dof(n_residuals: int, layout: Layout) -> int:
+    """The residual degrees of freedom of a fit of ``layout`` to ``n_residuals`` coordinates;
+    raises ValueError where there are none: such a fit meets its observations whatever the
+    noise, and its noise estimate of 0 would be taken for the scale of what is built on it
+    (tracks-mid seed 31: windows' fits of one frame and 2 points, extended over 20 frames and
+    still holding 2, their tracks triangulated at a scale of 0)."""
+    dof = n_residuals - layout.n_params
+    if dof < 1:
+        raise ValueError(f"{n_residuals} residual coordinates for {layout.n_params} parameters: "
+                         "no degree of freedom left to tell the fit from the noise")
+    return dof
+
+
 def _dof_factor(layout: Layout, n_observations: int) -> float:
     """Residuals of a fit are smaller than the noise by sqrt(dof / n): the noise scale
     estimated from them is corrected by the inverse, so that the outlier test keeps its level."""
@@ -1413,6 +1426,7 @@ def _adjust(start: _Start, observations: Observations, options: BundleOptions, a
     diagnostics = {"method": "ba", "structure_frame": init.diagnostics.get("structure_frame")}
     given = tree.link_indices(observations.track_links)  # the tracks' labels, against which moves are reported
 
+    _residual_dof(2 * len(observed.frame), layout)
     outlier_obs = np.zeros(len(observed.frame), bool)
     bad_tracks = np.zeros(len(observations.track_ids), bool)
     iterations = 0
@@ -1451,8 +1465,7 @@ def _adjust(start: _Start, observations: Observations, options: BundleOptions, a
             sol, layout, final, r, sigma2, cov_struct, cov_frame, reasons = turning
             state = sol.state
             break
-        dof = max(r.size - layout.n_params, 1)
-        sigma2 = float(np.sum(r**2) / dof)
+        sigma2 = float(np.sum(r**2) / _residual_dof(r.size, layout))
         cov_struct, cov_frame = final.covariance(state)
         still, why, n_angles = _still_joints(state, layout, cov_frame, sigma2)
         if not still.any() or not options.hold_still:
