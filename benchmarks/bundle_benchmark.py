@@ -532,6 +532,11 @@ def plot_scaling(points, path: Path) -> str:
     return f"log-log slope of the CPU time against the number of frames: {slope:.2f} (1 = linear)"
 
 
+def _load_run(path: Path) -> dict:
+    """A run saved by --json (gzipped where it ends .gz)."""
+    return json.loads(gzip.decompress(path.read_bytes()) if path.suffix == ".gz" else path.read_text())
+
+
 def _saved_runs(args):
     """Rows, summed wall time and code note of the runs saved in ``args.from_json``; the trial
     counts and first seed of ``args`` set to what they hold, and their commands to ``args.commands``.
@@ -541,8 +546,7 @@ def _saved_runs(args):
     different commits are rendered together with the note saying which commit measured which
     rows: the reader, not this script, judges whether the code between them differs where
     those rows go (``git diff``)."""
-    runs = [json.loads(gzip.decompress(path.read_bytes()) if path.suffix == ".gz" else path.read_text())
-            for path in args.from_json]
+    runs = [_load_run(path) for path in args.from_json]
     taken = {}  # (kind, scenario, method, seed): (run index, row)
     for k, run in enumerate(runs):
         for row in run["rows"]:
@@ -729,6 +733,10 @@ def main(argv=None) -> int:
                         help="render the tables from the rows of earlier runs (their --json files; e.g. trials "
                              "0-99 and 100-199 run apart; a trial in several is taken from the last) instead of "
                              "running trials")
+    parser.add_argument("--trials-of", type=Path, nargs="+", default=None,
+                        help="run the Monte Carlo trials (scenario, method, seed) of these saved runs (--json), of "
+                             "the scenarios --scenarios names, instead of --trials from --seed: a change that can "
+                             "touch only some trials (those a rule picks) is measured on them")
     args = parser.parse_args(argv)
     scenarios = [s.strip() for s in args.scenarios.split(",") if s.strip()]
     unknown = [s for s in scenarios if s not in SCENARIOS]
@@ -741,12 +749,17 @@ def main(argv=None) -> int:
         jobs += [("speed", str(f), "ba", args.seed + i, args.thorough) for i in range(args.speed_trials)]
     jobs += [("speed", "small", "ba", args.seed + i, args.thorough)
              for i in range(args.speed_trials and max(args.speed_trials, 5))]
-    for i in range(args.trials):
-        for name in scenarios:
-            for method in METHODS:
-                if method == "paper" and i >= paper_trials:
-                    continue
-                jobs.append(("mc", name, method, args.seed + i, args.thorough))
+    if args.trials_of:
+        listed = {(row["scenario"], row["method"], row["seed"]) for path in args.trials_of
+                  for row in _load_run(path)["rows"] if row["kind"] == "mc" and row["scenario"] in scenarios}
+        jobs += [("mc", name, method, seed, args.thorough) for name, method, seed in sorted(listed)]
+    else:
+        for i in range(args.trials):
+            for name in scenarios:
+                for method in METHODS:
+                    if method == "paper" and i >= paper_trials:
+                        continue
+                    jobs.append(("mc", name, method, args.seed + i, args.thorough))
     args.commands = ["python benchmarks/bundle_benchmark.py " + " ".join(shlex.quote(a) for a in sys.argv[1:])]
     if args.from_json:
         rows, elapsed, code = _saved_runs(args)

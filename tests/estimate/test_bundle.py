@@ -475,6 +475,20 @@ def test_where_the_fit_is_doubted_every_link_is_refitted_through_its_joint():
     assert evaluate(without, sc.truth).angle_rmse_deg > 5.0 * bound.angle_rmse_deg
 
 
+def test_where_the_fit_is_doubted_more_top_down_starts_and_refits_are_adjusted_in_full():
+    """Chain3-2px seed 168: with 2 of them adjusted in full, as elsewhere, the answer is 4.6
+    times the bound; the top-down start of the truth's basin is ranked lower (1.06)."""
+    from artsfm.estimate.crb import cramer_rao
+
+    sc = simulate_scene(SceneConfig(n_links=3, noise_px=2.0), 168)
+    bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, 2.0).angle_rmse_deg
+    result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
+    assert "top-down" in result.diagnostics["initialization"]
+    assert evaluate(result, sc.truth).angle_rmse_deg < 1.3 * bound
+    narrow = reconstruct_ba(sc.observations, sc.camera, sc.tree, options=BundleOptions(doubted_starts=2))
+    assert evaluate(narrow, sc.truth).angle_rmse_deg > 3.0 * bound
+
+
 def test_where_no_fit_passes_the_free_links_test_every_link_is_refitted_through_its_joint(monkeypatch):
     """Missing40 seed 90: no start of the links' own motions or top-down gives a fit the test
     against free links accepts (the best 20.8 times the bound); link2 refitted through its joint

@@ -136,6 +136,10 @@ class BundleOptions:
     (4.0 s against 19.8 s). top_down_where_doubtful: adjust them, and refit every link
     through its joint, where the test accepts the fit of lowest cost at a p-value below DOUBT_P
     with angle sigmas of DOUBT_SIGMA or more (:func:`_doubtful`), where wrong basins gather.
+    doubted_starts: there, this many of the best ranked top-down starts and joint refits are
+    adjusted in full (adjusted_starts elsewhere): the screens rank the start of the truth's
+    basin lower where the fit is doubted (chain3-2px seeds 114, 168: 5.44 and 4.63 times the
+    bound with 2, 1.18 and 1.06 with 8; 114 needs 7 or 8, 21 s of CPU against 18).
     refit_thin_links: fit again the links seen by too few of their tracks in some frame, with
     their parents (:func:`.basins.refitted_links`). All three off in the windows a sequence of
     short tracks starts from, each of which gets a search of its own (tracks-mid seed 9: 78 s of
@@ -155,6 +159,7 @@ class BundleOptions:
     hold_still: bool = True
     again_without_outliers: bool = True
     again_starts: int = 6
+    doubted_starts: int = 8
     top_down: bool = False
     top_down_where_doubtful: bool = True
     refit_thin_links: bool = True
@@ -451,8 +456,9 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
         # deg off in both mirror images, every closed-form start and the paper's put points
         # behind the camera; the top-down fit 4.2 times the bound, 1.06 after the searches
         # again without its outliers.
+        most = options.doubted_starts if doubted else options.adjusted_starts
         for rank, (_, (name, start)) in enumerate(screened(mirror.top_down_starts())):
-            if rank >= options.adjusted_starts:
+            if rank >= most:
                 attempts.append((name, None, LEFT_OUT))
                 continue
             _run(name, start, observations, options, attempts, None if misled else _best_cost(attempts), fits)
@@ -486,7 +492,8 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
     # there competing on the links' motions as the top-down fits do
     taken = _accepted(attempts, fits, (observations, camera, tree))[1]
     refitted = list(tree.joints) if doubted or not _passes(taken) else refitted_links(mirror, options.refit_thin_links)
-    for _, start in refit_choices(mirror, attempts, score, screened, options.adjusted_starts, refitted):
+    most = options.doubted_starts if doubted else options.adjusted_starts
+    for _, start in refit_choices(mirror, attempts, score, screened, most, refitted):
         _run(*start, observations, options, attempts, _best_cost(attempts), fits)
         if doubted:
             _leave_out_if_held(attempts, best[2], tree)
