@@ -584,7 +584,7 @@ def _measured(rows: list[dict]) -> str:
             s = np.array(sorted(seeds[name]))
             breaks = np.nonzero(np.diff(s) > 1)[0]
             firsts, lasts = s[np.r_[0, breaks + 1]], s[np.r_[breaks, len(s) - 1]]
-            by_span.setdefault(", ".join(f"{a}-{b}" for a, b in zip(firsts, lasts)), []).append(name)
+            by_span.setdefault(", ".join(f"{a}-{b}" if b > a else f"{a}" for a, b in zip(firsts, lasts)), []).append(name)
     parts = [f"seeds {span} of {', '.join(names)}" for span, names in by_span.items()]
     if any(row["kind"] == "speed" for row in rows):
         parts.append("the speed section")

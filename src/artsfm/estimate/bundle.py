@@ -138,8 +138,10 @@ class BundleOptions:
     with angle sigmas of DOUBT_SIGMA or more (:func:`_doubtful`), where wrong basins gather.
     doubted_starts: there, this many of the best ranked top-down starts and joint refits are
     adjusted in full (adjusted_starts elsewhere): the screens rank the start of the truth's
-    basin lower where the fit is doubted (chain3-2px seeds 114, 168: 5.44 and 4.63 times the
-    bound with 2, 1.18 and 1.06 with 8; 114 needs 7 or 8, 21 s of CPU against 18).
+    basin lower where the fit is doubted (chain3-2px seed 168: 4.63 times the bound with 2,
+    1.06 with 8; chain3-4px 65, 129, 133: 2.03, 1.80, 2.21 -> 0.87, 0.45, 0.88), at 35-45% more
+    CPU at 2 and 4 px. Not where the first fit fails the test (its top-down starts and refits
+    as adjusted_starts says), though there too 8 mend chain3-2px seed 114 (5.44 -> 1.18).
     refit_thin_links: fit again the links seen by too few of their tracks in some frame, with
     their parents (:func:`.basins.refitted_links`). All three off in the windows a sequence of
     short tracks starts from, each of which gets a search of its own (tracks-mid seed 9: 78 s of
