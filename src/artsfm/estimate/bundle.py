@@ -449,6 +449,7 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
     best = _best(attempts)
     misled = best is None or _wrong_basin(_checked(best[2], fits[id(best[2])]))
     doubted = not misled and options.top_down_where_doubtful and _doubtful(best[2])
+    most = options.doubted_starts if doubted else options.adjusted_starts  # top-down starts, refits
     if misled or options.top_down or doubted:
         # children fitted through their joints (dearer) take from a child only its tracks, not
         # its own motion, which can mislead every start of the links' own. Where the joints
@@ -458,7 +459,6 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
         # deg off in both mirror images, every closed-form start and the paper's put points
         # behind the camera; the top-down fit 4.2 times the bound, 1.06 after the searches
         # again without its outliers.
-        most = options.doubted_starts if doubted else options.adjusted_starts
         for rank, (_, (name, start)) in enumerate(screened(mirror.top_down_starts())):
             if rank >= most:
                 attempts.append((name, None, LEFT_OUT))
@@ -494,7 +494,6 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
     # there competing on the links' motions as the top-down fits do
     taken = _accepted(attempts, fits, (observations, camera, tree))[1]
     refitted = list(tree.joints) if doubted or not _passes(taken) else refitted_links(mirror, options.refit_thin_links)
-    most = options.doubted_starts if doubted else options.adjusted_starts
     for _, start in refit_choices(mirror, attempts, score, screened, most, refitted):
         _run(*start, observations, options, attempts, _best_cost(attempts), fits)
         if doubted:
