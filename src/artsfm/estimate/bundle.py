@@ -1434,7 +1434,7 @@ def _adjust(start: _Start, observations: Observations, options: BundleOptions, a
     diagnostics = {"method": "ba", "structure_frame": init.diagnostics.get("structure_frame")}
     given = tree.link_indices(observations.track_links)  # the tracks' labels, against which moves are reported
 
-    _residual_dof(2 * len(observed.frame), layout)
+    _residual_dof(2 * len(observed.frame), layout)  # before the robust runs, whose noise scale it would make 0
     outlier_obs = np.zeros(len(observed.frame), bool)
     bad_tracks = np.zeros(len(observations.track_ids), bool)
     iterations = 0
