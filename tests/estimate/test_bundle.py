@@ -489,6 +489,33 @@ def test_where_the_fit_is_doubted_more_top_down_starts_and_refits_are_adjusted_i
     assert evaluate(narrow, sc.truth).angle_rmse_deg > 3.0 * bound
 
 
+def test_where_the_first_fit_is_misled_more_top_down_starts_and_refits_are_adjusted_in_full():
+    """Chain3-2px seed 114: the first fit fails the test against free links; with 2 top-down
+    starts and refits adjusted in full the answer is 5.4 times the bound, with 8 1.18."""
+    from artsfm.estimate.crb import cramer_rao
+
+    sc = simulate_scene(SceneConfig(n_links=3, noise_px=2.0), 114)
+    bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, 2.0).angle_rmse_deg
+    result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
+    assert evaluate(result, sc.truth).angle_rmse_deg < 1.3 * bound
+    narrow = reconstruct_ba(sc.observations, sc.camera, sc.tree, options=BundleOptions(doubted_starts=2))
+    assert evaluate(narrow, sc.truth).angle_rmse_deg > 3.0 * bound
+
+
+def test_a_fit_is_charged_for_the_frames_another_solved_and_it_dropped():
+    """Chain3-1px seed 106: a fit without frame 15 cost less over the frames both solved
+    (1049.5 against 1057.4) and was taken, at 1.67 times the bound against 1.57. Dropping a
+    frame costs what the observations there would at the outlier threshold."""
+    sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, n_frames=10), 0)
+    right = reconstruct_ba(sc.observations, sc.camera, sc.tree)
+    dropped = interpolated(right, np.delete(right.frames, 4))
+    costs = bundle._compared_costs([dropped, right], sc.observations, sc.camera, sc.tree)
+    noise = right.diagnostics["noise_px"]
+    at_threshold = robust.cauchy(np.array([(robust.CHI_2DOF_999 * noise) ** 2]), noise)[0][0]
+    in_frame = np.sum(sc.observations.frame == right.frames[4])
+    assert costs[0] - costs[1] == pytest.approx(in_frame * at_threshold, rel=1e-9)
+
+
 def test_where_no_fit_passes_the_free_links_test_every_link_is_refitted_through_its_joint(monkeypatch):
     """Missing40 seed 90: no start of the links' own motions or top-down gives a fit the test
     against free links accepts (the best 20.8 times the bound); link2 refitted through its joint

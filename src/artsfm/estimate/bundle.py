@@ -136,12 +136,12 @@ class BundleOptions:
     (4.0 s against 19.8 s). top_down_where_doubtful: adjust them, and refit every link
     through its joint, where the test accepts the fit of lowest cost at a p-value below DOUBT_P
     with angle sigmas of DOUBT_SIGMA or more (:func:`_doubtful`), where wrong basins gather.
-    doubted_starts: there, this many of the best ranked top-down starts and joint refits are
-    adjusted in full (adjusted_starts elsewhere): the screens rank the start of the truth's
-    basin lower where the fit is doubted (chain3-2px seed 168: 4.63 times the bound with 2,
-    1.06 with 8; chain3-4px 65, 129, 133: 2.03, 1.80, 2.21 -> 0.87, 0.45, 0.88), at 35-45% more
-    CPU at 2 and 4 px. Not where the first fit fails the test (its top-down starts and refits
-    as adjusted_starts says), though there too 8 mend chain3-2px seed 114 (5.44 -> 1.18).
+    doubted_starts: there, and where the first fit fails the test (misled), this many of the
+    best ranked top-down starts and joint refits are adjusted in full (adjusted_starts
+    elsewhere): the screens rank the start of the truth's basin lower where the fit is doubted
+    (chain3-2px seed 168: 4.63 times the bound with 2, 1.06 with 8; chain3-4px 65, 129, 133:
+    2.03, 1.80, 2.21 -> 0.87, 0.45, 0.88), at 35-45% more CPU at 2 and 4 px, and where it is
+    misled (chain3-2px seed 114: 5.44 -> 1.18).
     refit_thin_links: fit again the links seen by too few of their tracks in some frame, with
     their parents (:func:`.basins.refitted_links`). All three off in the windows a sequence of
     short tracks starts from, each of which gets a search of its own (tracks-mid seed 9: 78 s of
@@ -449,7 +449,7 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
     best = _best(attempts)
     misled = best is None or _wrong_basin(_checked(best[2], fits[id(best[2])]))
     doubted = not misled and options.top_down_where_doubtful and _doubtful(best[2])
-    most = options.doubted_starts if doubted else options.adjusted_starts  # top-down starts, refits
+    most = options.doubted_starts if misled or doubted else options.adjusted_starts  # top-down starts, refits
     if misled or options.top_down or doubted:
         # children fitted through their joints (dearer) take from a child only its tracks, not
         # its own motion, which can mislead every start of the links' own. Where the joints
@@ -867,7 +867,10 @@ def _compared_costs(results: list[Result], observations: Observations, camera: C
     any of them has a point for, in the frames every one solved, at one noise scale
     (:func:`_common_noise`).
 
-    A fit is charged for the tracks it left out too, at their robust triangulation on its
+    A fit is charged for the frames another solved and it did not: each observation there of a
+    track one of them keeps costs what one at the outlier threshold does (chain3-1px seed 106:
+    a fit without frame 15 cost 1049.5 over the frames both solved against 1057.4 and was
+    taken, RMSE 1.67 against 1.57 times the bound). A fit is charged for the tracks it left out too, at their robust triangulation on its
     motion of the link the first fit that kept them puts them on (as a link's tracks fit a
     motion it does not have). Compared on the tracks all of them keep, a fit that left out the
     tracks of a link it holds rigid would cost as little as the base's tracks (tracks-mid seed
@@ -883,6 +886,7 @@ def _compared_costs(results: list[Result], observations: Observations, camera: C
     (the threshold's 3.7 in use was not traced alone).
     """
     frames = np.array(sorted(set.intersection(*(set(int(f) for f in r.frames) for r in results))), dtype=np.int64)
+    solved_by_any = np.array(sorted(set.union(*(set(int(f) for f in r.frames) for r in results))), dtype=np.int64)
     link_of = {}
     for r in results:
         for t, link in zip(r.point_tracks, r.point_links):
@@ -896,21 +900,24 @@ def _compared_costs(results: list[Result], observations: Observations, camera: C
     threshold_px = robust.CHI_2DOF_999 * noise
     at_threshold = float(robust.cauchy(np.array([threshold_px**2]), noise)[0][0])
     seen = np.bincount(common.track, minlength=len(observations.track_ids))
+    # the frames only some fits solved: a fit that dropped one pays for the observations it
+    # left unexplained there, as for those of a track it cannot triangulate
+    others_frame = observations.frame[kept[observations.track] & np.isin(observations.frame, solved_by_any)]
     costs = []
     for result in results:
+        lost = int(np.sum(~np.isin(others_frame, result.frames)))
         # its frames in common only (exactly: none is new); where its reference is not among them,
         # another frame is named one: the cost is of its poses as they are, whichever is held
         result = interpolated(result, common.frames)
         if result.reference_frame not in common.frames:
             result = replace(result, reference_frame=int(common.frames[0]))
         missing = np.array(sorted(index[t] for t in set(link_of) - set(result.point_tracks)), dtype=np.int64)
-        lost = 0
         if len(missing):
             links = np.array([link_of[observations.track_ids[k]] for k in missing], dtype=np.int64)
             points, _ = points_on_links(result, common, camera, tree, missing, noise, again_in_front=True)
             xyz = points[links, np.arange(len(missing))]
             ok = np.isfinite(xyz).all(axis=1)
-            lost = int(seen[missing[~ok]].sum())
+            lost += int(seen[missing[~ok]].sum())
             result = with_points(result, [observations.track_ids[k] for k in missing[ok]], links[ok], xyz[ok])
         start = _prepare(result, common, camera, tree, _labels(result, common, tree), common_px=noise)
         costs.append(_robust_cost(start, start.state, start.observed, threshold_px) + lost * at_threshold)
