@@ -555,11 +555,13 @@ def test_where_the_test_cannot_be_made_on_the_fit_taken_every_link_is_refitted(m
 
 def test_a_depth_reversal_the_test_rejects_less_than_the_fit_taken_competes_by_cost():
     """Missing40 seed 88: no fit passes the test against free links; the depth reversal of the
-    fit taken fails it too (p 9e-4) but by less than that fit (7e-11), and is the truth's basin."""
+    fit taken fails it too (p 9e-4) but by less than that fit (7e-11), and is the truth's basin.
+    With 2 refits adjusted in full: with doubted_starts' 8 a third refit, in a basin beside the
+    truth's (1.43 times the bound, the truth's 28 cheaper), passes the test and is taken."""
     from artsfm.estimate.crb import cramer_rao
 
     sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, missing_fraction=0.4), 88)
-    result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
+    result = reconstruct_ba(sc.observations, sc.camera, sc.tree, options=BundleOptions(doubted_starts=2))
     bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, 1.0)
     assert result.diagnostics["initialization"].startswith("depth reversal of")
     assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound.angle_rmse_deg
