@@ -413,11 +413,12 @@ def _with_sigmas(result, sigma_deg):
     return replace(result, angles_std=np.radians(np.array([[0.0, 0.0], [0.0, sigma_deg]])))
 
 
-def test_a_fit_the_test_accepts_at_a_low_p_value_with_uncertain_angles_is_doubtful():
+def test_a_fit_the_test_accepts_at_a_low_p_value_or_cannot_test_with_uncertain_angles_is_doubtful():
     uncertain = np.degrees(bundle.DOUBT_SIGMA) * 1.01
     assert [bundle._doubtful(_with_sigmas(_tested(p), uncertain))
             for p in (None, 1e-4, bundle.FREE_LINKS_P, 0.05, bundle.DOUBT_P, 0.5)] == [
-        False, False, True, True, False, False]
+        True, False, True, True, False, False]
+    assert not bundle._doubtful(_with_sigmas(_tested(None), np.degrees(bundle.DOUBT_SIGMA) * 0.99))
     # angles known to better than DOUBT_SIGMA: no wrong basin was found accepted so near
     assert not bundle._doubtful(_with_sigmas(_tested(0.05), np.degrees(bundle.DOUBT_SIGMA) * 0.99))
     assert not bundle._doubtful(_tested(0.05))  # no sigmas at all
@@ -487,6 +488,20 @@ def test_where_the_fit_is_doubted_more_top_down_starts_and_refits_are_adjusted_i
     assert evaluate(result, sc.truth).angle_rmse_deg < 1.3 * bound
     narrow = reconstruct_ba(sc.observations, sc.camera, sc.tree, options=BundleOptions(doubted_starts=2))
     assert evaluate(narrow, sc.truth).angle_rmse_deg > 3.0 * bound
+
+
+def test_where_the_test_cannot_be_made_the_fit_is_doubted():
+    """Sparse3 seed 26 (3 tracks on each non-base link: no link can be fitted alone): 6.97
+    times the bound without the doubt's top-down starts and refits, 0.53 with them."""
+    from artsfm.estimate.crb import cramer_rao
+
+    sc = simulate_scene(SceneConfig(n_links=3, points_per_link=(12, 3, 3), noise_px=1.0), 26)
+    bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, 1.0).angle_rmse_deg
+    result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
+    assert result.diagnostics["free_links_test"]["p_value"] is None
+    assert evaluate(result, sc.truth).angle_rmse_deg < 1.3 * bound
+    without = reconstruct_ba(sc.observations, sc.camera, sc.tree, options=BundleOptions(top_down_where_doubtful=False))
+    assert evaluate(without, sc.truth).angle_rmse_deg > 3.0 * bound
 
 
 def test_where_the_first_fit_is_misled_more_top_down_starts_and_refits_are_adjusted_in_full():

@@ -135,7 +135,8 @@ class BundleOptions:
     speed problem (0.8-1.2 s against 2.9-4.2 s, seeds 0-4) and 5 times that of the 200-frame one
     (4.0 s against 19.8 s). top_down_where_doubtful: adjust them, and refit every link
     through its joint, where the test accepts the fit of lowest cost at a p-value below DOUBT_P
-    with angle sigmas of DOUBT_SIGMA or more (:func:`_doubtful`), where wrong basins gather.
+    with angle sigmas of DOUBT_SIGMA or more, or where the test cannot be made on it
+    (:func:`_doubtful`), where wrong basins gather.
     doubted_starts: there, and where the first fit fails the test (misled), this many of the
     best ranked top-down starts and joint refits are adjusted in full (adjusted_starts
     elsewhere): the screens rank the start of the truth's basin lower where the fit is doubted
@@ -1188,11 +1189,15 @@ def _wrong_basin(result: Result) -> bool:
 
 
 def _doubtful(result: Result) -> bool:
-    """The test against free links accepts the fit, at a p-value below DOUBT_P, and the fit's
-    own angle sigmas are at least DOUBT_SIGMA (RMS over its joints and frames)."""
+    """The test against free links accepts the fit, at a p-value below DOUBT_P, or could not
+    be made on it (a link with too few tracks to fit alone), and the fit's own angle sigmas
+    are at least DOUBT_SIGMA (RMS over its joints and frames). Untested, nothing tells a wrong
+    basin from the truth's but the costs: sparse3 (3 tracks on each non-base link) seeds 26,
+    72, 84, 165 went from 6.97, 10.2, 2.05, 11.9 times the bound to 0.53, 0.47, 1.16, 1.05
+    with the top-down starts and 8 refits, seed 56 from 3.45 to 8.81 (a wrong basin 11.6
+    cheaper than the one taken before), at twice the CPU."""
     p_value = _p_value(result)
-    return bool(p_value is not None and FREE_LINKS_P <= p_value < DOUBT_P
-                and _angle_sigma(result) >= DOUBT_SIGMA)
+    return bool((p_value is None or FREE_LINKS_P <= p_value < DOUBT_P) and _angle_sigma(result) >= DOUBT_SIGMA)
 
 
 def _angle_sigma(result: Result) -> float:
