@@ -413,12 +413,14 @@ def _with_sigmas(result, sigma_deg):
     return replace(result, angles_std=np.radians(np.array([[0.0, 0.0], [0.0, sigma_deg]])))
 
 
-def test_a_fit_the_test_accepts_at_a_low_p_value_or_cannot_test_with_uncertain_angles_is_doubtful():
+def test_a_fit_the_test_accepts_at_a_low_p_value_or_cannot_test_for_a_sparse_link_with_uncertain_angles_is_doubtful():
     uncertain = np.degrees(bundle.DOUBT_SIGMA) * 1.01
     assert [bundle._doubtful(_with_sigmas(_tested(p), uncertain))
             for p in (None, 1e-4, bundle.FREE_LINKS_P, 0.05, bundle.DOUBT_P, 0.5)] == [
-        True, False, True, True, False, False]
-    assert not bundle._doubtful(_with_sigmas(_tested(None), np.degrees(bundle.DOUBT_SIGMA) * 0.99))
+        False, False, True, True, False, False]
+    # untested for a link of too few tracks
+    assert bundle._doubtful(_with_sigmas(_tested(None), uncertain), sparse=True)
+    assert not bundle._doubtful(_with_sigmas(_tested(None), np.degrees(bundle.DOUBT_SIGMA) * 0.99), sparse=True)
     # angles known to better than DOUBT_SIGMA: no wrong basin was found accepted so near
     assert not bundle._doubtful(_with_sigmas(_tested(0.05), np.degrees(bundle.DOUBT_SIGMA) * 0.99))
     assert not bundle._doubtful(_tested(0.05))  # no sigmas at all

@@ -135,8 +135,8 @@ class BundleOptions:
     speed problem (0.8-1.2 s against 2.9-4.2 s, seeds 0-4) and 5 times that of the 200-frame one
     (4.0 s against 19.8 s). top_down_where_doubtful: adjust them, and refit every link
     through its joint, where the test accepts the fit of lowest cost at a p-value below DOUBT_P
-    with angle sigmas of DOUBT_SIGMA or more, or where the test cannot be made on it
-    (:func:`_doubtful`), where wrong basins gather.
+    with angle sigmas of DOUBT_SIGMA or more, or where the test cannot be made on it for a
+    link of too few tracks (:func:`_doubtful`), where wrong basins gather.
     doubted_starts: there, and where the first fit fails the test (misled), this many of the
     best ranked top-down starts and joint refits are adjusted in full (adjusted_starts
     elsewhere): the screens rank the start of the truth's basin lower where the fit is doubted
@@ -449,8 +449,9 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
             _run(*start, observations, options, attempts, _best_cost(attempts), fits)
     best = _best(attempts)
     misled = best is None or _wrong_basin(_checked(best[2], fits[id(best[2])]))
-    doubted = not misled and options.top_down_where_doubtful and _doubtful(best[2])
+    doubted = not misled and options.top_down_where_doubtful and _doubtful(best[2], bool(refitted_links(mirror, False)))
     most = options.doubted_starts if misled or doubted else options.adjusted_starts  # top-down starts, refits
+    accepted = best is not None and _passes(best[2])
     if misled or options.top_down or doubted:
         # children fitted through their joints (dearer) take from a child only its tracks, not
         # its own motion, which can mislead every start of the links' own. Where the joints
@@ -465,7 +466,7 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
                 attempts.append((name, None, LEFT_OUT))
                 continue
             _run(name, start, observations, options, attempts, None if misled else _best_cost(attempts), fits)
-            if not misled:
+            if accepted:
                 # beside a fit the test accepts, a top-down fit competes on the links' motions,
                 # not on whether a joint turns: a joint the top-down start (from the base's rigid
                 # reconstruction alone) holds rigid would win by the turn charge where the
@@ -497,7 +498,7 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
     refitted = list(tree.joints) if doubted or not _passes(taken) else refitted_links(mirror, options.refit_thin_links)
     for _, start in refit_choices(mirror, attempts, score, screened, most, refitted):
         _run(*start, observations, options, attempts, _best_cost(attempts), fits)
-        if doubted:
+        if doubted and accepted:
             _leave_out_if_held(attempts, best[2], tree)
     if options.reversal:  # the object's depth reversal of the fit taken: no start above is near it
         _run_reversals(mirror, attempts, fits, screened, observations, camera, tree, options)
@@ -1188,16 +1189,20 @@ def _wrong_basin(result: Result) -> bool:
     return p_value is not None and p_value < FREE_LINKS_P
 
 
-def _doubtful(result: Result) -> bool:
-    """The test against free links accepts the fit, at a p-value below DOUBT_P, or could not
-    be made on it (a link with too few tracks to fit alone), and the fit's own angle sigmas
-    are at least DOUBT_SIGMA (RMS over its joints and frames). Untested, nothing tells a wrong
-    basin from the truth's but the costs: sparse3 (3 tracks on each non-base link) seeds 26,
-    72, 84, 165 went from 6.97, 10.2, 2.05, 11.9 times the bound to 0.53, 0.47, 1.16, 1.05
-    with the top-down starts and 8 refits, seed 56 from 3.45 to 8.81 (a wrong basin 11.6
-    cheaper than the one taken before), at twice the CPU."""
+def _doubtful(result: Result, sparse: bool = False) -> bool:
+    """The test against free links accepts the fit, at a p-value below DOUBT_P, or where
+    ``sparse`` (a link of the sequence has too few tracks to be fitted alone) could not be made
+    on it, and the fit's own angle sigmas are at least DOUBT_SIGMA (RMS over its joints and
+    frames). Untested, nothing tells a wrong basin from the truth's but the costs: sparse3 (3
+    tracks on each non-base link) seeds 26, 72, 84, 165 went from 6.97, 10.2, 2.05, 11.9 times
+    the bound to 0.53, 0.47, 1.16, 1.05 with the top-down starts and 8 refits, seed 56 from
+    3.45 to 8.81 (a wrong basin 11.6 cheaper than the one taken before), at twice the CPU. Not
+    where the fit left a link of enough tracks too few (static-base seed 188, the base's depths
+    unobservable: the refits of the doubt, from other fits, missed the truth's basin that a
+    refit from the first search's reached, 0.60 -> 11.8 times the bound)."""
     p_value = _p_value(result)
-    return bool((p_value is None or FREE_LINKS_P <= p_value < DOUBT_P) and _angle_sigma(result) >= DOUBT_SIGMA)
+    return bool((FREE_LINKS_P <= p_value < DOUBT_P if p_value is not None else sparse)
+                and _angle_sigma(result) >= DOUBT_SIGMA)
 
 
 def _angle_sigma(result: Result) -> float:
