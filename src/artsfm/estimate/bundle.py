@@ -872,8 +872,8 @@ def _compared_costs(results: list[Result], observations: Observations, camera: C
     A fit is charged for the frames another solved and it did not: each observation there of a
     track one of them keeps costs what one at the outlier threshold does (chain3-1px seed 106:
     a fit without frame 15 cost 1049.5 over the frames both solved against 1057.4 and was
-    taken, RMSE 1.67 against 1.57 times the bound). A fit is charged for the tracks it left out too, at their robust triangulation on its
-    motion of the link the first fit that kept them puts them on (as a link's tracks fit a
+    taken, RMSE 1.67 against 1.57 times the bound). It is charged for the tracks it left out
+    too, at their robust triangulation on its motion of the link the first fit that kept them puts them on (as a link's tracks fit a
     motion it does not have). Compared on the tracks all of them keep, a fit that left out the
     tracks of a link it holds rigid would cost as little as the base's tracks (tracks-mid seed
     22: both joints held, robust cost 302.9 against 322.3, RMSE 1.75 times the bound for the
