@@ -451,7 +451,6 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
     misled = best is None or _wrong_basin(_checked(best[2], fits[id(best[2])]))
     doubted = not misled and options.top_down_where_doubtful and _doubtful(best[2], bool(refitted_links(mirror, False)))
     most = options.doubted_starts if misled or doubted else options.adjusted_starts  # top-down starts, refits
-    accepted = best is not None and _passes(best[2])
     if misled or options.top_down or doubted:
         # children fitted through their joints (dearer) take from a child only its tracks, not
         # its own motion, which can mislead every start of the links' own. Where the joints
@@ -466,7 +465,7 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
                 attempts.append((name, None, LEFT_OUT))
                 continue
             _run(name, start, observations, options, attempts, None if misled else _best_cost(attempts), fits)
-            if accepted:
+            if not misled:
                 # beside a fit the test accepts, a top-down fit competes on the links' motions,
                 # not on whether a joint turns: a joint the top-down start (from the base's rigid
                 # reconstruction alone) holds rigid would win by the turn charge where the
@@ -498,7 +497,7 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
     refitted = list(tree.joints) if doubted or not _passes(taken) else refitted_links(mirror, options.refit_thin_links)
     for _, start in refit_choices(mirror, attempts, score, screened, most, refitted):
         _run(*start, observations, options, attempts, _best_cost(attempts), fits)
-        if doubted and accepted:
+        if doubted:
             _leave_out_if_held(attempts, best[2], tree)
     if options.reversal:  # the object's depth reversal of the fit taken: no start above is near it
         _run_reversals(mirror, attempts, fits, screened, observations, camera, tree, options)
