@@ -872,8 +872,8 @@ def _compared_costs(results: list[Result], observations: Observations, camera: C
     track one of them keeps costs what one at the outlier threshold does (chain3-1px seed 106:
     a fit without frame 15 cost 1049.5 over the frames both solved against 1057.4 and was
     taken, RMSE 1.67 against 1.57 times the bound). It is charged for the tracks it left out
-    too, at their robust triangulation on its motion of the link the first fit that kept them puts them on (as a link's tracks fit a
-    motion it does not have). Compared on the tracks all of them keep, a fit that left out the
+    too, at their robust triangulation on its motion of the link the first fit that kept them
+    puts them on (as a link's tracks fit a motion it does not have). Compared on the tracks all of them keep, a fit that left out the
     tracks of a link it holds rigid would cost as little as the base's tracks (tracks-mid seed
     22: both joints held, robust cost 302.9 against 322.3, RMSE 1.75 times the bound for the
     dearer one). The triangulation starts again in front of the camera where it lands behind
@@ -886,8 +886,8 @@ def _compared_costs(results: list[Result], observations: Observations, camera: C
     compared on the tracks all keep, 10 with the 1000 px charge, 9 with one at 3 or at 5 sigmas
     (the threshold's 3.7 in use was not traced alone).
     """
-    frames = np.array(sorted(set.intersection(*(set(int(f) for f in r.frames) for r in results))), dtype=np.int64)
-    solved_by_any = np.array(sorted(set.union(*(set(int(f) for f in r.frames) for r in results))), dtype=np.int64)
+    solved = [set(int(f) for f in r.frames) for r in results]
+    frames = np.array(sorted(set.intersection(*solved)), dtype=np.int64)
     link_of = {}
     for r in results:
         for t, link in zip(r.point_tracks, r.point_links):
@@ -901,12 +901,12 @@ def _compared_costs(results: list[Result], observations: Observations, camera: C
     threshold_px = robust.CHI_2DOF_999 * noise
     at_threshold = float(robust.cauchy(np.array([threshold_px**2]), noise)[0][0])
     seen = np.bincount(common.track, minlength=len(observations.track_ids))
-    # the frames only some fits solved: a fit that dropped one pays for the observations it
-    # left unexplained there, as for those of a track it cannot triangulate
-    others_frame = observations.frame[kept[observations.track] & np.isin(observations.frame, solved_by_any)]
+    # a fit that dropped a frame some other fit solved pays for the observations it left
+    # unexplained there, as for those of a track it cannot triangulate
+    kept_frame = observations.frame[kept[observations.track] & np.isin(observations.frame, sorted(set.union(*solved)))]
     costs = []
     for result in results:
-        lost = int(np.sum(~np.isin(others_frame, result.frames)))
+        lost = int(np.sum(~np.isin(kept_frame, result.frames)))
         # its frames in common only (exactly: none is new); where its reference is not among them,
         # another frame is named one: the cost is of its poses as they are, whichever is held
         result = interpolated(result, common.frames)
