@@ -226,7 +226,7 @@ def run_trial(job: tuple) -> dict:
 def _oracle(scene, result, bound) -> dict:
     """The maximum-likelihood fit in the truth's basin (adjusted from the true values: an oracle
     no method has) and its charged cost against ba's over the tracks either keeps
-    (``bundle.charged_costs``, as the search compares its fits). oracle_cost_below > 0: the
+    (``bundle_select.charged_costs``, as the search compares its fits). oracle_cost_below > 0: the
     truth's basin is cheaper (a search failure where that is by more than the noise and the fits
     differ, :func:`_oracle_summary`); <= 0: ba's answer is the better fit of the data (or the
     truth's own basin), and its error is the estimator's, not the search's."""
@@ -700,7 +700,7 @@ the keyframes, and for the small problem that of the closed-form initialization
 iteration, are those after the start (for the small problem the start has none of its own: the
 adjustments' iterations are all of them). Judge the speed by the CPU times: wall times include waiting for the cores
 whenever other jobs share the machine (see the load average above). A sequence whose fit the test
-against free links passes at a low p-value (`bundle.DOUBT_P`: about one in ten of the correct fits)
+against free links passes at a low p-value (`bundle_select.DOUBT_P`: about one in ten of the correct fits)
 gets the top-down starts too, several times the CPU: the maximum shows it where one is among the trials.
 Plot: `benchmarks/ba_scaling.png`.
 

@@ -26,9 +26,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bundle_benchmark import SPEED_SMALL, _speed_config  # noqa: E402
 
-from artsfm.estimate import bundle, bundle_solver, initialize, paper  # noqa: E402
+from artsfm.estimate import (bundle, bundle_fit, bundle_search, bundle_select, bundle_solver,  # noqa: E402
+                             bundle_windows, initialize, paper)
 from artsfm.pipeline import reconstruct  # noqa: E402
 from artsfm.simulate import SceneConfig, simulate_scene  # noqa: E402
+
+BUNDLE_MODULES = (bundle, bundle_fit, bundle_search, bundle_select, bundle_windows)
 
 TIMES: dict[str, float] = defaultdict(float)
 CALLS: dict[str, int] = defaultdict(int)
@@ -47,22 +50,26 @@ def _timed(name, fn):
 
 
 def _instrument():
-    """Wrap the solver's entry points (by name, where bundle.py looks them up)."""
+    """Wrap the solver's entry points, by name, in every bundle module that looks them up."""
     lm = _timed("levenberg_marquardt", bundle_solver.levenberg_marquardt)
 
     def lm_counted(*args, **kwargs):
         sol = lm(*args, **kwargs)
         LM_ITERATIONS.append(sol.iterations)
         return sol
-    bundle.levenberg_marquardt = lm_counted
     for name in ("normal_equations", "solve", "cost", "covariance"):
         setattr(bundle_solver.Problem, name, _timed(name, getattr(bundle_solver.Problem, name)))
     # the closed-form starts' time includes the mirror search's screens (they run inside it)
-    bundle.initializations = _timed("initializations", initialize.initializations)
-    bundle._screen = _timed("_screen", bundle._screen)
-    bundle._adjust = _timed("_adjust", bundle._adjust)
-    bundle.reconstruct_paper = _timed("paper init", paper.reconstruct_paper)
-    bundle._grow = _timed("_grow", bundle._grow)
+    wrapped = {"levenberg_marquardt": lm_counted,
+               "initializations": _timed("initializations", initialize.initializations),
+               "_screen": _timed("_screen", bundle_search._screen),
+               "_adjust": _timed("_adjust", bundle_fit._adjust),
+               "reconstruct_paper": _timed("paper init", paper.reconstruct_paper),
+               "_grow": _timed("_grow", bundle_fit._grow)}
+    for module in BUNDLE_MODULES:
+        for name, fn in wrapped.items():
+            if hasattr(module, name):
+                setattr(module, name, fn)
 
 
 def _estimates(result) -> dict:

@@ -5,7 +5,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from artsfm.estimate import bundle
+from artsfm.estimate import bundle, bundle_search
 from artsfm.estimate.basins import _neighbours, search_mirrors
 from artsfm.estimate.initialize import MirrorStarts
 from artsfm.geometry import so3
@@ -75,8 +75,8 @@ def test_the_articulated_cost_undoes_a_wrong_mirror_image(chain3, wrong_link):
     def score(inits):
         costs = []
         for init in inits:
-            start = bundle._usable_start("test", init, obs, camera, tree, [])
-            costs += [np.inf] if start is None else bundle._screen([start[1]], bundle.BundleOptions())
+            start = bundle_search._usable_start("test", init, obs, camera, tree, [])
+            costs += [np.inf] if start is None else bundle_search._screen([start[1]], bundle.BundleOptions())
         return costs
 
     true_cost = min(score(starts.start(truth, "truth")))
@@ -118,11 +118,11 @@ def test_successive_halving_keeps_the_best_screen(chain3):
     obs, camera, tree = scene.observations, scene.camera, scene.tree
     truth = _true_choice(scene, starts)
     choices = [truth] + [np.where(np.arange(len(tree)) == k, 1 - truth, truth) for k in range(len(tree))]
-    prepared = [bundle._usable_start("test", r, obs, camera, tree, []) for c in choices for r in starts.start(c, "x")]
+    prepared = [bundle_search._usable_start("test", r, obs, camera, tree, []) for c in choices for r in starts.start(c, "x")]
     prepared = [p[1] for p in prepared if p is not None]
-    complete = bundle._screen(prepared, bundle.BundleOptions(screen_stages=()))
+    complete = bundle_search._screen(prepared, bundle.BundleOptions(screen_stages=()))
     options = bundle.BundleOptions(screen_stages=(2, 5), screen_prune_ratio=1.5)
-    staged = bundle._screen(prepared, options)
+    staged = bundle_search._screen(prepared, options)
     assert min(staged) == min(complete)
     for full, early in zip(complete, staged):
         assert early >= full * (1 - 1e-12)
@@ -130,4 +130,4 @@ def test_successive_halving_keeps_the_best_screen(chain3):
             assert early > options.screen_prune_ratio * min(complete)
     assert any(early != full for full, early in zip(complete, staged))  # the case
     # without pruning, stopping and continuing changes nothing
-    assert bundle._screen(prepared, bundle.BundleOptions(screen_stages=(2, 5), screen_prune_ratio=np.inf)) == complete
+    assert bundle_search._screen(prepared, bundle.BundleOptions(screen_stages=(2, 5), screen_prune_ratio=np.inf)) == complete

@@ -4,11 +4,15 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from scipy.stats import chi2
 
-from artsfm.estimate import bundle, bundle_model as bm, robust
+from artsfm.estimate import bundle, bundle_fit, bundle_model as bm, bundle_search, bundle_select, robust
 from artsfm.estimate.bundle import BundleOptions, reconstruct_ba
+from artsfm.estimate.bundle_solver import Problem, levenberg_marquardt
 from artsfm.estimate.keyframes import interpolated
+from artsfm.estimate.model_check import FREE_LINKS_P
 from artsfm.estimate.paper import reconstruct_paper
+from artsfm.estimate.sparse_links import TURN_SIGNIFICANCE
 from artsfm.evaluate import evaluate
 from artsfm.geometry import so3
 from artsfm.model import KinematicTree
@@ -173,9 +177,9 @@ def test_a_turning_joint_the_wald_test_would_hold_is_kept_turning_by_its_cost():
 
 def test_the_cost_of_holding_joints_is_tested_against_their_parameters():
     r_turning = np.ones((100, 2))
-    threshold = bundle.chi2.ppf(bundle.TURN_SIGNIFICANCE, 24)  # 4 + 20 angles
-    assert not bundle._turn_shows(np.sqrt(1.0 + (threshold - 1.0) / 200.0) * r_turning, r_turning, 1.0, 24)
-    assert bundle._turn_shows(np.sqrt(1.0 + (threshold + 1.0) / 200.0) * r_turning, r_turning, 1.0, 24)
+    threshold = chi2.ppf(TURN_SIGNIFICANCE, 24)  # 4 + 20 angles
+    assert not bundle_fit._turn_shows(np.sqrt(1.0 + (threshold - 1.0) / 200.0) * r_turning, r_turning, 1.0, 24)
+    assert bundle_fit._turn_shows(np.sqrt(1.0 + (threshold + 1.0) / 200.0) * r_turning, r_turning, 1.0, 24)
 
 
 def test_an_angle_no_inlier_observation_holds_is_nan_and_listed():
@@ -195,53 +199,53 @@ def test_an_angle_no_inlier_observation_holds_is_nan_and_listed():
 
 def test_a_start_far_above_the_best_is_left_after_its_first_robust_run():
     sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, n_frames=10), 4)
-    start = bundle._prepare(_perturbed_truth(sc, 0), sc.observations, sc.camera, sc.tree)
+    start = bundle_fit._prepare(_perturbed_truth(sc, 0), sc.observations, sc.camera, sc.tree)
     attempts = []
-    bundle._run("first", start, sc.observations, BundleOptions(), attempts)
+    bundle_search._run("first", start, sc.observations, BundleOptions(), attempts)
     (_, result, cost), = attempts
     assert result is not None
     # a later start is compared with the best finished one: far above it, it is left
-    bundle._run("later", start, sc.observations, BundleOptions(), attempts, best_cost=cost / 10.0)
+    bundle_search._run("later", start, sc.observations, BundleOptions(), attempts, best_cost=cost / 10.0)
     name, left, why = attempts[-1]
     assert name == "later" and left is None
     assert why.startswith("left after its first robust run") and "1.5 times the best start's" in why
     # within the ratio it runs to the end, and without a ratio always
     for options, best in ((BundleOptions(), cost), (BundleOptions(abandon_ratio=None), cost / 10.0)):
-        bundle._run("again", start, sc.observations, options, attempts, best_cost=best)
+        bundle_search._run("again", start, sc.observations, options, attempts, best_cost=best)
         assert attempts[-1][1] is not None
 
 
 def test_a_start_clearly_above_the_limit_is_left_in_its_first_robust_run(monkeypatch):
     sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, n_frames=10), 4)
     wrong = 0.4 * np.random.default_rng(2).normal(size=sc.truth.angles.shape)
-    start = bundle._prepare(replace(sc.truth, angles=sc.truth.angles + np.where(np.arange(10)[:, None] > 0, wrong, 0.0)),
+    start = bundle_fit._prepare(replace(sc.truth, angles=sc.truth.angles + np.where(np.arange(10)[:, None] > 0, wrong, 0.0)),
                             sc.observations, sc.camera, sc.tree)
-    scale = robust.noise_scale(bundle.residuals(start.state, sc.tree, start.observed.tuple, start.observed.whiten))
+    scale = robust.noise_scale(bm.residuals(start.state, sc.tree, start.observed.tuple, start.observed.whiten))
 
     def problem():
-        return bundle.Problem(start.layout, start.observed, scale, start.depth)
+        return Problem(start.layout, start.observed, scale, start.depth)
 
-    whole = bundle.levenberg_marquardt(problem(), start.state, 50, bundle.ROBUST_TOLERANCE)
+    whole = levenberg_marquardt(problem(), start.state, 50, bundle_fit.ROBUST_TOLERANCE)
     assert whole.converged and whole.iterations > 4
-    monkeypatch.setattr(bundle, "EARLY_CHECK_FROM", 2)
-    monkeypatch.setattr(bundle, "EARLY_CHECK_EVERY", 1)
+    monkeypatch.setattr(bundle_fit, "EARLY_CHECK_FROM", 2)
+    monkeypatch.setattr(bundle_fit, "EARLY_CHECK_EVERY", 1)
     # checked on the way, the run is the uninterrupted one
-    checked = bundle._first_run(start, problem(), start.state, start.observed, 50, np.inf)
+    checked = bundle_fit._first_run(start, problem(), start.state, start.observed, 50, np.inf)
     assert checked.iterations == whole.iterations and checked.cost == whole.cost
     assert np.array_equal(checked.state.angles, whole.state.angles) and np.array_equal(checked.state.xyz, whole.state.xyz)
     # above the margin times the limit after 2 iterations it is left there, below it goes on
-    two = bundle.levenberg_marquardt(problem(), start.state, 2, bundle.ROBUST_TOLERANCE)
-    at_two = bundle._robust_cost(start, two.state, start.observed)
-    final = bundle._robust_cost(start, whole.state, start.observed)
+    two = levenberg_marquardt(problem(), start.state, 2, bundle_fit.ROBUST_TOLERANCE)
+    at_two = bundle_fit._robust_cost(start, two.state, start.observed)
+    final = bundle_fit._robust_cost(start, whole.state, start.observed)
     assert at_two > 2.0 * final
-    with pytest.raises(bundle._Abandoned) as left:
-        bundle._first_run(start, problem(), start.state, start.observed, 50, 0.99 * at_two / bundle.EARLY_ABANDON_MARGIN)
+    with pytest.raises(bundle_fit._Abandoned) as left:
+        bundle_fit._first_run(start, problem(), start.state, start.observed, 50, 0.99 * at_two / bundle_fit.EARLY_ABANDON_MARGIN)
     assert left.value.iterations == 2 and left.value.cost == pytest.approx(at_two)
-    assert bundle._first_run(start, problem(), start.state, start.observed, 50, at_two).cost == whole.cost
+    assert bundle_fit._first_run(start, problem(), start.state, start.observed, 50, at_two).cost == whole.cost
     # through a full adjustment, with why
     attempts = []
-    bundle._run("later", start, sc.observations, BundleOptions(), attempts,
-                best_cost=0.99 * at_two / bundle.EARLY_ABANDON_MARGIN / 1.5)
+    bundle_search._run("later", start, sc.observations, BundleOptions(), attempts,
+                best_cost=0.99 * at_two / bundle_fit.EARLY_ABANDON_MARGIN / 1.5)
     assert attempts[-1][1] is None
     assert attempts[-1][2].startswith("left after 2 iterations of its first robust run: robust cost")
     assert "above 1.3 x 1.5 times the best start's" in attempts[-1][2]
@@ -270,12 +274,12 @@ def _tested(p_value):
 def test_the_cheapest_fit_the_free_links_test_accepts_is_chosen_else_the_cheapest():
     attempts = [("wrong", _tested(1e-9), 10.0), ("left", None, "why"), ("right", _tested(0.2), 12.0),
                 ("dearer", _tested(0.5), 15.0)]
-    assert bundle._accepted(attempts, {})[0] == "right"
+    assert bundle_select._accepted(attempts, {})[0] == "right"
     # a fit the test cannot be made on (links too sparsely tracked) is not taken for accepted
-    assert bundle._accepted([("untested", _tested(None), 11.0)] + attempts, {})[0] == "right"
-    assert bundle._accepted([("untested", _tested(None), 11.0), ("dearer", _tested(None), 12.0)], {})[0] == "untested"
+    assert bundle_select._accepted([("untested", _tested(None), 11.0)] + attempts, {})[0] == "right"
+    assert bundle_select._accepted([("untested", _tested(None), 11.0), ("dearer", _tested(None), 12.0)], {})[0] == "untested"
     rejected = [("wrong", _tested(1e-9), 10.0), ("worse", _tested(1e-12), 9.0)]
-    assert bundle._accepted(rejected, {})[0] == "worse"
+    assert bundle_select._accepted(rejected, {})[0] == "worse"
 
 
 @pytest.mark.parametrize("p_value", [1e-9, 0.5])
@@ -295,8 +299,8 @@ def test_the_cheapest_fit_over_every_track_is_chosen(p_value):
     for r in (right, wrong):
         r.diagnostics["free_links_test"] = {"p_value": p_value}
     attempts = [("wrong", wrong, 10.0), ("right", right, 12.0)]
-    assert bundle._accepted(attempts, {})[0] == "wrong"
-    assert bundle._accepted(attempts, {}, (sc.observations, sc.camera, sc.tree))[0] == "right"
+    assert bundle_select._accepted(attempts, {})[0] == "wrong"
+    assert bundle_select._accepted(attempts, {}, (sc.observations, sc.camera, sc.tree))[0] == "right"
     costs = bundle.charged_costs([wrong, right], sc.observations, sc.camera, sc.tree)
     assert costs[0] > costs[1]
 
@@ -310,14 +314,14 @@ def test_where_the_test_accepts_no_fit_one_that_leaves_angles_undetermined_loses
     angles = sc.truth.angles.copy()
     angles[3, 1:] = np.nan
     undetermined = replace(determined, angles=angles, diagnostics=dict(determined.diagnostics))
-    assert bundle._undetermined_angles([undetermined, determined], 0) == 2
-    assert bundle._undetermined_angles([undetermined, determined], 1) == 0
-    monkeypatch.setattr(bundle, "charged_costs", lambda results, *over: [10.0, 20.0, 5.0][:len(results)])
+    assert bundle_select._undetermined_angles([undetermined, determined], 0) == 2
+    assert bundle_select._undetermined_angles([undetermined, determined], 1) == 0
+    monkeypatch.setattr(bundle_select, "charged_costs", lambda results, *over: [10.0, 20.0, 5.0][:len(results)])
     attempts = [("undetermined", undetermined, 1.0), ("determined", determined, 2.0)]
-    assert bundle._accepted(attempts, {}, ("observations", "camera", "tree"))[0] == "determined"
+    assert bundle_select._accepted(attempts, {}, ("observations", "camera", "tree"))[0] == "determined"
     # among fits that determine as many angles, the charged cost decides
     other = replace(determined, diagnostics=dict(determined.diagnostics))
-    assert bundle._accepted(attempts + [("other", other, 3.0)], {}, ("o", "c", "t"))[0] == "other"
+    assert bundle_select._accepted(attempts + [("other", other, 3.0)], {}, ("o", "c", "t"))[0] == "other"
 
 
 def test_a_receded_point_is_fitted_alone_before_the_cost_is_taken():
@@ -325,12 +329,12 @@ def test_a_receded_point_is_fitted_alone_before_the_cost_is_taken():
     final poses: only those points move, and their residuals drop to what a fitted point has."""
     sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, n_frames=10), 0)
     init = reconstruct_ba(sc.observations, sc.camera, sc.tree)
-    start = bundle._prepare(init, sc.observations, sc.camera, sc.tree)
-    _, _, (state, layout, observed) = bundle._adjust(start, sc.observations, BundleOptions(), check=False)
+    start = bundle_fit._prepare(init, sc.observations, sc.camera, sc.tree)
+    _, _, (state, layout, observed) = bundle_fit._adjust(start, sc.observations, BundleOptions(), check=False)
     far = np.zeros(len(layout.free_points), bool)
     far[np.nonzero(layout.free_points)[0][3]] = True
     moved = replace(state, xyz=np.where(far[:, None], state.xyz + [0.05, -0.03, 0.2], state.xyz))
-    fitted = bundle._receded_points_fitted(moved, layout, observed, far, start.depth)
+    fitted = bundle_fit._receded_points_fitted(moved, layout, observed, far, start.depth)
     mine = observed.subset(far[observed.track])
 
     def rss(s):
@@ -341,7 +345,7 @@ def test_a_receded_point_is_fitted_alone_before_the_cost_is_taken():
     np.testing.assert_array_equal(fitted.xyz[~far], state.xyz[~far])
     for key in ("rot", "trans", "angles", "axes", "points_on_axis"):
         np.testing.assert_array_equal(getattr(fitted, key), getattr(state, key), err_msg=key)
-    assert bundle._receded_points_fitted(state, layout, observed, np.zeros_like(far), start.depth) is state
+    assert bundle_fit._receded_points_fitted(state, layout, observed, np.zeros_like(far), start.depth) is state
 
 
 def test_an_angle_the_start_does_not_know_starts_from_the_nearest_frame():
@@ -349,7 +353,7 @@ def test_an_angle_the_start_does_not_know_starts_from_the_nearest_frame():
     sc = simulate_scene(SceneConfig(n_links=3, n_frames=8), 0)
     angles = sc.truth.angles.copy()
     angles[5, 2] = np.nan
-    start = bundle._prepare(replace(sc.truth, angles=angles), sc.observations, sc.camera, sc.tree)
+    start = bundle_fit._prepare(replace(sc.truth, angles=angles), sc.observations, sc.camera, sc.tree)
     assert start.behind == 0 and len(start.observed.frame) == len(sc.observations.frame)
     assert np.isfinite(start.state.angles).all()
     assert start.state.angles[5, 2] in (sc.truth.angles[4, 2], sc.truth.angles[6, 2])
@@ -368,7 +372,7 @@ def test_a_fit_misled_by_outliers_is_mended_by_solving_again_without_them(monkey
     from artsfm.estimate import basins
     from artsfm.estimate.crb import cramer_rao
 
-    monkeypatch.setattr(bundle, "refit_choices", lambda *args: basins.refit_choices(*args[:5]))
+    monkeypatch.setattr(bundle_search, "refit_choices", lambda *args: basins.refit_choices(*args[:5]))
     sc = _outliers_scene()
     bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, 1.0)
     first = reconstruct_ba(sc.observations, sc.camera, sc.tree, options=BundleOptions(again_without_outliers=False))
@@ -414,23 +418,23 @@ def _with_sigmas(result, sigma_deg):
 
 
 def test_a_fit_the_test_accepts_at_a_low_p_value_or_cannot_test_for_a_sparse_link_with_uncertain_angles_is_doubtful():
-    uncertain = np.degrees(bundle.DOUBT_SIGMA) * 1.01
-    assert [bundle._doubtful(_with_sigmas(_tested(p), uncertain))
-            for p in (None, 1e-4, bundle.FREE_LINKS_P, 0.05, bundle.DOUBT_P, 0.5)] == [
+    uncertain = np.degrees(bundle_select.DOUBT_SIGMA) * 1.01
+    assert [bundle_select._doubtful(_with_sigmas(_tested(p), uncertain))
+            for p in (None, 1e-4, FREE_LINKS_P, 0.05, bundle_select.DOUBT_P, 0.5)] == [
         False, False, True, True, False, False]
     # untested for a link of too few tracks
-    assert bundle._doubtful(_with_sigmas(_tested(None), uncertain), sparse=True)
-    assert not bundle._doubtful(_with_sigmas(_tested(None), np.degrees(bundle.DOUBT_SIGMA) * 0.99), sparse=True)
+    assert bundle_select._doubtful(_with_sigmas(_tested(None), uncertain), sparse=True)
+    assert not bundle_select._doubtful(_with_sigmas(_tested(None), np.degrees(bundle_select.DOUBT_SIGMA) * 0.99), sparse=True)
     # angles known to better than DOUBT_SIGMA: no wrong basin was found accepted so near
-    assert not bundle._doubtful(_with_sigmas(_tested(0.05), np.degrees(bundle.DOUBT_SIGMA) * 0.99))
-    assert not bundle._doubtful(_tested(0.05))  # no sigmas at all
+    assert not bundle_select._doubtful(_with_sigmas(_tested(0.05), np.degrees(bundle_select.DOUBT_SIGMA) * 0.99))
+    assert not bundle_select._doubtful(_tested(0.05))  # no sigmas at all
 
 
 def test_the_angle_sigma_is_the_rms_over_the_turning_joints_and_estimated_frames():
     result = replace(_tested(0.05), angles_std=np.array([[0.0, 0.0, np.nan], [0.0, 0.03, np.nan], [0.0, 0.04, np.nan]]))
-    assert bundle._angle_sigma(result) == pytest.approx(np.sqrt((0.03 ** 2 + 0.04 ** 2) / 2))
+    assert bundle_select._angle_sigma(result) == pytest.approx(np.sqrt((0.03 ** 2 + 0.04 ** 2) / 2))
     held = replace(result, angles_std=np.full((3, 3), np.nan))
-    assert bundle._angle_sigma(held) == 0.0
+    assert bundle_select._angle_sigma(held) == 0.0
 
 
 def test_a_refit_where_the_fit_is_doubted_may_not_hold_a_joint_the_doubted_fit_turns():
@@ -438,10 +442,10 @@ def test_a_refit_where_the_fit_is_doubted_may_not_hold_a_joint_the_doubted_fit_t
     turning = replace(_tested(0.05), joint_reason=(None, None))
     holding = replace(_tested(0.05), joint_reason=(None, "held rigid"))
     attempts = [("turning", turning, 10.0), ("holding", holding, 9.0)]
-    bundle._leave_out_if_held(attempts, turning, tree)
+    bundle_search._leave_out_if_held(attempts, turning, tree)
     assert attempts[-1][1] is None and "holds joint(s) a rigid" in attempts[-1][2]
     attempts = [("turning", turning, 10.0)]
-    bundle._leave_out_if_held(attempts, holding, tree)
+    bundle_search._leave_out_if_held(attempts, holding, tree)
     assert attempts[-1][1] is turning
 
 
@@ -458,7 +462,7 @@ def test_where_the_test_accepts_the_cheapest_fit_at_a_low_p_value_the_top_down_s
     # as the windows of a sequence of short tracks are searched: without them
     without = reconstruct_ba(sc.observations, sc.camera, sc.tree, options=BundleOptions(top_down_where_doubtful=False))
     assert not any("top-down" in name for name in without.diagnostics["initializations_tried"])
-    assert 1e-3 <= without.diagnostics["free_links_test"]["p_value"] < bundle.DOUBT_P
+    assert 1e-3 <= without.diagnostics["free_links_test"]["p_value"] < bundle_select.DOUBT_P
     assert evaluate(without, sc.truth).angle_rmse_deg > 2.0 * bound.angle_rmse_deg
 
 
@@ -474,7 +478,7 @@ def test_where_the_fit_is_doubted_every_link_is_refitted_through_its_joint():
     assert result.diagnostics["initialization"].startswith("joint refit of link2")
     assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound.angle_rmse_deg
     without = reconstruct_ba(sc.observations, sc.camera, sc.tree, options=BundleOptions(top_down_where_doubtful=False))
-    assert bundle._doubtful(without)
+    assert bundle_select._doubtful(without)
     assert evaluate(without, sc.truth).angle_rmse_deg > 5.0 * bound.angle_rmse_deg
 
 
@@ -526,7 +530,7 @@ def test_a_fit_is_charged_for_the_frames_another_solved_and_it_dropped():
     sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, n_frames=10), 0)
     right = reconstruct_ba(sc.observations, sc.camera, sc.tree)
     dropped = interpolated(right, np.delete(right.frames, 4))
-    costs = bundle._compared_costs([dropped, right], sc.observations, sc.camera, sc.tree)
+    costs = bundle_select._compared_costs([dropped, right], sc.observations, sc.camera, sc.tree)
     noise = right.diagnostics["noise_px"]
     at_threshold = robust.cauchy(np.array([(robust.CHI_2DOF_999 * noise) ** 2]), noise)[0][0]
     in_frame = np.sum(sc.observations.frame == right.frames[4])
@@ -543,7 +547,7 @@ def test_where_no_fit_passes_the_free_links_test_every_link_is_refitted_through_
     sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, missing_fraction=0.4), 90)
     refitted = []
     choices = basins.refit_choices
-    monkeypatch.setattr(bundle, "refit_choices", lambda *a: refitted.append(a[-1]) or choices(*a))
+    monkeypatch.setattr(bundle_search, "refit_choices", lambda *a: refitted.append(a[-1]) or choices(*a))
     result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
     bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, 1.0)
     assert refitted[0] == [1, 2]  # both joints, though neither link is sparse
@@ -562,7 +566,7 @@ def test_where_the_test_cannot_be_made_on_the_fit_taken_every_link_is_refitted(m
     sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, static_base=True), 188)
     refitted = []
     choices = basins.refit_choices
-    monkeypatch.setattr(bundle, "refit_choices", lambda *a: refitted.append(a[-1]) or choices(*a))
+    monkeypatch.setattr(bundle_search, "refit_choices", lambda *a: refitted.append(a[-1]) or choices(*a))
     result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
     bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, 1.0)
     assert refitted[0] == [1, 2]
@@ -616,10 +620,10 @@ def test_the_search_again_runs_on_what_the_fit_kept_and_is_taken_where_it_costs_
         replace(init, diagnostics={"iterations": 3, "noise_px": 1.0, **KEPT_ALL}), 0.0, None))
     monkeypatch.setattr(bundle, "_grow", lambda result, *args, **kwargs: result)
     for costs, taken in (([500.0, 480.0], "again"), ([480.0, 500.0], "first")):
-        monkeypatch.setattr(bundle, "_compared_costs", lambda results, *args, c=costs: list(c))
+        monkeypatch.setattr(bundle_select, "_compared_costs", lambda results, *args, c=costs: list(c))
         out = bundle._or_without_outliers(first, sc.observations, sc.camera, sc.tree, None, BundleOptions())
         assert (out is first) == (taken == "first")
-    monkeypatch.setattr(bundle, "_compared_costs", lambda *args: [500.0, 480.0])
+    monkeypatch.setattr(bundle_select, "_compared_costs", lambda *args: [500.0, 480.0])
     out_taken = bundle._or_without_outliers(first, sc.observations, sc.camera, sc.tree, None, BundleOptions())
     d = out_taken.diagnostics
     assert d["initialization"] == "again" and d["iterations"] == 8
@@ -663,7 +667,7 @@ def test_the_search_again_must_also_beat_the_first_fit_adjusted_once_more(monkey
         def costs(results, *args, c=first_again):
             return [500.0 if r is first else c if is_first_adjusted(r) else 480.0 for r in results]
 
-        monkeypatch.setattr(bundle, "_compared_costs", costs)
+        monkeypatch.setattr(bundle_select, "_compared_costs", costs)
         out = bundle._or_without_outliers(first, sc.observations, sc.camera, sc.tree, None, BundleOptions())
         assert (out is not first) == taken
         assert not is_first_adjusted(out)  # the first fit adjusted again only decides, it is not returned
@@ -690,7 +694,7 @@ def test_the_search_again_is_made_from_each_fit_taken_while_it_keeps_other_obser
 
     monkeypatch.setattr(bundle, "_adjusted_or_none", adjusted)
     monkeypatch.setattr(bundle, "_grow", lambda result, *args, **kwargs: result)
-    monkeypatch.setattr(bundle, "_compared_costs", lambda *args: [500.0, 480.0])
+    monkeypatch.setattr(bundle_select, "_compared_costs", lambda *args: [500.0, 480.0])
     out = bundle._or_without_outliers(first, sc.observations, sc.camera, sc.tree, None, BundleOptions())
     assert len(searched) == searches and out.diagnostics["solved_again_without"]["searches"] == searches
 
@@ -711,7 +715,7 @@ def test_a_search_again_that_fails_or_solves_fewer_frames_is_not_taken(monkeypat
 
     sc = simulate_scene(SceneConfig(n_links=3, n_frames=8), 0)
     first, *_ = _misled(sc)
-    monkeypatch.setattr(bundle, "_compared_costs", lambda *args: [1e9, 0.0])
+    monkeypatch.setattr(bundle_select, "_compared_costs", lambda *args: [1e9, 0.0])
     monkeypatch.setattr(bundle, "_grow", lambda result, *args, **kwargs: result)
     failed = Result.failure(sc.tree, 0, "no start", {"method": "ba"})
     monkeypatch.setattr(bundle, "reconstruct_ba", lambda *args, **kwargs: failed)
@@ -735,4 +739,4 @@ def test_a_fit_without_residual_degrees_of_freedom_is_no_fit():
     start = interpolated(sc.truth, part.frames)
     with pytest.raises(ValueError, match=r"4 residual coordinates for \d+ parameters: no degree of freedom"):
         bundle.adjust(start, part, sc.camera, sc.tree)
-    assert bundle._adjusted_or_none(start, part, sc.camera, sc.tree, BundleOptions()) is None
+    assert bundle_fit._adjusted_or_none(start, part, sc.camera, sc.tree, BundleOptions()) is None

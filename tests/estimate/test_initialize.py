@@ -7,7 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from artsfm.estimate import bundle
+from artsfm.estimate import bundle, bundle_search
 from artsfm.estimate.crb import cramer_rao
 from artsfm.estimate.initialize import MirrorStarts
 from artsfm.evaluate import evaluate, rereference
@@ -47,7 +47,7 @@ def test_a_fit_that_fails_the_free_links_test_tries_the_top_down_starts(monkeypa
     wrong = starts.start(np.array([0, 0, 1]), "wrong")[:1]
     truth = replace(rereference(scene.truth, 0), diagnostics={"method": "closed-form, top-down (the truth)",
                                                                "per_link_noise_px": starts.noise})
-    monkeypatch.setattr(bundle, "initializations", lambda *args, **kwargs: wrong)
+    monkeypatch.setattr(bundle_search, "initializations", lambda *args, **kwargs: wrong)
     monkeypatch.setattr(MirrorStarts, "top_down_starts", lambda self: [truth])
     result = bundle.reconstruct_ba(scene.observations, scene.camera, scene.tree)
     assert result.ok, result.message
@@ -103,6 +103,6 @@ def test_a_top_down_fit_does_not_hold_rigid_a_joint_the_accepted_fit_turns():
 def test_held_where_turning_names_the_joints_one_fit_holds_and_the_other_turns():
     scene = simulate_scene(SceneConfig(n_links=3, noise_px=1.0), seed=0)
     held = replace(scene.truth, joint_reason=(None, "held", None))
-    assert bundle._held_where_turning(held, scene.truth, scene.tree) == ["link1"]
-    assert bundle._held_where_turning(scene.truth, held, scene.tree) == []
-    assert bundle._held_where_turning(held, held, scene.tree) == []
+    assert bundle_search._held_where_turning(held, scene.truth, scene.tree) == ["link1"]
+    assert bundle_search._held_where_turning(scene.truth, held, scene.tree) == []
+    assert bundle_search._held_where_turning(held, held, scene.tree) == []

@@ -7,7 +7,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from artsfm.estimate import basins, bundle
+from artsfm.estimate import basins, bundle, bundle_fit, bundle_search
 from artsfm.estimate.basins import distinct_answers, joint_refit_starts, refit_choices
 from artsfm.estimate.crb import cramer_rao
 from artsfm.estimate.initialize import MirrorStarts
@@ -39,16 +39,16 @@ def _screening(scene):
     obs, camera, tree = scene.observations, scene.camera, scene.tree
 
     def prepared(inits):
-        return [bundle._usable_start(init.diagnostics.get("method", "x"), init, obs, camera, tree, [])
+        return [bundle_search._usable_start(init.diagnostics.get("method", "x"), init, obs, camera, tree, [])
                 for init in inits]
 
     def score(inits):
-        return [np.inf if p is None else bundle._screen([p[1]], bundle.BundleOptions())[0]
+        return [np.inf if p is None else bundle_search._screen([p[1]], bundle.BundleOptions())[0]
                 for p in prepared(inits)]
 
     def screened(inits):
         usable = [p for p in prepared(inits) if p is not None]
-        return sorted(zip(bundle._screen([p[1] for p in usable], bundle.BundleOptions()), usable), key=lambda c: c[0])
+        return sorted(zip(bundle_search._screen([p[1] for p in usable], bundle.BundleOptions()), usable), key=lambda c: c[0])
 
     return score, screened
 
@@ -93,7 +93,7 @@ def test_a_refit_from_the_wrong_basin_reaches_the_truths(wrong_basin):
     score, screened = _screening(scene)
     chosen = refit_choices(starts, [("wrong", wrong, wrong_cost)], score, screened, 2)
     assert chosen, "no refit screened below the answer"
-    result, cost, _ = bundle._adjust(chosen[0][1][1], scene.observations, bundle.BundleOptions())
+    result, cost, _ = bundle_fit._adjust(chosen[0][1][1], scene.observations, bundle.BundleOptions())
     # (377 against the truth's 354 and the answer's 456: the angles are the truth's, within 1.6x
     # the bound; what is left is elsewhere, e.g. the outliers the robust rounds chose)
     assert cost < 0.9 * wrong_cost and cost < 1.1 * right_cost

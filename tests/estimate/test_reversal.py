@@ -5,7 +5,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from artsfm.estimate import bundle
+from artsfm.estimate import bundle, bundle_fit, bundle_search
 from artsfm.estimate.basins import align_signs, reflected, reversal_choices
 from artsfm.estimate.initialize import MirrorStarts
 from artsfm.simulate import SceneConfig, simulate_scene
@@ -48,16 +48,16 @@ def test_the_reversal_of_a_reversed_fit_reaches_the_true_basin():
 
     def usable(start):
         start.diagnostics["per_link_noise_px"] = starts.noise
-        return bundle._usable_start(start.diagnostics.get("method", "truth"), start, obs, camera, tree, [],
+        return bundle_search._usable_start(start.diagnostics.get("method", "truth"), start, obs, camera, tree, [],
                                     common_px=starts.noise)
 
     def adjusted(start):
-        result, cost, _ = bundle._adjust(usable(start)[1], obs, bundle.BundleOptions(), check=False)
+        result, cost, _ = bundle_fit._adjust(usable(start)[1], obs, bundle.BundleOptions(), check=False)
         return result, cost
 
     def screened(inits):  # as the bundle adjustment ranks starts: by a short adjustment
         named = [usable(r) for r in inits]
-        return sorted(zip(bundle._screen([p for _, p in named], bundle.BundleOptions()), named), key=lambda c: c[0])
+        return sorted(zip(bundle_search._screen([p for _, p in named], bundle.BundleOptions()), named), key=lambda c: c[0])
 
     right, right_cost = adjusted(scene.truth)
     wrong, wrong_cost = adjusted(reflected(scene.truth))
@@ -67,7 +67,7 @@ def test_the_reversal_of_a_reversed_fit_reaches_the_true_basin():
     assert chosen[0][0] <= chosen[1][0]
     for _, (name, prepared) in chosen:
         assert "depth reversal of test" in name
-        result, cost, _ = bundle._adjust(prepared, obs, bundle.BundleOptions(), check=False)
+        result, cost, _ = bundle_fit._adjust(prepared, obs, bundle.BundleOptions(), check=False)
         assert cost == pytest.approx(right_cost, rel=1e-4)
         np.testing.assert_allclose(np.abs(result.angles), np.abs(right.angles), atol=np.radians(0.05))
 

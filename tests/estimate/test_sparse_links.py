@@ -106,7 +106,7 @@ def test_joint_that_never_turns_is_undetermined_with_its_reason():
 
     # through the bundle adjustment, with a well-tracked parent (link1 has its own motion):
     # here the start's joint fit keeps a small turn, which the adjustment's test of the angles
-    # (bundle._still_joints) finds within the noise
+    # (bundle_fit._still_joints) finds within the noise
     scene = simulate_scene(replace(SPARSE3, points_per_link=(12, 12, 3)), seed=2)
     angles = scene.truth.angles.copy()
     angles[:, 2] = 0.0

@@ -7,10 +7,11 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from artsfm.estimate import bundle
+from artsfm.estimate import bundle, bundle_fit, bundle_select, bundle_windows
 from artsfm.estimate.bundle import reconstruct_ba
 from artsfm.estimate.crb import cramer_rao
 from artsfm.estimate.keyframes import interpolated
+from artsfm.estimate.sparse_links import turn_threshold
 from artsfm.estimate.windows import MIN_WINDOW, extension_step, start_window, start_windows, track_spans, widened
 from artsfm.result import rereference
 from artsfm.evaluate import evaluate
@@ -139,7 +140,7 @@ def test_a_search_without_the_short_tracks_is_taken_where_it_costs_less(monkeypa
 
     monkeypatch.setattr(bundle, "_from_window", from_window)
     for costs, taken in (([500.0, 480.0], other), ([480.0, 500.0], first)):
-        monkeypatch.setattr(bundle, "_compared_costs", lambda results, *args, c=costs: list(c))
+        monkeypatch.setattr(bundle_select, "_compared_costs", lambda results, *args, c=costs: list(c))
         out = bundle._or_without_short_tracks(first, sc.observations, sc.camera, sc.tree, None, bundle.BundleOptions())
         assert out is taken
     assert set(other.diagnostics["short_tracks"]) == short and "short_tracks" not in first.diagnostics
@@ -154,7 +155,7 @@ def test_a_search_without_the_short_tracks_that_solves_fewer_frames_is_not_taken
     sc, _ = _with_short_tracks()
     fewer = interpolated(sc.truth, sc.truth.frames[:-1])
     monkeypatch.setattr(bundle, "_from_window", lambda *args: fewer)
-    monkeypatch.setattr(bundle, "_compared_costs", lambda *args: [1e9, 0.0])
+    monkeypatch.setattr(bundle_select, "_compared_costs", lambda *args: [1e9, 0.0])
     out = bundle._or_without_short_tracks(sc.truth, sc.observations, sc.camera, sc.tree, None, bundle.BundleOptions())
     assert out is sc.truth
     monkeypatch.setattr(bundle, "_from_window", lambda *args: None)
@@ -187,14 +188,14 @@ def test_extended_fits_are_compared_on_every_track_any_of_them_keeps():
     rigid = replace(truth, angles=np.where(np.arange(3) == 2, 0.0, truth.angles))
     for k in reversed(np.nonzero(truth.point_links == 2)[0]):
         rigid = _without_track(rigid, k)
-    full, left_out, wrong, held = bundle._compared_costs([truth, fewer, off, rigid], sc.observations, sc.camera,
+    full, left_out, wrong, held = bundle_select._compared_costs([truth, fewer, off, rigid], sc.observations, sc.camera,
                                                          sc.tree)
     # refitting one point can only lower the cost, by sigma^2 times chi-square with its 3 degrees
     # of freedom (3 expected; 2.5 here)
     assert full - 5.0 < left_out <= full
     assert wrong > 2 * full
     assert held > 2 * full
-    on_its_tracks = bundle._compared_costs([rigid, truth], sc.observations, sc.camera, sc.tree)[1]
+    on_its_tracks = bundle_select._compared_costs([rigid, truth], sc.observations, sc.camera, sc.tree)[1]
     assert on_its_tracks == full
 
 
@@ -202,9 +203,9 @@ def test_charged_costs_add_each_turning_joints_threshold_to_the_compared_cost():
     sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, n_frames=8), 0)
     truth = replace(sc.truth, diagnostics={"noise_px": 1.0})
     held = replace(truth, joint_reason=(None, None, "held"))
-    compared = bundle._compared_costs([truth, held], sc.observations, sc.camera, sc.tree)
+    compared = bundle_select._compared_costs([truth, held], sc.observations, sc.camera, sc.tree)
     charged = bundle.charged_costs([truth, held], sc.observations, sc.camera, sc.tree)
-    threshold = bundle.turn_threshold(len(truth.frames) - 1, 1.0)
+    threshold = turn_threshold(len(truth.frames) - 1, 1.0)
     np.testing.assert_allclose(charged, np.add(compared, [2 * threshold, threshold]))
 
 
@@ -216,8 +217,8 @@ def test_the_window_fits_extended_are_distinct_and_the_one_taken_first():
     same = replace(truth, diagnostics=dict(truth.diagnostics))
     attempts = [("other", other, 5.0), ("left", None, "why"), ("taken", truth, 7.0), ("same", same, 7.0),
                 ("third", third, 8.0), ("fourth", replace(third, angles=third.angles - 0.1), 9.0)]
-    names = [name for name, _ in bundle._window_candidates(attempts, {})]
-    assert names == ["taken", "other", "third"][:bundle.WINDOW_CANDIDATES]
+    names = [name for name, _ in bundle_windows._window_candidates(attempts, {})]
+    assert names == ["taken", "other", "third"][:bundle_windows.WINDOW_CANDIDATES]
 
 
 def test_the_whole_sequence_decides_among_the_window_fits():
@@ -248,12 +249,12 @@ def test_a_fit_from_a_window_without_the_reference_is_given_in_the_reference_gau
     of frame 0 are 0 again and the rest within 4 times the bound of the truth's."""
     sc, bound, truth = _scene_and_fitted_truth()
     moved = rereference(truth, 5)
-    result = bundle._in_reference(moved, 0, sc.observations, sc.camera, sc.tree, bundle.BundleOptions())
+    result = bundle_windows._in_reference(moved, 0, sc.observations, sc.camera, sc.tree, bundle.BundleOptions())
     assert result.reference_frame == 0 and result.angles_std is not None
     np.testing.assert_array_equal(result.angles[0], 0.0)
     assert evaluate(result, sc.truth).angle_rmse_deg < 4.0 * bound.angle_rmse_deg
     assert result.diagnostics["iterations"] > 3
-    assert bundle._in_reference(truth, 0, sc.observations, sc.camera, sc.tree, bundle.BundleOptions()) is truth
+    assert bundle_windows._in_reference(truth, 0, sc.observations, sc.camera, sc.tree, bundle.BundleOptions()) is truth
 
 
 def test_angles_a_window_fit_lost_start_at_their_nearest_frames_in_the_reference_gauge():
@@ -264,7 +265,7 @@ def test_angles_a_window_fit_lost_start_at_their_nearest_frames_in_the_reference
     sc, bound, truth = _scene_and_fitted_truth()
     lost = rereference(truth, 5)
     lost.angles[:2, 2] = np.nan
-    result = bundle._in_reference(lost, 0, sc.observations, sc.camera, sc.tree, bundle.BundleOptions())
+    result = bundle_windows._in_reference(lost, 0, sc.observations, sc.camera, sc.tree, bundle.BundleOptions())
     assert np.isfinite(result.angles).all()
     assert result.diagnostics["outlier_observations"] <= 2
     assert evaluate(result, sc.truth).angle_rmse_deg < 4.0 * bound.angle_rmse_deg
@@ -292,11 +293,11 @@ def test_a_fit_met_again_in_another_gauge_is_the_same_fit():
     differs, is not."""
     _, _, truth = _scene_and_fitted_truth()
     moved = rereference(truth, 5)
-    assert bundle._same_fit(truth, 100.0, moved, 100.0)
-    assert bundle._same_fit(truth, 100.0, replace(truth, angles=-truth.angles), 100.0)
+    assert bundle_windows._same_fit(truth, 100.0, moved, 100.0)
+    assert bundle_windows._same_fit(truth, 100.0, replace(truth, angles=-truth.angles), 100.0)
     turned = replace(moved, angles=moved.angles + np.where(np.arange(len(moved.frames)) == 3, 0.01, 0.0)[:, None])
-    assert not bundle._same_fit(truth, 100.0, turned, 100.0)
-    assert not bundle._same_fit(truth, 100.0, moved, 100.1)
+    assert not bundle_windows._same_fit(truth, 100.0, turned, 100.0)
+    assert not bundle_windows._same_fit(truth, 100.0, moved, 100.1)
 
 
 def test_window_fits_that_meet_over_the_sequence_are_kept_once():
@@ -306,7 +307,7 @@ def test_window_fits_that_meet_over_the_sequence_are_kept_once():
     window = np.ones(len(sc.observations.frames), bool)
     fits = [("first", window, {}, truth), ("again", window, {}, rereference(truth, 5)),
             ("other", window, {}, replace(truth, angles=truth.angles + 0.05))]
-    kept = bundle._distinct(fits, sc.observations, sc.camera, sc.tree)
+    kept = bundle_windows._distinct(fits, sc.observations, sc.camera, sc.tree)
     assert [name for name, *_ in kept] == ["first", "other"]
 
 
@@ -321,7 +322,7 @@ def test_window_fits_that_join_during_their_extension_are_extended_once():
                                "outlier_tracks": [], "depth_not_observable": []})
     copy = replace(fit, diagnostics=dict(fit.diagnostics))
     untested = {}
-    extended = bundle._extended_over([("fit", fit), ("copy", copy)], sc.observations, sc.camera, sc.tree, window,
+    extended = bundle_windows._extended_over([("fit", fit), ("copy", copy)], sc.observations, sc.camera, sc.tree, window,
                                      bundle.BundleOptions(), untested)
     assert [name for name, _ in extended] == ["fit"]
     result = extended[0][1]
@@ -329,7 +330,7 @@ def test_window_fits_that_join_during_their_extension_are_extended_once():
     assert result.diagnostics["iterations"] > 2
     # tested against free links only when taken
     assert "free_links_test" not in result.diagnostics and list(untested) == [id(result)]
-    assert 0.0 <= bundle._p_value(bundle._checked(result, untested[id(result)])) <= 1.0
+    assert 0.0 <= bundle_select._p_value(bundle_fit._checked(result, untested[id(result)])) <= 1.0
 
 
 def test_a_refit_is_solved_where_the_reference_frames_tracks_reach():
@@ -345,8 +346,8 @@ def test_a_refit_is_solved_where_the_reference_frames_tracks_reach():
     keep = ~((early & (obs.frame > 4)) | (late & (obs.frame < 3)))
     part = Observations(obs.frame[keep], obs.track[keep], obs.uv[keep], obs.track_ids, obs.track_links)
     refit = replace(truth, diagnostics={"refitted_links": [2]})
-    np.testing.assert_array_equal(bundle._reached_from_reference(refit, part), np.arange(8) <= 4)
-    np.testing.assert_array_equal(bundle._reached_from_reference(replace(truth, diagnostics={}), part), True)
+    np.testing.assert_array_equal(bundle_windows._reached_from_reference(refit, part), np.arange(8) <= 4)
+    np.testing.assert_array_equal(bundle_windows._reached_from_reference(replace(truth, diagnostics={}), part), True)
 
 
 def test_fits_from_windows_are_compared_at_the_median_of_their_own_noise():
@@ -354,6 +355,6 @@ def test_fits_from_windows_are_compared_at_the_median_of_their_own_noise():
     the median of the adjustments' noise, else of the per-link fits', else 1 px."""
     _, _, truth = _scene_and_fitted_truth()
     fits = [replace(truth, diagnostics={"noise_px": n, "per_link_noise_px": 0.097}) for n in (1.0, 1.2, 5.0)]
-    assert bundle._common_noise(fits) == 1.2
-    assert bundle._common_noise([replace(truth, diagnostics={"per_link_noise_px": n}) for n in (0.5, 0.7)]) == 0.6
-    assert bundle._common_noise([replace(truth, diagnostics={})]) == 1.0
+    assert bundle_select._common_noise(fits) == 1.2
+    assert bundle_select._common_noise([replace(truth, diagnostics={"per_link_noise_px": n}) for n in (0.5, 0.7)]) == 0.6
+    assert bundle_select._common_noise([replace(truth, diagnostics={})]) == 1.0

@@ -30,7 +30,7 @@ from ..camera import Camera
 from ..model import KinematicTree
 from ..observations import Observations
 from ..result import Result
-from .bundle import _state_from
+from .bundle_fit import _state_from
 from .bundle_model import Layout, State
 from .bundle_solver import Observed, Problem
 

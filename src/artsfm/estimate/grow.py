@@ -6,7 +6,7 @@ The solution is grown as incremental structure from motion grows one: every trac
 solved frames is triangulated robustly on its link's motion, or where it does not fit there on
 the motion of the link it fits (a wrongly labelled track the start left out, :func:`with_new_tracks`), the frames
 that then see enough reconstructed tracks enter the next adjustment from their nearest solved
-neighbour (:func:`.bundle._prepare`), and the whole is adjusted again, until neither grows.
+neighbour (:func:`.bundle_fit._prepare`), and the whole is adjusted again, until neither grows.
 """
 
 from __future__ import annotations
@@ -80,7 +80,7 @@ def points_on_links(result: Result, observations: Observations, camera: Camera, 
     them, and their linear triangulation is as often behind the camera as in front: the cost
     of such a track on the motion is that of a point in front (static-base seed 170: a base
     track put behind the camera charged the better fit 137 instead of about 36, and it lost;
-    :func:`.bundle._compared_costs`).
+    :func:`.bundle_select._compared_costs`).
     Not for growing a solution (:func:`with_new_tracks`): a wrongly labelled track started
     again on its label's link fits two of its observations there, enough to be added to it
     (outliers seed 194: 1.32 -> 4.82 times the bound, a joint left undetermined)."""

@@ -1,0 +1,255 @@
+"""Which of a sequence's adjusted fits is taken (:mod:`.bundle`, step 1): their costs over the
+same observations, each turning joint charged, the test against free links first; and when a
+fit is doubted."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from ..camera import Camera
+from ..model import KinematicTree
+from ..observations import Observations
+from ..result import Result
+from . import robust
+from .bundle_fit import _checked, _labels, _prepare, _robust_cost
+from .grow import points_on_links, with_points
+from .keyframes import interpolated
+from .model_check import FREE_LINKS_P
+from .sparse_links import turn_threshold
+
+
+def _costs_less(other: Result, result: Result, observations: Observations, camera: Camera,
+                tree: KinematicTree) -> bool:
+    """``other`` costs less than ``result`` (:func:`charged_costs`)."""
+    costs = charged_costs([result, other], observations, camera, tree)
+    return bool(costs[1] < costs[0])
+
+
+def charged_costs(results: list[Result], observations: Observations, camera: Camera, tree: KinematicTree) -> np.ndarray:
+    """(n,) the robust costs (px^2) of ``results`` over every track any of them keeps
+    (:func:`_compared_costs`), each turning joint charged its turn threshold at their common
+    noise (:func:`_turn_charges`), as the search compares its fits: of two fits of one
+    sequence, the one of lower charged cost is the one it would take."""
+    costs = _compared_costs(results, observations, camera, tree) if len(results) > 1 else [0.0]
+    return np.add(costs, _turn_charges(results, _common_noise(results)))
+
+
+def _compared_costs(results: list[Result], observations: Observations, camera: Camera,
+                    tree: KinematicTree) -> list[float]:
+    """The robust cost of each of ``results`` over the same observations: those of every track
+    any of them has a point for, in the frames every one solved, at one noise scale
+    (:func:`_common_noise`).
+
+    A fit is charged for the frames another solved and it did not: each observation there of a
+    track one of them keeps costs what one at the outlier threshold does (chain3-1px seed 106:
+    a fit without frame 15 cost 1049.5 over the frames both solved against 1057.4 and was
+    taken, RMSE 1.67 against 1.57 times the bound). It is charged for the tracks it left out
+    too, at their robust triangulation on its motion of the link the first fit that kept them
+    puts them on (as a link's tracks fit a motion it does not have). Compared on the tracks all of them keep, a fit that left out the
+    tracks of a link it holds rigid would cost as little as the base's tracks (tracks-mid seed
+    22: both joints held, robust cost 302.9 against 322.3, RMSE 1.75 times the bound for the
+    dearer one). The triangulation starts again in front of the camera where it lands behind
+    (:func:`.grow.points_on_links`: rays without parallax). An observation of a track that
+    cannot be triangulated there, or still behind the camera, costs what one at the outlier
+    threshold does: as the 1000 px residual of
+    :func:`.bundle_fit._robust_cost` it decided against the right fit where a few of its tracks had no
+    parallax (tracks-mid seed 23: 2494 against 775, RMSE 1.6 against 7.2 times the bound). Of
+    tracks-mid seeds 0-49, the 36 with several fits: 13 gross with the window's first fit, 11
+    compared on the tracks all keep, 10 with the 1000 px charge, 9 with one at 3 or at 5 sigmas
+    (the threshold's 3.7 in use was not traced alone).
+    """
+    solved = [set(int(f) for f in r.frames) for r in results]
+    frames = np.array(sorted(set.intersection(*solved)), dtype=np.int64)
+    link_of = {}
+    for r in results:
+        for t, link in zip(r.point_tracks, r.point_links):
+            link_of.setdefault(t, int(link))
+    index = {t: i for i, t in enumerate(observations.track_ids)}
+    kept = np.zeros(len(observations.track_ids), bool)
+    kept[[index[t] for t in link_of]] = True
+    rows = kept[observations.track] & np.isin(observations.frame, frames)
+    common = observations.subset(rows)
+    noise = _common_noise(results)
+    threshold_px = robust.CHI_2DOF_999 * noise
+    at_threshold = float(robust.cauchy(np.array([threshold_px**2]), noise)[0][0])
+    seen = np.bincount(common.track, minlength=len(observations.track_ids))
+    # a fit that dropped a frame some other fit solved pays for the observations it left
+    # unexplained there, as for those of a track it cannot triangulate
+    kept_frame = observations.frame[kept[observations.track] & np.isin(observations.frame, sorted(set.union(*solved)))]
+    costs = []
+    for result in results:
+        lost = int(np.sum(~np.isin(kept_frame, result.frames)))
+        # its frames in common only (exactly: none is new); where its reference is not among them,
+        # another frame is named one: the cost is of its poses as they are, whichever is held
+        result = interpolated(result, common.frames)
+        if result.reference_frame not in common.frames:
+            result = replace(result, reference_frame=int(common.frames[0]))
+        missing = np.array(sorted(index[t] for t in set(link_of) - set(result.point_tracks)), dtype=np.int64)
+        if len(missing):
+            links = np.array([link_of[observations.track_ids[k]] for k in missing], dtype=np.int64)
+            points, _ = points_on_links(result, common, camera, tree, missing, noise, again_in_front=True)
+            xyz = points[links, np.arange(len(missing))]
+            ok = np.isfinite(xyz).all(axis=1)
+            lost += int(seen[missing[~ok]].sum())
+            result = with_points(result, [observations.track_ids[k] for k in missing[ok]], links[ok], xyz[ok])
+        start = _prepare(result, common, camera, tree, _labels(result, common, tree), common_px=noise)
+        costs.append(_robust_cost(start, start.state, start.observed, threshold_px) + lost * at_threshold)
+    return costs
+
+
+def _common_noise(results: list[Result]) -> float:
+    """One noise scale (px) for fits over the same frames: the median of their adjustments'
+    (diagnostics["noise_px"]; where none has one, of their per-link fits'). Not the per-link
+    fits' of the windows they came from: on a window's few tracks those can be far too small
+    (tracks-mid seed 88: 0.097 px at 1 px of noise, every residual far out on the loss, and a
+    fit at 27 times the bound the cheapest)."""
+    return _median_noise(results, "noise_px") or _median_noise(results, "per_link_noise_px") or 1.0
+
+
+def _median_noise(results: list[Result], key: str) -> float | None:
+    """The median of the finite diagnostics[key] of ``results``, None where none has one."""
+    noises = [n for n in (r.diagnostics.get(key, np.nan) for r in results) if np.isfinite(n)]
+    return float(np.median(noises)) if noises else None
+
+
+def _accepted(attempts, fits: dict, over: tuple | None = None) -> tuple[str, Result]:
+    """(name, Result) of the adjusted start of lowest cost among those the test against free
+    links accepts, or where it accepts none, of the lowest cost with the fewest angles left
+    undetermined; the costs are the :func:`charged_costs` over ``over`` (observations, camera,
+    tree; None: the robust costs, each turning joint charged as there).
+
+    The test's verdict on the joints ranks first: the robust cost compares fits of the same
+    tracks, but also their decisions on the tracks, and a fit in the right basin that keeps a
+    wrongly labelled track its short adjustment did not move pays for it (outliers seed 10:
+    robust cost 5789 against 5216, the test's p-value 0.16 against 6e-10, RMSE 0.65 against
+    2.85 times the bound). A fit it cannot test (a link with too few tracks to fit alone) is
+    not taken for accepted (chain8 seed 51: a top-down fit that left a link too few tracks,
+    robust cost 5730 against 2525 and RMSE 15.4 against 2.0 times the bound, won as untested).
+
+    Every turning joint is charged its turn threshold (:func:`_turn_charges`): a fit that turns
+    a joint another holds rigid has 4 + one angle per frame more to fit the noise with, and must
+    beat it by as much as the start's fit of the joint must beat the link held rigid.
+
+    Each fit's own robust cost is over the tracks and observations it kept, at the starts'
+    common noise, so the fits are compared over the same observations (:func:`charged_costs`).
+    Among fits the test accepts, static-base seed 101's fit at 18.9 times the bound was the
+    cheaper by its own cost, 998.2 against 1001.0, and the dearer over the same observations,
+    1101.2 against 1098.9, against the fit at 0.63.
+    Where the test accepts none: outliers seed 50, a joint refit from a top-down fit with 9
+    tracks left out and 4 angles it could not determine, robust cost 5449 against 6474, charged
+    16822 against 12858 over every track either keeps (RMSE 21.2 against 1.19 times the bound).
+    There, fewer angles left undetermined in the frames all solve ranks first: a fit that
+    rejected every observation of a link in a frame pays only the outlier threshold for each in
+    the charged cost (outliers seed 143: charged 11708 with 2 angles undetermined against 12880
+    with none, RMSE 28.6 against 1.56)."""
+    adjusted = [k for k, (_, result, _) in enumerate(attempts) if result is not None]
+    charges = _turn_charges([attempts[k][1] for k in adjusted])
+    done = [k for _, k in sorted((attempts[k][2] + charge, k) for k, charge in zip(adjusted, charges))]
+    results = [attempts[k][1] for k in done]
+    # without observations to compare over, the robust costs' order (that of ``done``)
+    costs = charged_costs(results, *over) if over is not None and len(done) > 1 else np.arange(len(done))
+    ranked = sorted(range(len(done)), key=lambda i: costs[i])
+    for i in ranked:
+        if _passes(_checked(results[i], fits.get(id(results[i])))):
+            return attempts[done[i]][:2]
+    if over is not None and len(done) > 1:
+        ranked = sorted(ranked, key=lambda i: _undetermined_angles(results, i))
+    return attempts[done[ranked[0]]][:2]
+
+
+def _undetermined_angles(results: list[Result], i: int) -> int:
+    """How many joint angles ``results[i]`` leaves NaN in the frames every one of ``results`` solved."""
+    common = set.intersection(*(set(int(f) for f in r.frames) for r in results))
+    rows = np.isin(results[i].frames, sorted(common))
+    return int(np.sum(~np.isfinite(results[i].angles[rows, 1:])))
+
+
+def _turn_charges(results: list[Result], noise: float | None = None) -> list[float]:
+    """Each of ``results``' turning joints times the turn threshold (:func:`.sparse_links.turn_threshold`,
+    over the frames) at one noise for all, ``noise`` where given (that of the costs they are
+    added to), else the median of their per-link noises: a joint held
+    rigid fits the noise with 4 + one angle per frame fewer (sparse3 seed 2 with joint 2 never
+    turning: a fit turning it 10-19 deg cost 706.7, 28 below the one holding it, less than the
+    threshold's 50). One noise, as the costs are at one (the paper's start is compared at the
+    closed-form starts', not at its own two-view noise: charged at its own 0.64 px against
+    their 0.96, it won static-base seed 48 at 7.7 times the bound)."""
+    if noise is None:
+        noise = _median_noise(results, "per_link_noise_px") or 1.0
+    return [sum(reason is None for reason in r.joint_reason[1:]) * turn_threshold(max(len(r.frames) - 1, 0), noise)
+            for r in results]
+
+
+def _wrong_basin(result: Result) -> bool:
+    """The fit fails the test against free links (:mod:`.model_check`) at level FREE_LINKS_P."""
+    p_value = _p_value(result)
+    return p_value is not None and p_value < FREE_LINKS_P
+
+
+def _doubtful(result: Result, sparse: bool = False) -> bool:
+    """The test against free links accepts the fit, at a p-value below DOUBT_P, or where
+    ``sparse`` (a link of the sequence has too few tracks to be fitted alone) could not be made
+    on it, and the fit's own angle sigmas are at least DOUBT_SIGMA (RMS over its joints and
+    frames). Untested, nothing tells a wrong basin from the truth's but the costs: sparse3 (3
+    tracks on each non-base link) seeds 26, 72, 84, 165 went from 6.97, 10.2, 2.05, 11.9 times
+    the bound to 0.53, 0.47, 1.16, 1.05 with the top-down starts and 8 refits, seed 56 from
+    3.45 to 8.81 (a wrong basin 11.6 cheaper than the one taken before), at twice the CPU. Not
+    where the fit left a link of enough tracks too few (static-base seed 188, the base's depths
+    unobservable: the refits of the doubt, from other fits, missed the truth's basin that a
+    refit from the first search's reached, 0.60 -> 11.8 times the bound)."""
+    p_value = _p_value(result)
+    return bool((FREE_LINKS_P <= p_value < DOUBT_P if p_value is not None else sparse)
+                and _angle_sigma(result) >= DOUBT_SIGMA)
+
+
+def _angle_sigma(result: Result) -> float:
+    """RMS of the result's joint-angle sigmas (rad) over the turning joints and the frames where
+    they are estimated; 0 where it has none."""
+    if result.angles_std is None:
+        return 0.0
+    sigmas = result.angles_std[:, 1:]
+    sigmas = sigmas[np.isfinite(sigmas) & (sigmas > 0.0)]
+    return float(np.sqrt(np.mean(sigmas ** 2))) if sigmas.size else 0.0
+
+
+# Where the fit of lowest cost passes the test against free links at a p-value below this, the
+# top-down starts are adjusted too (as ``BundleOptions.top_down`` has them everywhere). A wrong
+# basin accepted by the test is often at a low p-value: of the trials over 2 times the bound at
+# 28e12a2-bea17a9, chain3-2px 5 of 7 below 0.1, chain3-4px 30 of 51, tracks-mid 8 of 11, and
+# the top-down starts mend some (chain3-2px seeds 10, 134, 161: 2.2, 3.13, 8.46 -> 0.50, 0.60,
+# 2.22 times the bound; chain3-4px 48, 68: 3.19, 3.62 -> 0.59, 1.00, 68 back at 3.62 since the
+# fits the test accepts are compared over the same observations). Fits at a higher p-value
+# are spared the cost. Below 0.1 are 14-23% of the fits of the clean 1 px scenarios, not 10%,
+# and 46% at 4 px; the truth-started maximum-likelihood fits too (15% of chain3-1px seeds 0-99
+# and of 6-link seeds 0-39), partly as the chi-square leaves out the noise estimate's own
+# variance: under F(dof, residual dof), which counts it, 12%. F's p-values in the decisions,
+# with this threshold, lost chain3-2px seed 161's mend (2.22 -> 8.47; benchmarks/RESULTS.md).
+DOUBT_P = 0.1
+
+
+# ... and where the fit's angles are this uncertain (rad; the RMS of its sigmas): where they
+# are known to a degree the doubt gained nothing measured (chain8 and tree6: 70 doubted fits of
+# 400, 67 of them at 0.67-1.48 deg; no answer moved, at twice the CPU), and every fit it mended
+# had 1.58 deg or more (chain3-2px 10, 94: 1.58, 1.79; static-base 37, 101: 1.78, 3.69).
+DOUBT_SIGMA = np.radians(1.5)
+
+
+def _passes(result: Result) -> bool:
+    """The test against free links was made on the fit and accepts it at level FREE_LINKS_P."""
+    p_value = _p_value(result)
+    return p_value is not None and p_value >= FREE_LINKS_P
+
+
+def _p_value(result: Result) -> float | None:
+    """The p-value of the result's free-links test, None where it could not be made."""
+    return result.diagnostics["free_links_test"]["p_value"]
+
+
+def _consistent(result: Result) -> bool:
+    """The adjustment found the basin of the solution: its inliers fit to about the noise the
+    per-link fits see (which knows nothing of the joints), with few outliers."""
+    d = result.diagnostics
+    n_obs = d["inlier_observations"] + d["outlier_observations"]
+    return (d["converged"] and d["noise_px"] < 2.0 * d["per_link_noise_px"] + 1e-6
+            and d["outlier_observations"] < 0.25 * n_obs)
