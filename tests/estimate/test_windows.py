@@ -8,6 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from artsfm.estimate import bundle, bundle_fit, bundle_select, bundle_windows
+from artsfm.estimate.basins import reflected
 from artsfm.estimate.bundle import reconstruct_ba
 from artsfm.estimate.crb import cramer_rao
 from artsfm.estimate.keyframes import interpolated
@@ -358,3 +359,24 @@ def test_fits_from_windows_are_compared_at_the_median_of_their_own_noise():
     assert bundle_select._common_noise(fits) == 1.2
     assert bundle_select._common_noise([replace(truth, diagnostics={"per_link_noise_px": n}) for n in (0.5, 0.7)]) == 0.6
     assert bundle_select._common_noise([replace(truth, diagnostics={})]) == 1.0
+
+
+def test_the_fit_from_the_windows_is_taken_back_from_its_depth_reversal():
+    # chain3-2px seed 0: the truth's fit reflected and adjusted ends in the depth-reversed basin
+    # (joint 2's axis 54 deg off, 293 px^2 dearer); its own reversal, adjusted twice and grown,
+    # is back in the truth's basin, and the truth's fit keeps itself
+    sc = simulate_scene(SceneConfig(n_links=3, noise_px=2.0), 0)
+    options = bundle.BundleOptions(windows=False)
+    fit, _ = bundle.adjust(sc.truth, sc.observations, sc.camera, sc.tree, options)
+    wrong, _ = bundle.adjust(reflected(fit), sc.observations, sc.camera, sc.tree, options)
+    assert max(j.axis_error_deg for j in evaluate(wrong, sc.truth).joints) > 30.0
+
+    name, back = bundle_windows._or_reversed("wrong", wrong, sc.observations, sc.camera, sc.tree, options)
+    assert name == "depth reversal of wrong"
+    assert max(j.axis_error_deg for j in evaluate(back, sc.truth).joints) < 5.0
+    assert back.diagnostics["free_links_test"]["p_value"] is not None
+    costs = bundle.charged_costs([wrong, back, fit], sc.observations, sc.camera, sc.tree)
+    assert costs[1] < costs[0] and costs[1] <= costs[2] + 1e-3
+
+    name, kept = bundle_windows._or_reversed("fit", fit, sc.observations, sc.camera, sc.tree, options)
+    assert name == "fit" and kept is fit

@@ -295,13 +295,23 @@ def reversed_starts(starts, name: str, answer: Result) -> list[Result]:
     returns: the starts (Result each); methods "depth reversal of <name>" and "closed-form,
     depth reversal of <name>"
     """
-    from .triangulate import triangulate_tracks
-
     rows = np.searchsorted(starts.frames, answer.frames)
     poses = answer.link_poses()[..., :3, :3]  # (F', L, 3, 3)
     ref = answer.frame_index(answer.reference_frame)
     rotation = np.full((len(starts.frames),) + poses.shape[1:], np.nan)
     rotation[rows] = DEPTH_FLIP @ poses @ np.swapaxes(poses[ref], -1, -2) @ DEPTH_FLIP
+    method = f"depth reversal of {name}"
+    return reflected_starts(starts, name, answer) + starts.from_rotations(rotation, method)
+
+
+def reflected_starts(starts, name: str, answer: Result) -> list[Result]:
+    """The first two starts of :func:`reversed_starts`: ``answer`` reflected (:func:`reflected`),
+    once with its points reflected (the tracks it has none of triangulated) and once with every
+    track triangulated again. starts: anything with the ``frames``, ``tree``, ``track_ids``,
+    ``track_link``, ``fit_rays`` and ``noise`` of :class:`.initialize.SequenceRays`."""
+    from .triangulate import triangulate_tracks
+
+    rows = np.searchsorted(starts.frames, answer.frames)
     mirror = reflected(answer)
     mirror_poses = np.full((len(starts.frames), len(starts.tree), 4, 4), np.nan)
     mirror_poses[rows] = mirror.link_poses()
@@ -309,9 +319,7 @@ def reversed_starts(starts, name: str, answer: Result) -> list[Result]:
     kept = xyz.copy()  # the reflection's own points where it has them
     index = {t: k for k, t in enumerate(starts.track_ids)}
     kept[[index[t] for t in mirror.point_tracks]] = mirror.points
-    method = f"depth reversal of {name}"
-    return ([_start_from(starts, mirror, rows, points, method) for points in (kept, xyz)]
-            + starts.from_rotations(rotation, method))
+    return [_start_from(starts, mirror, rows, points, f"depth reversal of {name}") for points in (kept, xyz)]
 
 
 def _start_from(starts, result: Result, rows: np.ndarray, xyz: np.ndarray, method: str) -> Result:

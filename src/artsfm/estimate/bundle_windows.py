@@ -11,10 +11,10 @@ from ..camera import Camera
 from ..model import KinematicTree
 from ..observations import Observations
 from ..result import Result, rereference
-from .basins import joint_refit_starts
+from .basins import align_signs, joint_refit_starts, reflected_starts
 from .bundle_fit import BundleOptions, _adjusted_or_none, _carry_left_out, _checked, _grow, _left_out
 from .bundle_search import _START_KEYS, _adjusted_starts, _best, _run, _screen, _starts_report, _usable_start
-from .bundle_select import _accepted, _common_noise, _compared_costs, _turn_charges
+from .bundle_select import _accepted, _common_noise, _compared_costs, _turn_charges, charged_costs
 from .grow import with_new_tracks
 from .initialize import SequenceRays
 from .keyframes import in_frames, interpolated
@@ -71,6 +71,7 @@ def _from_window(observations: Observations, camera: Camera, tree: KinematicTree
             break
     else:
         return None
+    name, result = _or_reversed(name, result, observations, camera, tree, inner)
     d = result.diagnostics
     if len(extensions) > 1:
         d["window_candidates"] = [{"initialization": n, "window": [int(f) for f in frames[w]], "robust_cost": c}
@@ -79,6 +80,39 @@ def _from_window(observations: Observations, camera: Camera, tree: KinematicTree
     d["initialization"] = name
     d["window"] = [int(f) for f in frames[window]]
     return result
+
+
+def _or_reversed(name: str, result: Result, observations: Observations, camera: Camera, tree: KinematicTree,
+                 options: BundleOptions) -> tuple[str, Result]:
+    """(name, Result): ``result``, the fit taken from the windows, or its depth reversal over every
+    frame (:func:`.basins.reflected_starts`, each adjusted, then adjusted again from there, and
+    grown) where that solves as many frames and costs less over every track (:func:`.bundle_select.charged_costs`).
+
+    The windows' own searches make no reversal (on 6-10 frames a reversed fit can fit better
+    and be wrong, benchmarks/HISTORY.md), but the fit extended from them can still be the
+    object's depth reversal of the truth's basin, its turns out of the image plane shrunk
+    (tracks-mid seed 42: both axes 72-75 deg off, 3.10 times the bound; reversed, 1.39, 21.5
+    px^2 cheaper). The first adjustment from a reflection leaves out observations on its way
+    into the basin (seed 42: 27 of five tracks); the second, from its solution, takes them back."""
+    rays = SequenceRays.of(observations, camera, tree, result.reference_frame, result.diagnostics["noise_px"])
+    best = (name, result)
+    for start in reflected_starts(rays, name, result):
+        fitted = _adjusted_or_none(start, observations, camera, tree, options, check=False) if start.ok else None
+        if fitted is not None:
+            fitted = _adjusted_or_none(fitted[0], observations, camera, tree, options, check=False)
+        if fitted is None:
+            continue
+        fits = {}
+        reversal = _grow(fitted[0], observations, camera, tree, options, fitted[2], test=False, fits=fits)
+        if len(reversal.frames) < len(result.frames):
+            continue
+        costs = charged_costs([best[1], reversal], observations, camera, tree)
+        if costs[1] < costs[0]:
+            _checked(reversal, fits[id(reversal)])
+            align_signs(reversal, result)
+            reversal.diagnostics["iterations"] += result.diagnostics["iterations"]
+            best = (start.diagnostics["method"], reversal)
+    return best
 
 
 def _most_frames(extensions: list[tuple]) -> list[tuple]:
