@@ -229,10 +229,12 @@ MIN_TRACK_FRAMES = 3
 
 def _or_without_short_tracks(result: Result, observations: Observations, camera: Camera, tree: KinematicTree,
                              reference_frame: int | None, options: BundleOptions) -> Result:
-    """``result``, the solution from windows (:func:`.bundle_windows._from_window`), or that of the same search
-    without the tracks seen in fewer than MIN_TRACK_FRAMES frames where it solves more frames,
-    or as many and costs less over every track (:func:`.bundle_select._compared_costs`, the turning joints
-    charged as :func:`.bundle_windows._from_window` charges them); its diagnostics["short_tracks"] then lists them.
+    """``result``, the solution from windows (:func:`.bundle_windows._from_window`), or that of
+    the same search without the tracks seen in fewer than MIN_TRACK_FRAMES frames where it
+    solves more frames, or as many and costs less over every track
+    (:func:`.bundle_select._compared_costs`, the turning joints charged as
+    :func:`.bundle_windows._from_window` charges them); its diagnostics["short_tracks"] then
+    lists them.
 
     A short track's depth hangs on the parallax of one pair of views: a window's adjustment
     can put its point at the camera, where its observations pin the motion (tracks-mid seed

@@ -171,9 +171,10 @@ def _starts_report(name: str | None, attempts) -> dict:
 
 
 def _run_reversals(mirror, attempts, fits, screened, observations, camera, tree, options) -> None:
-    """Adjust the depth reversals of the fit :func:`.bundle_select._accepted` takes (:func:`.basins.reversal_choices`)
-    into ``attempts``, each kept only where the free-links test accepts its fit or rejects it
-    less than the fit taken, with the signs of the fit it reverses."""
+    """Adjust the depth reversals of the fit :func:`.bundle_select._accepted` takes
+    (:func:`.basins.reversal_choices`) into ``attempts``, each kept only where the free-links
+    test accepts its fit or rejects it less than the fit taken, with the signs of the fit it
+    reverses."""
     taken_name, taken = _accepted(attempts, fits, (observations, camera, tree))
     for _, start in reversal_choices(mirror, taken_name, taken, screened):
         _run(*start, observations, replace(options, abandon_ratio=REVERSAL_ABANDON_RATIO), attempts,

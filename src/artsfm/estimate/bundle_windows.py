@@ -25,20 +25,21 @@ from .windows import extended, extension_step, widened
 def _from_window(observations: Observations, camera: Camera, tree: KinematicTree, reference_frame: int | None,
                  windows: list[np.ndarray], options: BundleOptions) -> Result | None:
     """The solution on one of the frames ``windows`` [(F,) bool, ...] (the starts of
-    :func:`.bundle.reconstruct_ba` adjusted on each), extended to every frame (:func:`_extended_over`);
-    None where no window has a solution or every extension breaks down.
+    :func:`.bundle.reconstruct_ba` adjusted on each), extended to every frame
+    (:func:`_extended_over`); None where no window has a solution or every extension breaks down.
 
     A window of 6-10 frames does not tell the basins apart that the whole sequence does: from
     each window up to WINDOW_CANDIDATES of its distinct fits are extended, the one
-    :func:`.bundle_select._accepted` takes first, and the one with the lowest robust cost over the same tracks
-    and frames (:func:`.bundle_select._compared_costs`, each turning joint charged as :func:`.bundle_select._accepted` charges
-    it) is taken. Not the free-links test first, as :func:`.bundle_select._accepted` ranks fits: it rejected the
-    right one where the tracks are short (tracks-mid seed 1: p 3e-7, robust cost 403.3 against
-    415.0 for a fit it accepts at p 0.27, RMSE 1.6 against 3.7 times the bound). An extended fit
-    that holds joints rigid competes with its refit turning them (:func:`_released`). A window
-    without the reference frame is solved with its frame nearest to it as the reference, and
-    the fit taken from it adjusted once more over every frame in the reference's gauge
-    (:func:`_in_reference`).
+    :func:`.bundle_select._accepted` takes first, and the one with the lowest robust cost over
+    the same tracks and frames (:func:`.bundle_select._compared_costs`, each turning joint
+    charged as :func:`.bundle_select._accepted` charges it) is taken. Not the free-links test
+    first, as :func:`.bundle_select._accepted` ranks fits: it rejected the right one where the
+    tracks are short (tracks-mid seed 1: p 3e-7, robust cost 403.3 against 415.0 for a fit it
+    accepts at p 0.27, RMSE 1.6 against 3.7 times the bound). An extended fit that holds joints
+    rigid competes with its refit turning them (:func:`_released`). A window without the
+    reference frame is solved with its frame nearest to it as the reference, and the fit taken
+    from it adjusted once more over every frame in the reference's gauge (:func:`_in_reference`).
+    The fit taken competes last with its depth reversal (:func:`_or_reversed`).
     """
     frames = observations.frames
     ref_frame = int(frames[0] if reference_frame is None else reference_frame)
@@ -84,9 +85,10 @@ def _from_window(observations: Observations, camera: Camera, tree: KinematicTree
 
 def _or_reversed(name: str, result: Result, observations: Observations, camera: Camera, tree: KinematicTree,
                  options: BundleOptions) -> tuple[str, Result]:
-    """(name, Result): ``result``, the fit taken from the windows, or its depth reversal over every
-    frame (:func:`.basins.reflected_starts`, each adjusted, then adjusted again from there, and
-    grown) where that solves as many frames and costs less over every track (:func:`.bundle_select.charged_costs`).
+    """(name, Result): ``result``, the fit taken from the windows, or its depth reversal over
+    every frame (:func:`.basins.reflected_starts`, each adjusted, then adjusted again from there,
+    and grown) where that solves as many frames and costs less over every track
+    (:func:`.bundle_select.charged_costs`).
 
     The windows' own searches make no reversal (on 6-10 frames a reversed fit can fit better
     and be wrong, benchmarks/HISTORY.md), but the fit extended from them can still be the
@@ -253,9 +255,10 @@ WINDOW_CANDIDATES = 3
 
 
 def _window_candidates(attempts, fits: dict, over: tuple | None = None) -> list[tuple[str, Result]]:
-    """[(name, Result), ...]: the fit :func:`.bundle_select._accepted` takes, then the other adjusted starts by
-    robust cost, each only where it is not the same fit as one before it, at most
-    WINDOW_CANDIDATES; over: (observations, camera, tree) of the window, as :func:`.bundle_select._accepted` takes it."""
+    """[(name, Result), ...]: the fit :func:`.bundle_select._accepted` takes, then the other
+    adjusted starts by robust cost, each only where it is not the same fit as one before it, at
+    most WINDOW_CANDIDATES; over: (observations, camera, tree) of the window, as
+    :func:`.bundle_select._accepted` takes it."""
     _, taken = _accepted(attempts, fits, over)
     done = [k for _, k in sorted((cost, k) for k, (_, result, cost) in enumerate(attempts) if result is not None)]
     first = next(k for k in done if attempts[k][1] is taken)
