@@ -93,7 +93,7 @@ def _or_reversed(name: str, result: Result, observations: Observations, camera: 
     The windows' own searches make no reversal (on 6-10 frames a reversed fit can fit better
     and be wrong, benchmarks/HISTORY.md), but the fit extended from them can still be the
     object's depth reversal of the truth's basin, its turns out of the image plane shrunk
-    (tracks-mid seed 42: both axes 72-75 deg off, 3.10 times the bound; reversed, 1.39, 21.5
+    (tracks-mid seed 42: both axes 72-75 deg off, 3.10 times the bound; reversed, 1.37, 21.4
     px^2 cheaper). The first adjustment from a reflection leaves out observations on its way
     into the basin (seed 42: 27 of five tracks); the second, from its solution, takes them back."""
     rays = SequenceRays.of(observations, camera, tree, result.reference_frame, result.diagnostics["noise_px"])
