@@ -44,9 +44,10 @@ keyframes first (:mod:`.keyframes`); their solution, carried to every frame, is 
 frames (steps 2-5 without scoring the tracks again), then grown (step 6). The starts' cost then
 no longer grows with the sequence; the adjustment over all frames does, linearly. A sequence of
 tracks short against it goes through all of this on a window about as long as a track first,
-and is extended from there a few frames at a time (:mod:`.windows`); that search is made again
-without the tracks seen in fewer than 3 frames, and the fit that costs less over every track
-is kept (:func:`_or_without_short_tracks`).
+and is extended from there a few frames at a time (:mod:`.windows`), the fit taken competing
+with its depth reversal over every frame (:func:`.bundle_windows._or_reversed`); that search
+is made again without the tracks seen in fewer than 3 frames, and the fit that costs less over
+every track is kept (:func:`_or_without_short_tracks`).
 
 The code: this module holds the entry points and the steps over a whole sequence (keyframes,
 windows, the searches again without outliers or short tracks); :mod:`.bundle_search` the
