@@ -226,7 +226,7 @@ def run_trial(job: tuple) -> dict:
 def _oracle(scene, result, bound) -> dict:
     """The maximum-likelihood fit in the truth's basin (adjusted from the true values: an oracle
     no method has) and its charged cost against ba's over the tracks either keeps
-    (``bundle_select.charged_costs``, as the search compares its fits). oracle_cost_below > 0: the
+    (``bundle.charged_costs``, as the search compares its fits). oracle_cost_below > 0: the
     truth's basin is cheaper (a search failure where that is by more than the noise and the fits
     differ, :func:`_oracle_summary`); <= 0: ba's answer is the better fit of the data (or the
     truth's own basin), and its error is the estimator's, not the search's."""

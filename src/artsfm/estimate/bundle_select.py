@@ -47,11 +47,12 @@ def _compared_costs(results: list[Result], observations: Observations, camera: C
     a fit without frame 15 cost 1049.5 over the frames both solved against 1057.4 and was
     taken, RMSE 1.67 against 1.57 times the bound). It is charged for the tracks it left out
     too, at their robust triangulation on its motion of the link the first fit that kept them
-    puts them on (as a link's tracks fit a motion it does not have). Compared on the tracks all of them keep, a fit that left out the
-    tracks of a link it holds rigid would cost as little as the base's tracks (tracks-mid seed
-    22: both joints held, robust cost 302.9 against 322.3, RMSE 1.75 times the bound for the
-    dearer one). The triangulation starts again in front of the camera where it lands behind
-    (:func:`.grow.points_on_links`: rays without parallax). An observation of a track that
+    puts them on (as a link's tracks fit a motion it does not have). Compared on the tracks all
+    of them keep, a fit that left out the tracks of a link it holds rigid would cost as little
+    as the base's tracks (tracks-mid seed 22: both joints held, robust cost 302.9 against
+    322.3, RMSE 1.75 times the bound for the dearer one). The triangulation starts again in
+    front of the camera where it lands behind (:func:`.grow.points_on_links`: rays without
+    parallax). An observation of a track that
     cannot be triangulated there, or still behind the camera, costs what one at the outlier
     threshold does: as the 1000 px residual of
     :func:`.bundle_fit._robust_cost` it decided against the right fit where a few of its tracks had no
