@@ -334,6 +334,31 @@ def test_window_fits_that_join_during_their_extension_are_extended_once():
     assert 0.0 <= bundle_select._p_value(bundle_fit._checked(result, untested[id(result)])) <= 1.0
 
 
+def test_the_steps_before_the_last_run_fewer_iterations(monkeypatch):
+    """Every adjustment of an extension's steps but the last (and the growth after them) runs at
+    most EXTENSION_STEP_ITERATIONS iterations, the last step's at most the options' own."""
+    sc = simulate_scene(SceneConfig(n_links=3, points_per_link=24, track_lifetime=0.5, noise_px=1.0, n_frames=14), 3)
+    window = start_window(sc.observations, 0)
+    frames = sc.observations.frames
+    fit = replace(interpolated(sc.truth, frames[window]),
+                  diagnostics={"noise_px": 1.0, "per_link_noise_px": 1.0, "iterations": 2,
+                               "outlier_tracks": [], "depth_not_observable": []})
+    calls = []  # (frames covered, max_iterations) of each adjustment
+    adjusted_from = bundle_fit._adjusted_from
+
+    def recording(init, observations, camera, tree, options, **how):
+        calls.append((len(observations.frames), options.max_iterations))
+        return adjusted_from(init, observations, camera, tree, options, **how)
+
+    monkeypatch.setattr(bundle_fit, "_adjusted_from", recording)
+    options = bundle.BundleOptions(max_iterations=60)
+    extended = bundle_windows._extended_over([("fit", fit)], sc.observations, sc.camera, sc.tree, window, options, {})
+    np.testing.assert_array_equal(extended[0][1].frames, frames)
+    assert min(n for n, _ in calls) < len(frames) == max(n for n, _ in calls)
+    assert all(most == (60 if n == len(frames) else bundle_windows.EXTENSION_STEP_ITERATIONS) for n, most in calls)
+    assert bundle_windows.EXTENSION_STEP_ITERATIONS < bundle.BundleOptions().max_iterations
+
+
 def test_a_refit_is_solved_where_the_reference_frames_tracks_reach():
     """link2's tracks seen in frame 0 are seen up to frame 4, its others from frame 3 on: a
     refit of link2's joint has its angles fitted in frames 0-4 only (the base's and link1's

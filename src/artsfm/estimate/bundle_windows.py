@@ -280,6 +280,14 @@ def _same_fit(a: Result, cost_a: float, b: Result, cost_b: float) -> bool:
     return bool(np.allclose(turns_a, turns_b, atol=1e-3))
 
 
+# Iterations of each run of an extension's steps before the last (against
+# BundleOptions.max_iterations). Points the frames covered so far hardly hold recede slowly, run
+# after run: tracks-mid seed 4, 57 of the 129 final runs of its extensions at 50 iterations,
+# one from depth 12 to 330 (the others about 1), where the angles moved 0.03 deg from its 20th
+# iteration to its 50th. The next step starts from where the run stopped.
+EXTENSION_STEP_ITERATIONS = 20
+
+
 def _extended_over(solutions: list[tuple[str, Result]], observations: Observations, camera: Camera,
                    tree: KinematicTree, window: np.ndarray, options: BundleOptions,
                    untested: dict) -> list[tuple[str, Result]]:
@@ -299,8 +307,10 @@ def _extended_over(solutions: list[tuple[str, Result]], observations: Observatio
         covered = widened(covered, step)
         part = in_frames(observations, frames[covered])
         # a joint that turns too little in the frames covered so far is held only where the
-        # sequence shows it (tracks-mid seed 2: joint 2 turns 12 deg in every window, 40 over all)
-        step_options = options if covered.all() else replace(options, hold_still=False)
+        # sequence shows it (tracks-mid seed 2: joint 2 turns 12 deg in every window, 40 over all);
+        # a step before the last is adjusted again by the next (EXTENSION_STEP_ITERATIONS)
+        step_options = options if covered.all() else replace(options, hold_still=False,
+                                                             max_iterations=EXTENSION_STEP_ITERATIONS)
         adjusted = []  # (name, Result, robust cost, iterations, fit)
         for name, result, iterations in live:
             # the tracks the new frames bring are triangulated on their poses before the
