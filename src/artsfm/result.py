@@ -101,6 +101,25 @@ class Result:
         return forward_kinematics(self.tree, self.cam_from_ref_base(), axes, pts, angles)
 
 
+def continuous_angles(angles, ref_row: int) -> np.ndarray:
+    """Each joint's ``angles`` (F, L) (rad, NaN where unknown) moved by whole turns so that no
+    two of its consecutive known angles differ by more than pi, the one at row ``ref_row``
+    unchanged: the same poses, as a joint turns through them (a start whose angles are each
+    frame's own in (-pi, pi] can leave a jump of a whole turn in the adjusted answer: tracks-mid
+    seed 11, from 48 deg to -306 and back to 56)."""
+    angles = np.asarray(angles, np.float64)
+    out = angles.copy()
+    for col in range(angles.shape[1]):
+        known = np.isfinite(angles[:, col])
+        if known.sum() < 2:
+            continue
+        turns = np.round((np.unwrap(angles[known, col]) - angles[known, col]) / (2.0 * np.pi))
+        if known[ref_row]:
+            turns -= turns[np.count_nonzero(known[:ref_row])]
+        out[known, col] = angles[known, col] + 2.0 * np.pi * turns
+    return out
+
+
 def rereference(result: Result, frame: int) -> Result:
     """The same structure and motion expressed with ``frame`` as the reference frame.
 

@@ -13,7 +13,7 @@ from scipy.stats import chi2
 from ..camera import Camera
 from ..model import KinematicTree
 from ..observations import Observations
-from ..result import SCALE_GAUGE, Result
+from ..result import SCALE_GAUGE, Result, continuous_angles
 from . import robust, track_labels
 from .bundle_model import Layout, State, depths, residuals
 from .bundle_solver import Observed, Problem, levenberg_marquardt
@@ -719,7 +719,7 @@ def _assemble(state, layout, solved, frames, ref, observations, track_link, reas
     angles_std[:, ~layout.free_joints] = np.nan
     angles_std[:, 0] = 0.0
     # A joint none of whose links below it is seen in a frame has no angle there.
-    angles = np.where(observable, state.angles, np.nan)
+    angles = continuous_angles(np.where(observable & solved[:, None], state.angles, np.nan), ref)
     angles_std = np.where(observable, angles_std, np.nan)
     return Result(
         tree=tree, reference_frame=int(frames[ref]), scale_gauge=SCALE_GAUGE,
