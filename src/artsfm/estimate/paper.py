@@ -29,7 +29,7 @@ from ..camera import Camera
 from ..geometry import se3, so3
 from ..model import KinematicTree, forward_kinematics
 from ..observations import Observations
-from ..result import SCALE_GAUGE, Result
+from ..result import SCALE_GAUGE, Result, continuous_angles
 from . import paper_equations as eqs
 from .solve import levenberg_marquardt
 from .init import LinkMotions, joint_from_two_motions, noise_px, per_link_motions, signed_angle
@@ -301,7 +301,7 @@ def _assemble(data: _Data, observations, camera, axes, points, motion, diagnosti
         tree=tree, reference_frame=int(data.frames[ref]), scale_gauge=SCALE_GAUGE,
         joint_axis=axes, joint_point=points, frames=data.frames[solved],
         base_rotation=cam_from_ref_link[solved, 0, :3, :3], base_translation=cam_from_ref_link[solved, 0, :3, 3],
-        angles=angles[solved],
+        angles=continuous_angles(np.where(solved[:, None], angles, np.nan), ref)[solved],
         point_tracks=tuple(t for t, k in zip(observations.track_ids, keep) if k),
         point_links=track_link[keep], points=xyz[keep], diagnostics=diagnostics,
     )
