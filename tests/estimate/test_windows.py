@@ -312,15 +312,22 @@ def test_window_fits_that_meet_over_the_sequence_are_kept_once():
     assert [name for name, *_ in kept] == ["first", "other"]
 
 
+def _truth_on_a_window():
+    """A tracks-mid scene of 14 frames, its first window (F,) bool and the truth on that window
+    as a window's fit (2 iterations)."""
+    sc = simulate_scene(SceneConfig(n_links=3, points_per_link=24, track_lifetime=0.5, noise_px=1.0, n_frames=14), 3)
+    window = start_window(sc.observations, 0)
+    fit = replace(interpolated(sc.truth, sc.observations.frames[window]),
+                  diagnostics={"noise_px": 1.0, "per_link_noise_px": 1.0, "iterations": 2,
+                               "outlier_tracks": [], "depth_not_observable": []})
+    return sc, window, fit
+
+
 def test_window_fits_that_join_during_their_extension_are_extended_once():
     """Two copies of one fit of a tracks-mid window: extended together, the second joins the
     first at the first step and is dropped; the one kept covers every frame."""
-    sc = simulate_scene(SceneConfig(n_links=3, points_per_link=24, track_lifetime=0.5, noise_px=1.0, n_frames=14), 3)
-    window = start_window(sc.observations, 0)
+    sc, window, fit = _truth_on_a_window()
     frames = sc.observations.frames
-    fit = replace(interpolated(sc.truth, frames[window]),
-                  diagnostics={"noise_px": 1.0, "per_link_noise_px": 1.0, "iterations": 2,
-                               "outlier_tracks": [], "depth_not_observable": []})
     copy = replace(fit, diagnostics=dict(fit.diagnostics))
     untested = {}
     extended = bundle_windows._extended_over([("fit", fit), ("copy", copy)], sc.observations, sc.camera, sc.tree, window,
@@ -337,12 +344,8 @@ def test_window_fits_that_join_during_their_extension_are_extended_once():
 def test_the_steps_before_the_last_run_fewer_iterations(monkeypatch):
     """Every adjustment of an extension's steps but the last (and the growth after them) runs at
     most EXTENSION_STEP_ITERATIONS iterations, the last step's at most the options' own."""
-    sc = simulate_scene(SceneConfig(n_links=3, points_per_link=24, track_lifetime=0.5, noise_px=1.0, n_frames=14), 3)
-    window = start_window(sc.observations, 0)
+    sc, window, fit = _truth_on_a_window()
     frames = sc.observations.frames
-    fit = replace(interpolated(sc.truth, frames[window]),
-                  diagnostics={"noise_px": 1.0, "per_link_noise_px": 1.0, "iterations": 2,
-                               "outlier_tracks": [], "depth_not_observable": []})
     calls = []  # (frames covered, max_iterations) of each adjustment
     adjusted_from = bundle_fit._adjusted_from
 
