@@ -362,6 +362,33 @@ def test_the_steps_before_the_last_run_fewer_iterations(monkeypatch):
     assert bundle_windows.EXTENSION_STEP_ITERATIONS < bundle.BundleOptions().max_iterations
 
 
+def test_tracks_whose_depth_the_window_did_not_hold_are_triangulated_again_as_it_widens(monkeypatch):
+    """A window's fit that left out one track as of unobservable depth and another as an outlier
+    (no points for either): the start of the first step's adjustment has a point for the first
+    (the new frames can hold its depth), none for the second."""
+    sc, window, fit = _truth_on_a_window()
+    seen = np.zeros((len(sc.observations.frames), len(sc.observations.track_ids)), bool)
+    seen[np.searchsorted(sc.observations.frames, sc.observations.frame), sc.observations.track] = True
+    # tracks with a point in the fit, seen in the window and in at least 2 frames beyond it
+    both = [k for k, t in enumerate(fit.point_tracks)
+            if seen[window, sc.observations.track_ids.index(t)].any()
+            and seen[~window, sc.observations.track_ids.index(t)].sum() >= 2]
+    far, outlier = fit.point_tracks[both[0]], fit.point_tracks[both[1]]
+    left = _without_track(_without_track(fit, both[1]), both[0])
+    left.diagnostics.update(depth_not_observable=[far], outlier_tracks=[outlier])
+    starts = []  # the tracks with a point in each adjustment's start
+    adjusted_from = bundle_fit._adjusted_from
+
+    def recording(init, observations, camera, tree, options, **how):
+        starts.append(set(init.point_tracks))
+        return adjusted_from(init, observations, camera, tree, options, **how)
+
+    monkeypatch.setattr(bundle_fit, "_adjusted_from", recording)
+    bundle_windows._extended_over([("fit", left)], sc.observations, sc.camera, sc.tree, window,
+                                  bundle.BundleOptions(), {})
+    assert far in starts[0] and outlier not in starts[0]
+
+
 def test_a_refit_is_solved_where_the_reference_frames_tracks_reach():
     """link2's tracks seen in frame 0 are seen up to frame 4, its others from frame 3 on: a
     refit of link2's joint has its angles fitted in frames 0-4 only (the base's and link1's

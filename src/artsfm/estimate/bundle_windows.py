@@ -12,7 +12,7 @@ from ..model import KinematicTree
 from ..observations import Observations
 from ..result import Result, rereference
 from .basins import align_signs, joint_refit_starts, reflected_starts
-from .bundle_fit import BundleOptions, _adjusted_or_none, _carry_left_out, _checked, _grow, _left_out
+from .bundle_fit import BundleOptions, _adjusted_or_none, _carry_left_out, _checked, _grow
 from .bundle_search import _START_KEYS, _adjusted_starts, _best, _run, _screen, _starts_report, _usable_start
 from .bundle_select import _accepted, _common_noise, _compared_costs, _turn_charges, charged_costs
 from .grow import with_new_tracks
@@ -314,9 +314,14 @@ def _extended_over(solutions: list[tuple[str, Result]], observations: Observatio
         adjusted = []  # (name, Result, robust cost, iterations, fit)
         for name, result, iterations in live:
             # the tracks the new frames bring are triangulated on their poses before the
-            # adjustment, not after it by :func:`.bundle_fit._grow` (an adjustment less per step)
+            # adjustment, not after it by :func:`.bundle_fit._grow` (an adjustment less per step),
+            # and so at once are those whose depth the frames covered so far did not hold (the
+            # last step left them out as receding): the new frames can hold it (tracks-mid seed
+            # 49: the truth's fit on frames 12-19, extended, ended with 3 tracks fewer and 19.9
+            # px^2 above the truth's basin, and in it with them; the trial 4.33 -> 2.72 deg of
+            # RMSE, the truth-started fit's 2.73)
             posed, _, _ = with_new_tracks(extended(result, part, camera), part, camera, tree,
-                                          result.diagnostics["noise_px"], _left_out(result.diagnostics))
+                                          result.diagnostics["noise_px"], set(result.diagnostics["outlier_tracks"]))
             fitted = _adjusted_or_none(posed, part, camera, tree, step_options, check=False)
             if fitted is not None and not any(_same_fit(fitted[0], fitted[1], r, c) for _, r, c, _, _ in adjusted):
                 adjusted.append((name, *fitted[:2], iterations, fitted[2]))
