@@ -1,5 +1,7 @@
 """The Result's angles: continuous over the frames, in whole turns of the angles given."""
 
+from dataclasses import replace
+
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -55,8 +57,6 @@ def test_the_adjusted_angles_are_continuous_over_the_frames():
     angles = sc.truth.angles.copy()
     angles[5:9, 1] -= 2.0 * np.pi
     angles[12:, 2] += 2.0 * np.pi
-    from dataclasses import replace
-
     result, _ = adjust(replace(sc.truth, angles=angles), sc.observations, sc.camera, sc.tree)
     assert np.max(np.abs(np.diff(result.angles[:, 1:], axis=0))) < 0.5
     np.testing.assert_allclose(result.angles, sc.truth.angles, atol=np.radians(3.0))
