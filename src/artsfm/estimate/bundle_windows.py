@@ -284,7 +284,9 @@ def _same_fit(a: Result, cost_a: float, b: Result, cost_b: float) -> bool:
 # BundleOptions.max_iterations). Points the frames covered so far hardly hold recede slowly, run
 # after run: tracks-mid seed 4, 57 of the 129 final runs of its extensions at 50 iterations,
 # one from depth 12 to 330 (the others about 1), where the angles moved 0.03 deg from its 20th
-# iteration to its 50th. The next step starts from where the run stopped.
+# iteration to its 50th. The next step starts from where the run stopped. It matters most for the
+# tracks each step triangulates again (below), which recede again over a long run and move the
+# rest with them: without the cap tracks-mid was at 1.82 times the bound, 1.28 with it.
 EXTENSION_STEP_ITERATIONS = 20
 
 
