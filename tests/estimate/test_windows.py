@@ -367,8 +367,7 @@ def test_tracks_whose_depth_the_window_did_not_hold_are_triangulated_again_as_it
     (no points for either): the start of the first step's adjustment has a point for the first
     (the new frames can hold its depth), none for the second."""
     sc, window, fit = _truth_on_a_window()
-    seen = np.zeros((len(sc.observations.frames), len(sc.observations.track_ids)), bool)
-    seen[np.searchsorted(sc.observations.frames, sc.observations.frame), sc.observations.track] = True
+    seen = np.isfinite(sc.observations.dense()[1][..., 0])  # (F, P)
     # tracks with a point in the fit, seen in the window and in at least 2 frames beyond it
     both = [k for k, t in enumerate(fit.point_tracks)
             if seen[window, sc.observations.track_ids.index(t)].any()

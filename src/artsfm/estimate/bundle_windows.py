@@ -319,7 +319,7 @@ def _extended_over(solutions: list[tuple[str, Result]], observations: Observatio
             # adjustment, not after it by :func:`.bundle_fit._grow` (an adjustment less per step),
             # and so at once are those whose depth the frames covered so far did not hold (the
             # last step left them out as receding): the new frames can hold it (tracks-mid seed
-            # 49: the truth's fit on frames 12-19, extended, ended with 3 tracks fewer and 19.9
+            # 49: the truth's fit on frames 12-19, extended, ended with 3 tracks fewer and 19.0
             # px^2 above the truth's basin, and in it with them; the trial 4.33 -> 2.72 deg of
             # RMSE, the truth-started fit's 2.73)
             posed, _, _ = with_new_tracks(extended(result, part, camera), part, camera, tree,
