@@ -321,3 +321,27 @@ def test_options_noise_prior_is_used_when_few_residuals_are_spare(clean):
     pose = track_pose(clean.truth, ids, uv, clean.camera, options=TrackPoseOptions(noise_px=0.7))
     assert pose.ok and pose.noise_px == 0.7
     assert all("not seen" in pose.angle_reasons[k] for k in (1, 2, 3))
+
+
+def test_a_start_by_pnp_takes_the_turn_of_the_model_or_of_the_previous_frame(clean):
+    """The angle search of a start by PnP is over [-pi, pi); the model's and a stream's angles
+    are continuous over their frames, beyond it where a joint turns through pi. With the
+    model's joint 1 a whole turn up (the same poses), each frame started by PnP comes back in
+    the model's turn; started by PnP after a previous frame (whose base pose is unknown here, so
+    it cannot be a start), in that frame's turn."""
+    truth = clean.truth
+    up = truth.angles.copy()
+    up[:, 1] += 2.0 * np.pi
+    model = replace(truth, angles=up)
+    poses = track_pose_sequence(model, clean.observations, clean.camera, warm_start=False)
+    assert all(p.ok and p.start == "pnp" for p in poses)
+    for p in poses:
+        np.testing.assert_allclose(p.angles[1:], up[truth.frame_index(p.frame), 1:], atol=1e-6)
+    ids, uv = frame_observations(clean.observations, 4)
+    previous = track_pose(truth, *frame_observations(clean.observations, 3), clean.camera, frame=3)
+    previous = replace(previous, base_rotation=np.full((3, 3), np.nan),
+                       angles=previous.angles + np.array([0.0, 0.0, -2.0 * np.pi, 0.0]))
+    pose = track_pose(truth, ids, uv, clean.camera, initial=previous)
+    assert pose.ok and pose.start == "pnp"
+    np.testing.assert_allclose(pose.angles[1:], truth.angles[truth.frame_index(4), 1:] + [0.0, -2.0 * np.pi, 0.0],
+                               atol=1e-6)

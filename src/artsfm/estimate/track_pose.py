@@ -176,6 +176,8 @@ class KnownStructure:
     noise_px: the result's noise estimate per coordinate, NaN if it has none
     axis_skew, axis_skew2 (L, 3, 3): [n]x and [n]x^2 of each axis (Rodrigues' formula)
     parent_of (L,): parent index (0 for the base); moves (L, L): [i, k] joint k moves link i
+    angle_centre (L,): the median of each joint's angles over the result's frames (0 where it has
+        none): the whole turn a start without a previous frame takes (:func:`_in_turn`)
     """
 
     tree: KinematicTree
@@ -192,6 +194,7 @@ class KnownStructure:
     axis_skew2: np.ndarray
     parent_of: np.ndarray
     moves: np.ndarray
+    angle_centre: np.ndarray
 
     @classmethod
     def from_result(cls, result: Result, source: str = "result") -> "KnownStructure":
@@ -230,10 +233,25 @@ class KnownStructure:
             axis_skew2=skew @ skew,
             parent_of=np.maximum(np.asarray(tree.parents), 0),
             moves=tree.moved_by(),
+            angle_centre=_angle_centre(np.asarray(result.angles, dtype=np.float64)),
         )
 
     def __len__(self) -> int:
         return len(self.tree)
+
+
+def _angle_centre(angles) -> np.ndarray:
+    """(L,) the median of each column of ``angles`` (F, L) over its finite rows, 0 where none."""
+    return np.array([np.median(column[np.isfinite(column)]) if np.isfinite(column).any() else 0.0
+                     for column in angles.T])
+
+
+def _in_turn(angles, reference) -> np.ndarray:
+    """(L,) ``angles`` (L,) moved by whole turns to within pi of ``reference`` (L,) (the same
+    poses): the starts' angle search is over [-pi, pi), and the model's and a stream's angles
+    are continuous over their frames, beyond it where a joint turns through pi (a cold start
+    would make the stream jump by a whole turn against them)."""
+    return angles + 2.0 * np.pi * np.round((reference - angles) / (2.0 * np.pi))
 
 
 @dataclass(frozen=True)
@@ -591,8 +609,10 @@ def _search_angles(structure, camera, data: _Frame, anchor: int, cam_from_ref_an
     return angles
 
 
-def _cold_start(structure, camera, data: _Frame, determined: _Determined, options) -> tuple[_Pose | None, str]:
-    """Start by PnP on the best-seen link and the angle search; (None, reason) if PnP finds nothing."""
+def _cold_start(structure, camera, data: _Frame, determined: _Determined, options,
+                reference) -> tuple[_Pose | None, str]:
+    """Start by PnP on the best-seen link and the angle search, each angle in the turn of
+    ``reference`` (L,) (:func:`_in_turn`); (None, reason) if PnP finds nothing."""
     counts = np.bincount(data.link[determined.placed[data.link]], minlength=len(structure))
     candidates = [i for i in np.argsort(-counts, kind="stable") if counts[i] >= MIN_PNP_TRACKS]
     if not candidates:
@@ -606,7 +626,7 @@ def _cold_start(structure, camera, data: _Frame, determined: _Determined, option
         angles = _search_angles(structure, camera, data, anchor, cam_from_ref_anchor, np.zeros(len(structure)),
                                 determined.free, determined, options)
         base = _poses_from_anchor(structure, anchor, cam_from_ref_anchor, angles)[0]
-        return _Pose(base[:3, :3].copy(), base[:3, 3].copy(), angles), ""
+        return _Pose(base[:3, :3].copy(), base[:3, 3].copy(), _in_turn(angles, reference)), ""
     names = ", ".join(f"'{structure.tree.names[i]}'" for i in candidates[:2])
     return None, f"PnP found no consistent pose of link {names} (RANSAC at {options.pnp_threshold_px:g} px)"
 
@@ -621,6 +641,7 @@ def _warm_start(structure, camera, data: _Frame, initial: PoseResult, determined
     base = initial.cam_from_ref_base()
     if (missing & determined.free).any():
         angles = _search_angles(structure, camera, data, 0, base, angles, missing & determined.free, determined, options)
+        angles = np.where(missing, _in_turn(angles, structure.angle_centre), angles)
     return _Pose(initial.base_rotation.copy(), initial.base_translation.copy(), angles)
 
 
@@ -764,7 +785,8 @@ def _track_pose(structure: KnownStructure, camera: Camera, track_ids, uv, initia
         if start is not None:
             out = _solve(structure, camera, data, unknown, start, "initial", options, prior)
         if out is None or not out.ok:
-            cold, reason = _cold_start(structure, camera, data, determined, options)
+            reference = _turn_reference(structure, initial)
+            cold, reason = _cold_start(structure, camera, data, determined, options, reference)
             if cold is None:
                 out = out if out is not None else _failed(structure, reason, track_ids=data.track_ids,
                                                           inlier=np.zeros(len(data), bool),
@@ -773,6 +795,14 @@ def _track_pose(structure: KnownStructure, camera: Camera, track_ids, uv, initia
                 cold_out = _solve(structure, camera, data, unknown, cold, "pnp", options, prior)
                 out = cold_out if out is None or cold_out.ok else out
     return _with(out, frame=frame, runtime_s=time.perf_counter() - started)
+
+
+def _turn_reference(structure: KnownStructure, initial: PoseResult | None) -> np.ndarray:
+    """(L,) the angles a cold start takes its whole turns from: the previous frame's where it
+    has them, else the model's (``structure.angle_centre``)."""
+    if initial is None or len(initial.angles) != len(structure):
+        return structure.angle_centre
+    return np.where(np.isfinite(initial.angles), initial.angles, structure.angle_centre)
 
 
 def _solve(structure, camera, data, unknown, pose, start, options, prior) -> PoseResult:
