@@ -632,7 +632,8 @@ def _cold_start(structure, camera, data: _Frame, determined: _Determined, option
 
 
 def _warm_start(structure, camera, data: _Frame, initial: PoseResult, determined: _Determined, options) -> _Pose | None:
-    """The previous estimate, with the joints it lacked searched from its base pose; None if unusable."""
+    """The previous estimate, with the joints it lacked searched from its base pose (in the
+    model's turn, :func:`_turn_reference`); None if unusable."""
     if not initial.ok or not initial.base_determined or len(initial.angles) != len(structure):
         return None
     angles = np.where(structure.rigid, 0.0, initial.angles)
@@ -641,7 +642,7 @@ def _warm_start(structure, camera, data: _Frame, initial: PoseResult, determined
     base = initial.cam_from_ref_base()
     if (missing & determined.free).any():
         angles = _search_angles(structure, camera, data, 0, base, angles, missing & determined.free, determined, options)
-        angles = np.where(missing, _in_turn(angles, structure.angle_centre), angles)
+        angles = _in_turn(angles, _turn_reference(structure, initial))
     return _Pose(initial.base_rotation.copy(), initial.base_translation.copy(), angles)
 
 
@@ -785,8 +786,8 @@ def _track_pose(structure: KnownStructure, camera: Camera, track_ids, uv, initia
         if start is not None:
             out = _solve(structure, camera, data, unknown, start, "initial", options, prior)
         if out is None or not out.ok:
-            reference = _turn_reference(structure, initial)
-            cold, reason = _cold_start(structure, camera, data, determined, options, reference)
+            cold, reason = _cold_start(structure, camera, data, determined, options,
+                                       _turn_reference(structure, initial))
             if cold is None:
                 out = out if out is not None else _failed(structure, reason, track_ids=data.track_ids,
                                                           inlier=np.zeros(len(data), bool),
@@ -798,8 +799,8 @@ def _track_pose(structure: KnownStructure, camera: Camera, track_ids, uv, initia
 
 
 def _turn_reference(structure: KnownStructure, initial: PoseResult | None) -> np.ndarray:
-    """(L,) the angles a cold start takes its whole turns from: the previous frame's where it
-    has them, else the model's (``structure.angle_centre``)."""
+    """(L,) the angles a start takes its whole turns from (:func:`_in_turn`): the previous
+    frame's where it has them, else the model's (``structure.angle_centre``)."""
     if initial is None or len(initial.angles) != len(structure):
         return structure.angle_centre
     return np.where(np.isfinite(initial.angles), initial.angles, structure.angle_centre)
