@@ -538,21 +538,27 @@ def test_a_fit_is_charged_for_the_frames_another_solved_and_it_dropped():
 
 
 def test_where_no_fit_passes_the_free_links_test_every_link_is_refitted_through_its_joint(monkeypatch):
-    """Missing40 seed 90: no start of the links' own motions or top-down gives a fit the test
-    against free links accepts (the best 20.8 times the bound); link2 refitted through its joint
-    from a fit's own base and link1 poses reaches the truth's basin (0.8)."""
+    """Missing40 seed 127: no start of the links' own motions or top-down gives a fit the test
+    against free links accepts (the one taken without refits p 1.6e-6, 2.99 times the bound);
+    link2 refitted through its joint from a fit's own base and link1 poses reaches the truth's
+    basin (0.72). The same with OpenBLAS's Haswell, Sandybridge and Nehalem kernels, whose
+    rounding differs (seed 90, the example before, took other paths with two of them)."""
     from artsfm.estimate import basins
     from artsfm.estimate.crb import cramer_rao
 
-    sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, missing_fraction=0.4), 90)
+    sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, missing_fraction=0.4), 127)
+    bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, 1.0).angle_rmse_deg
     refitted = []
     choices = basins.refit_choices
     monkeypatch.setattr(bundle_search, "refit_choices", lambda *a: refitted.append(a[-1]) or choices(*a))
     result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
-    bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, 1.0)
     assert refitted[0] == [1, 2]  # both joints, though neither link is sparse
     assert result.diagnostics["initialization"].startswith("joint refit of link2")
-    assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound.angle_rmse_deg
+    assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound
+    monkeypatch.setattr(bundle_search, "refit_choices", lambda *a: [])
+    without = reconstruct_ba(sc.observations, sc.camera, sc.tree)
+    assert without.diagnostics["free_links_test"]["p_value"] < FREE_LINKS_P
+    assert evaluate(without, sc.truth).angle_rmse_deg > 2.0 * bound
 
 
 def test_where_the_test_cannot_be_made_on_the_fit_taken_every_link_is_refitted(monkeypatch):
@@ -574,19 +580,29 @@ def test_where_the_test_cannot_be_made_on_the_fit_taken_every_link_is_refitted(m
     assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound.angle_rmse_deg
 
 
-def test_a_depth_reversal_the_test_rejects_less_than_the_fit_taken_competes_by_cost():
-    """Missing40 seed 88: no fit passes the test against free links; the depth reversal of the
-    fit taken fails it too (p 9e-4) but by less than that fit (7e-11), and is the truth's basin.
-    With 2 refits adjusted in full: with doubted_starts' 8 a third refit, in a basin beside the
-    truth's (1.43 times the bound, the truth's 28 cheaper), passes the test and is taken."""
+def test_a_depth_reversal_competes_by_cost_where_the_test_passes_it_cannot_be_made_or_rejects_it_less():
+    competes = bundle_search._reversal_competes
+    assert competes(0.2, 1e-9) and competes(FREE_LINKS_P, None)  # passes
+    assert competes(None, 0.5) and competes(None, None)  # the test cannot be made on it
+    assert competes(9e-4, 7e-11)  # rejected, by less than the fit taken (missing40 seed 88)
+    assert not competes(7e-11, 9e-4) and not competes(1e-5, 1e-5)  # rejected by as much or more
+    assert not competes(9e-4, None)  # rejected, against a fit the test cannot be made on
+
+
+def test_where_no_fit_passes_the_free_links_test_the_answer_is_the_truths_basin():
+    """Missing40 seed 88: no fit passes the test against free links, and the truth's basin
+    fails it too. Its answer, 0.78 times the bound, is reached by three paths under three
+    roundings (OpenBLAS's Haswell kernel: a refit of link1; Sandybridge: a top-down start's
+    link1 fit; Nehalem: a refit of link2; on the machine before them the depth reversal of the
+    fit taken, at p 9e-4 against 7e-11, :func:`.bundle_search._reversal_competes`). With
+    doubted_starts' 8 a third refit, in a basin beside the truth's (1.43 times the bound, the
+    truth's 28 cheaper), passed the test and was taken: 2 here."""
     from artsfm.estimate.crb import cramer_rao
 
     sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, missing_fraction=0.4), 88)
     result = reconstruct_ba(sc.observations, sc.camera, sc.tree, options=BundleOptions(doubted_starts=2))
     bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, 1.0)
-    # on a machine whose rounding differs (AMD EPYC) a refit of link1 reaches the truth's basin
-    # first (0.78 times the bound): the answer, not its path, is the same on both
-    assert result.diagnostics["initialization"].startswith(("depth reversal of", "joint refit of link1"))
+    assert result.diagnostics["free_links_test"]["p_value"] < FREE_LINKS_P
     assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound.angle_rmse_deg
 
 

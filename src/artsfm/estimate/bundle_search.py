@@ -183,22 +183,27 @@ def _run_reversals(mirror, attempts, fits, screened, observations, camera, tree,
         if reversal is None:
             continue
         p_value = _p_value(_checked(reversal, fits[id(reversal)]))
-        taken_p = _p_value(taken)
-        if p_value is not None and p_value < FREE_LINKS_P and not (taken_p is not None and taken_p < p_value):
-            # a fit the test rejects does not replace the one taken: a cheaper fit in a wrong
-            # basin would otherwise win where no fit passes (outliers seed 69: p 3e-20, cost
-            # 3844 against 4836 for a fit the test cannot be made on, RMSE 17 against 1.0).
-            # One the test cannot be made on competes by its cost, as every fit of links too
-            # sparsely tracked to fit alone does (sparse3 seeds 67, 70, 88: 1.0, 0.6, 0.6
-            # times the bound so, 8.2, 7.2, 6.1 with such reversals left out). Where the test
-            # rejects the fit taken by more, the reversal competes by its cost: at 40% missing
-            # the truth's basin itself can fail the test (missing40 seed 88: the reversal at p
-            # 9e-4 against 7e-11 for the fit taken, 0.80 times the bound against 8.55)
+        if not _reversal_competes(p_value, _p_value(taken)):
             attempts[-1] = (name, None, f"its fit fails the test against free links (p-value {p_value})")
         else:
             # the reflection negates the angles (about the reflected axes): where its adjustment
             # comes back to the minimum it was reflected from, the answer keeps its signs
             align_signs(reversal, taken)
+
+
+def _reversal_competes(p_value: float | None, taken_p: float | None) -> bool:
+    """Whether a depth reversal whose fit the test against free links gives ``p_value``
+    competes by its cost with the fit taken (``taken_p``; None: the test cannot be made).
+
+    A fit the test rejects does not replace the one taken: a cheaper fit in a wrong basin
+    would otherwise win where no fit passes (outliers seed 69: p 3e-20, cost 3844 against 4836
+    for a fit the test cannot be made on, RMSE 17 against 1.0). One the test cannot be made on
+    competes, as every fit of links too sparsely tracked to fit alone does (sparse3 seeds 67,
+    70, 88: 1.0, 0.6, 0.6 times the bound so, 8.2, 7.2, 6.1 with such reversals left out). So
+    does one the test rejects by less than the fit taken: at 40% missing the truth's basin
+    itself can fail the test (missing40 seed 88: the reversal at p 9e-4 against 7e-11 for the
+    fit taken, 0.80 times the bound against 8.55)."""
+    return p_value is None or p_value >= FREE_LINKS_P or (taken_p is not None and taken_p < p_value)
 
 
 # A depth reversal is left after its first robust run where its cost is above this many times
