@@ -106,3 +106,25 @@ def test_held_where_turning_names_the_joints_one_fit_holds_and_the_other_turns()
     assert bundle_search._held_where_turning(held, scene.truth, scene.tree) == ["link1"]
     assert bundle_search._held_where_turning(scene.truth, held, scene.tree) == []
     assert bundle_search._held_where_turning(held, held, scene.tree) == []
+
+
+def test_points_at_a_depth_without_a_finite_inverse_fail_the_start_without_overflow(monkeypatch):
+    """A median depth of the order of the smallest float (denormal) is no scale: the start
+    fails with its reason, no overflow into not-a-number poses."""
+    import warnings
+
+    from artsfm.estimate import initialize
+
+    scene = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, n_frames=8), 0)
+    triangulate = initialize.triangulate_tracks
+
+    def at_the_camera(*args):
+        xyz, rest = triangulate(*args)
+        return xyz * 1e-320, rest
+
+    monkeypatch.setattr(initialize, "triangulate_tracks", at_the_camera)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        results = initialize.initializations(scene.observations, scene.camera, scene.tree)
+    reasons = [r.message for r in results if not r.ok]
+    assert "the linear translations put the points at or behind the camera" in reasons

@@ -460,9 +460,13 @@ def _closed_form(name, motions, tree, frames, ref, rays, track_link, track_ids, 
         trans, points = -trans, -points
         poses = link_poses()
         xyz, ok = triangulated(poses, known)
-    if not ok.any() or not np.median(xyz[ok, 2]) > 0:
+    depth = np.median(xyz[ok, 2]) if ok.any() else 0.0
+    with np.errstate(over="ignore", divide="ignore"):
+        scale = 1.0 / depth
+    # a median depth of the order of the smallest float has no finite inverse (seen once, in
+    # a tracks-mid trial: an overflow, then not-a-number poses)
+    if not (depth > 0 and np.isfinite(scale)):
         return [Result.failure(tree, ref_frame, "the linear translations put the points at or behind the camera")]
-    scale = 1.0 / np.median(xyz[ok, 2])
     trans, points = trans * scale, points * scale
     poses = link_poses()
     # links without a motion of their own, parents first, through their joints
