@@ -594,9 +594,9 @@ def test_where_no_fit_passes_the_free_links_test_the_answer_is_the_truths_basin(
     fails it too. Its answer, 0.78 times the bound, is reached by three paths under three
     roundings (OpenBLAS's Haswell kernel: a refit of link1; Sandybridge: a top-down start's
     link1 fit; Nehalem: a refit of link2; on the machine before them the depth reversal of the
-    fit taken, at p 9e-4 against 7e-11, :func:`.bundle_search._reversal_competes`). With
-    doubted_starts' 8 a third refit, in a basin beside the truth's (1.43 times the bound, the
-    truth's 28 cheaper), passed the test and was taken: 2 here."""
+    fit taken, at p 9e-4 against 7e-11, :func:`.bundle_search._reversal_competes`). Two refits
+    adjusted in full: with the default 8 a third refit, in a basin beside the truth's (1.43
+    times the bound, the truth's 28 cheaper), passed the test and was taken."""
     from artsfm.estimate.crb import cramer_rao
 
     sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, missing_fraction=0.4), 88)

@@ -464,7 +464,7 @@ def _closed_form(name, motions, tree, frames, ref, rays, track_link, track_ids, 
     with np.errstate(over="ignore", divide="ignore"):
         scale = 1.0 / depth
     # a median depth of the order of the smallest float has no finite inverse (seen once, in
-    # a tracks-mid trial: an overflow, then not-a-number poses)
+    # a tracks-mid trial with an experimental patch: an overflow, then not-a-number poses)
     if not (depth > 0 and np.isfinite(scale)):
         return [Result.failure(tree, ref_frame, "the linear translations put the points at or behind the camera")]
     trans, points = trans * scale, points * scale
