@@ -377,6 +377,14 @@ def summarize(rows: list[dict], scenarios) -> dict:
     return out
 
 
+def search_failure(row: dict) -> bool:
+    """Whether the trial ``row`` (with its oracle, :func:`_oracle`) is a search failure: the
+    truth's basin cheaper than ba's fit by more than the noise variance, and another basin (the
+    two RMSEs differ by more than half the bound); False where it has no oracle."""
+    below, oracle = row.get("oracle_cost_below", np.nan), row.get("oracle_rmse_deg", np.nan)
+    return bool(below > (row.get("noise_px") or 1.0) ** 2 and abs(row["angle_rmse_deg"] - oracle) > 0.5 * row["crb_deg"])
+
+
 def _oracle_summary(rows: list[dict]) -> dict:
     """The oracle's numbers over the trials that have them (:func:`_oracle`): its RMSE / CRB
     (RMS over trials), the search failures (the truth's basin cheaper than ba's fit by more
@@ -389,8 +397,7 @@ def _oracle_summary(rows: list[dict]) -> dict:
         return {"oracle_trials": 0, "oracle_ratio_rms": np.nan, "search_failures": 0, "mended_ratio_rms": np.nan}
     crb = np.array([r["crb_deg"] for r in have])
     oracle = np.array([r["oracle_rmse_deg"] for r in have])
-    missed = np.array([r["oracle_cost_below"] > (r.get("noise_px") or 1.0) ** 2
-                       and abs(r["angle_rmse_deg"] - r["oracle_rmse_deg"]) > 0.5 * r["crb_deg"] for r in have])
+    missed = np.array([search_failure(r) for r in have])
     mended = np.where(missed, oracle, [r["angle_rmse_deg"] for r in have])
     return {"oracle_trials": len(have), "oracle_ratio_rms": _rms(oracle) / _rms(crb),
             "search_failures": int(missed.sum()), "mended_ratio_rms": _rms(mended) / _rms(crb)}

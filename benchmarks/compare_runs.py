@@ -6,7 +6,7 @@ Usage:
 
 For each scenario both sets ran (ba rows, matched by seed): the RMS ratio to the bound of each,
 the change with its 68% interval by resampling the seeds (paired bootstrap: the same trials in
-both), search failures (as :func:`bundle_benchmark._oracle_summary` counts them), CPU medians and
+both), search failures (:func:`bundle_benchmark.search_failure`), CPU medians and
 the trials that moved by more than 0.05 of their bound. Runs of one set are joined (a later file's
 trial of a seed replaces an earlier one's). Compare runs made on one machine: on short tracks
 another machine's rounding moves trials by as much as a change does (RESULTS.md, 2026-12-17).
@@ -22,7 +22,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bundle_benchmark import _load_run  # noqa: E402
+from bundle_benchmark import _load_run, search_failure  # noqa: E402
 
 
 def _rows(paths: list[Path]) -> dict:
@@ -33,13 +33,6 @@ def _rows(paths: list[Path]) -> dict:
             if row["kind"] == "mc" and row["method"] == "ba":
                 out[row["scenario"], row["seed"]] = row
     return out
-
-
-def _missed(row: dict) -> bool:
-    """A search failure: the truth's basin cheaper by more than the noise, and a different fit."""
-    below, oracle = row.get("oracle_cost_below", np.nan), row.get("oracle_rmse_deg", np.nan)
-    return bool(np.isfinite(below) and below > (row.get("noise_px") or 1.0) ** 2
-                and abs(row["angle_rmse_deg"] - oracle) > 0.5 * row["crb_deg"])
 
 
 def _ratio(rmse, crb, axis=-1):
@@ -64,8 +57,8 @@ def compare(base: dict, new: dict, scenario: str, resamples: int = 4000) -> list
              f"  RMS ratio {_ratio(rmse_a, crb):.3f} -> {_ratio(rmse_b, crb):.3f}, change "
              f"{_ratio(rmse_b, crb) - _ratio(rmse_a, crb):+.3f} (68%: {lo:+.3f} to {hi:+.3f}); "
              f"P(change < 0) = {np.mean(change < 0):.2f}",
-             f"  search failures {sum(map(_missed, a))} -> {sum(map(_missed, b))}: "
-             f"{[r['seed'] for r in a if _missed(r)]} -> {[r['seed'] for r in b if _missed(r)]}",
+             f"  search failures {sum(map(search_failure, a))} -> {sum(map(search_failure, b))}: "
+             f"{[r['seed'] for r in a if search_failure(r)]} -> {[r['seed'] for r in b if search_failure(r)]}",
              f"  CPU median {np.median([r['cpu_s'] for r in a]):.1f} -> {np.median([r['cpu_s'] for r in b]):.1f} s, "
              f"total {np.sum([r['cpu_s'] for r in a]):.0f} -> {np.sum([r['cpu_s'] for r in b]):.0f} s",
              f"  moved by more than 0.05 of the bound: {len(moved)}"]
