@@ -187,6 +187,9 @@ def run_trial(job: tuple) -> dict:
     row["per_link_noise_px"] = result.diagnostics.get("per_link_noise_px")
     row["free_links_p"] = (result.diagnostics.get("free_links_test") or {}).get("p_value")
     row["initialization"] = result.diagnostics.get("initialization")
+    competing = result.diagnostics.get("competing_fits")
+    row["competing_fits"] = None if competing is None else len(competing)
+    row["competing_chi2"] = competing[0]["chi2_above"] if competing else None
     if kind == "speed" and result.ok:
         _time_start(row, scene, result)
     if not result.ok:

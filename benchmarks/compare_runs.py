@@ -63,6 +63,28 @@ def compare(base: dict, new: dict, scenario: str, resamples: int = 4000) -> list
              f"total {np.sum([r['cpu_s'] for r in a]):.0f} -> {np.sum([r['cpu_s'] for r in b]):.0f} s",
              f"  moved by more than 0.05 of the bound: {len(moved)}"]
     lines += [f"    seed {s}: {x:.2f} -> {y:.2f}" for s, x, y in moved]
+    return lines + competing_lines(b)
+
+
+def competing_lines(rows: list[dict]) -> list[str]:
+    """Lines on the trials ``rows`` whose answer lists competing fits (diagnostics.competing_fits):
+    how many among the search failures and among the others, with the RMS ratio to the bound of
+    those listing and those not; [] where no row holds it (runs made before it was recorded)."""
+    have = [r for r in rows if r.get("competing_fits") is not None]
+    if not have:
+        return []
+
+    def ratio(group):
+        if not group:
+            return np.nan
+        return _ratio(np.array([r["angle_rmse_deg"] for r in group]), np.array([r["crb_deg"] for r in group]))
+
+    lines = ["  answers listing competing fits (diagnostics.competing_fits):"]
+    for label, group in (("search failures", [r for r in have if search_failure(r)]),
+                         ("the other trials", [r for r in have if not search_failure(r)])):
+        listing = [r for r in group if r["competing_fits"]]
+        lines.append(f"    {label}: {len(listing)} of {len(group)} (RMS ratio {ratio(listing):.2f} listing, "
+                     f"{ratio([r for r in group if not r['competing_fits']]):.2f} not); seeds {[r['seed'] for r in listing]}")
     return lines
 
 

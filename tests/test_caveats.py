@@ -39,6 +39,21 @@ def test_many_outliers_and_moved_tracks_are_reported():
     assert caveats(_result(outlier_observations=int(0.5 * MANY_OUTLIERS * 900))) == []
 
 
+def test_a_competing_fit_is_reported_with_its_cost_and_angles():
+    competing = [{"initialization": "closed-form", "cost_above_px2": 2.4, "chi2_above": 2.4,
+                  "angle_rms_difference_deg": {"l1": 16.9, "l2": 11.5}},
+                 {"initialization": "two-view", "cost_above_px2": 7.0, "chi2_above": 7.0,
+                  "angle_rms_difference_deg": {"l1": 3.0, "l2": 0.2}}]
+    lines = caveats(_result(competing_fits=competing, converged=False, iterations=250))
+    assert len(lines) == 2
+    assert lines[0].startswith("another fit the search found explains the tracks almost as well")
+    assert "+2.4 noise variances" in lines[0] and "l1 17 deg, l2 12 deg" in lines[0]
+    assert "(2 such fits in diagnostics.competing_fits)" in lines[0]
+    assert "iteration limit" in lines[1]
+    assert "such fits" not in caveats(_result(competing_fits=competing[:1]))[0]
+    assert caveats(_result(competing_fits=[])) == []
+
+
 def test_a_failed_result_has_no_caveats_only_its_message():
     failed = replace(_result(), status="failed", message="no initialization")
     assert caveats(failed) == []

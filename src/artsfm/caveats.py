@@ -27,6 +27,15 @@ def caveats(result: Result) -> list[str]:
         out.append(f"the joints do not fit the tracks as well as free links do (free-links test p = "
                    f"{test['p_value']:.2g}, {test['dof']} degrees of freedom): the fit may be in a wrong "
                    "minimum, or the model (tree, revolute joints) or the track labels may not fit the object")
+    competing = d.get("competing_fits") or []
+    if competing:
+        fit = competing[0]
+        joints = ", ".join(f"{name} {deg:.0f} deg" for name, deg in fit["angle_rms_difference_deg"].items())
+        more = f" ({len(competing)} such fits in diagnostics.competing_fits)" if len(competing) > 1 else ""
+        out.append(f"another fit the search found explains the tracks almost as well (its cost "
+                   f"{fit['chi2_above']:+.1f} noise variances from this one's) with other joint angles (RMS "
+                   f"differences: {joints}){more}: the tracks hardly decide between them, and the standard "
+                   "deviations describe this fit's basin only")
     if d.get("converged") is False:
         out.append(f"the adjustment stopped at its iteration limit before its minimum ({d.get('iterations')} "
                    "iterations in all); the estimates and their standard deviations are approximate")

@@ -84,6 +84,7 @@ def test_noise_free_scenes_are_recovered_exactly(scene):
     assert max(j.axis_error_deg for j in ev.joints) < 1e-5
     assert result.diagnostics["outlier_observations"] == 0
     assert result.diagnostics["reprojection_rmse_px"] < 1e-6
+    assert result.diagnostics["competing_fits"] == []  # noise free: any other fit costs many noise variances more
 
 
 @pytest.mark.parametrize("seed", range(3))

@@ -69,7 +69,7 @@ from ..observations import Observations
 from ..result import Result
 from .bundle_fit import BundleOptions, adjust, _adjusted_from, _adjusted_or_none, _carry_left_out, _grow
 from .bundle_search import _START_KEYS, _adjusted_starts, _best, _no_start, _starts_report
-from .bundle_select import _accepted, _costs_less, charged_costs
+from .bundle_select import _accepted, _costs_less, charged_costs, competing_among
 from .bundle_windows import _from_window
 from .keyframes import in_frames, interpolated, select_keyframes
 from .windows import start_windows
@@ -108,6 +108,8 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
     name, result = _accepted(attempts, fits, (observations, camera, tree))
     result = _grow(result, observations, camera, tree, options)
     result.diagnostics.update(_starts_report(name, attempts))
+    result.diagnostics["competing_fits"] = competing_among(result, [(n, r) for n, r, _ in attempts if r is not None],
+                                                           observations, camera, tree)
     result = _or_without_outliers(result, observations, camera, tree, reference_frame, options)
     result.diagnostics["runtime_s"] = time.perf_counter() - clock
     return result

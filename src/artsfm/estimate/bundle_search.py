@@ -214,7 +214,7 @@ REVERSAL_ABANDON_RATIO = 1.0
 
 
 # The diagnostics of the starts: a solve from a first solution's (keyframes, window) reports its.
-_START_KEYS = ("initialization", "initializations_tried", "initializations_left")
+_START_KEYS = ("initialization", "initializations_tried", "initializations_left", "competing_fits")
 
 
 def _usable_start(name, init, observations, camera, tree, attempts, common_px: float | None = None):

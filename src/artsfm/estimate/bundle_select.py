@@ -13,7 +13,7 @@ from ..model import KinematicTree
 from ..observations import Observations
 from ..result import Result
 from . import robust
-from .bundle_fit import _checked, _labels, _prepare, _robust_cost
+from .bundle_fit import MIN_JOINT_RANGE, _checked, _labels, _prepare, _robust_cost
 from .grow import points_on_links, with_points
 from .keyframes import interpolated
 from .model_check import FREE_LINKS_P
@@ -254,3 +254,77 @@ def _consistent(result: Result) -> bool:
     n_obs = d["inlier_observations"] + d["outlier_observations"]
     return (d["converged"] and d["noise_px"] < 2.0 * d["per_link_noise_px"] + 1e-6
             and d["outlier_observations"] < 0.25 * n_obs)
+
+
+# A fit the search found is listed as competing with the one taken (:func:`competing_fits`)
+# where its charged cost is less than this many noise variances above the taken one's (a
+# likelihood ratio below e^4.5, about 90, for Gaussian noise) ...
+COMPETING_CHI2 = 9.0
+# ... and a joint's angles differ from the taken fit's by more than this many of its sigmas
+# (RMS over the frames both solve; a joint one of them holds rigid differs by its turns).
+COMPETING_SIGMAS = 3.0
+
+
+def angle_differences(a: Result, b: Result) -> np.ndarray:
+    """(L,) the RMS difference (rad) of each joint's turns between ``a`` and ``b``: over the
+    frames both solved and where both have the angle, each fit's angles less their mean there
+    (fits in different reference frames' gauges differ by a constant per joint), about the axis
+    direction that makes it smaller (two fits can turn one joint about opposite directions);
+    column 0 and a joint without such frames are NaN."""
+    _, rows_a, rows_b = np.intersect1d(a.frames, b.frames, return_indices=True)
+    x, y = a.angles[rows_a], b.angles[rows_b]  # (k, L)
+    out = np.full(x.shape[1], np.nan)
+    for j in range(1, x.shape[1]):
+        ok = np.isfinite(x[:, j]) & np.isfinite(y[:, j])
+        if ok.any():
+            # unwrapped about the first frame, so that a turn through +-pi is not a jump of 2 pi
+            xj, yj = (np.unwrap(v[ok, j]) for v in (x, y))
+            out[j] = min(np.sqrt(np.mean(((xj - xj.mean()) - sign * (yj - yj.mean())) ** 2)) for sign in (1.0, -1.0))
+    return out
+
+
+def _joint_sigmas(result: Result) -> np.ndarray:
+    """(L,) RMS over frames of each joint's angle sigma (rad); 0 where it has none (a joint held
+    rigid, or no covariance)."""
+    if result.angles_std is None:
+        return np.zeros(result.angles.shape[1])
+    sigmas = np.where(np.isfinite(result.angles_std), result.angles_std, 0.0)
+    return np.sqrt(np.mean(sigmas ** 2, axis=0))
+
+
+def competing_fits(taken: Result, others: list[tuple[str, Result]], costs, noise: float) -> list[dict]:
+    """The fits among ``others`` [(name, Result), ...] that the tracks hardly tell from
+    ``taken``, the one the search took: ``costs`` (1 + n,) their charged costs (px^2,
+    :func:`charged_costs`, ``taken``'s first) at the noise ``noise`` (px). Listed, cheapest first,
+    where a fit costs less than COMPETING_CHI2 noise variances more than ``taken`` (or less: one the
+    test against free links rejected) and turns a joint by more than COMPETING_SIGMAS of its
+    sigmas (at least MIN_JOINT_RANGE) otherwise: ``[{"initialization", "cost_above_px2",
+    "chi2_above", "angle_rms_difference_deg": {joint: deg}}, ...]``, ``chi2_above`` being the
+    cost difference in noise variances (twice the log of the likelihood ratio). The sigmas of
+    ``taken`` describe its own basin only; such a fit is another the data nearly allows
+    (tracks-mid seed 52: 2.4 noise variances above the fit taken, angles 17 and 12 deg from it
+    against sigmas of 1.2 and 1.1)."""
+    floor = np.maximum(COMPETING_SIGMAS * _joint_sigmas(taken), MIN_JOINT_RANGE)
+    out = []
+    for (name, other), cost in zip(others, costs[1:]):
+        chi2_above = (cost - costs[0]) / noise ** 2
+        diff = angle_differences(taken, other)
+        if chi2_above < COMPETING_CHI2 and np.any(diff[1:] > floor[1:]):
+            out.append({"initialization": name, "cost_above_px2": float(cost - costs[0]),
+                        "chi2_above": float(chi2_above),
+                        "angle_rms_difference_deg": {taken.tree.names[j]: float(np.degrees(diff[j]))
+                                                     for j in taken.tree.joints if np.isfinite(diff[j])}})
+    return sorted(out, key=lambda fit: fit["chi2_above"])
+
+
+def competing_among(taken: Result, others: list[tuple[str, Result]], observations: Observations, camera: Camera,
+                    tree: KinematicTree) -> list[dict]:
+    """:func:`competing_fits` of ``taken`` among ``others`` [(name, Result), ...], the fits of the
+    search that took it (``taken`` itself, where among them, left out; the fit it was grown or
+    moved from is one of the others, and listed only where its angles differ), at their
+    :func:`charged_costs` over ``observations``."""
+    others = [(name, r) for name, r in others if r is not taken]
+    if not others:
+        return []
+    results = [taken] + [r for _, r in others]
+    return competing_fits(taken, others, charged_costs(results, observations, camera, tree), _common_noise(results))

@@ -14,7 +14,7 @@ from ..result import Result, rereference
 from .basins import align_signs, joint_refit_starts, reflected_starts
 from .bundle_fit import BundleOptions, _adjusted_or_none, _carry_left_out, _checked, _grow
 from .bundle_search import _START_KEYS, _adjusted_starts, _best, _run, _screen, _starts_report, _usable_start
-from .bundle_select import _accepted, _common_noise, _compared_costs, _turn_charges, charged_costs
+from .bundle_select import _accepted, _common_noise, _compared_costs, _turn_charges, charged_costs, competing_among
 from .grow import with_new_tracks
 from .initialize import SequenceRays
 from .keyframes import in_frames, interpolated
@@ -78,6 +78,7 @@ def _from_window(observations: Observations, camera: Camera, tree: KinematicTree
         d["window_candidates"] = [{"initialization": n, "window": [int(f) for f in frames[w]], "robust_cost": c}
                                   for (n, w, _, _), c in zip(extensions, costs)]
     d.update(starts)
+    d["competing_fits"] = competing_among(result, [(n, r) for n, _, _, r in extensions], observations, camera, tree)
     d["initialization"] = name
     d["window"] = [int(f) for f in frames[window]]
     return result
