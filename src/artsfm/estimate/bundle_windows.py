@@ -73,12 +73,14 @@ def _from_window(observations: Observations, camera: Camera, tree: KinematicTree
     else:
         return None
     name, result = _or_reversed(name, result, observations, camera, tree, inner)
+    name, result, refits = _or_refitted(name, result, observations, camera, tree, inner)
     d = result.diagnostics
     if len(extensions) > 1:
         d["window_candidates"] = [{"initialization": n, "window": [int(f) for f in frames[w]], "robust_cost": c}
                                   for (n, w, _, _), c in zip(extensions, costs)]
     d.update(starts)
-    d["competing_fits"] = competing_among(result, [(n, r) for n, _, _, r in extensions], observations, camera, tree)
+    d["competing_fits"] = competing_among(result, [(n, r) for n, _, _, r in extensions] + refits,
+                                          observations, camera, tree)
     d["initialization"] = name
     d["window"] = [int(f) for f in frames[window]]
     return result
@@ -118,6 +120,40 @@ def _or_reversed(name: str, result: Result, observations: Observations, camera: 
     return best
 
 
+def _or_refitted(name: str, result: Result, observations: Observations, camera: Camera, tree: KinematicTree,
+                 options: BundleOptions) -> tuple[str, Result, list[tuple[str, Result]]]:
+    """(name, Result, the refits): ``result``, the fit taken from the windows, or the cheapest
+    of its refits over every track (:func:`.bundle_select.charged_costs`) where that costs less
+    and solves as many frames: each joint in turn fitted again, turning, through it from the
+    fit's own poses of its parent (:func:`_released`, as for a joint held rigid), the subtree it
+    moves adjusted and extended from there.
+
+    The windows' extensions keep the basin a joint took on a window's few frames: its axis
+    tilted out of the image plane and its turns shrunk, or a run of frames in another basin
+    (tracks-mid seed 93: joint 1's axis 65 deg off, 7.0 times the bound; from the refit of
+    link2, 0.82, 73.0 px^2 cheaper, where the truth's basin is 73.3 cheaper; seed 44: 2.5 ->
+    1.3, 6.8 px^2 cheaper, from the refit of link1). Each joint alone: refitted together, only
+    the refit of lowest cost after the short adjustment is adjusted in full, and on seed 93 that
+    was link1's (the dearer)."""
+    untested = {}
+    refits = []
+    for joint in tree.joints:
+        refits += [(n, r) for n, r in _released(name, result, observations, camera, tree, options, untested, [joint])
+                   if len(r.frames) >= len(result.frames)]
+    if not refits:
+        return name, result, []
+    costs = charged_costs([result] + [r for _, r in refits], observations, camera, tree)
+    k = int(np.argmin(costs[1:]))
+    if costs[1 + k] >= costs[0]:
+        return name, result, refits
+    refit_name, refit = refits[k]
+    if id(refit) in untested:
+        _checked(refit, untested[id(refit)])
+    align_signs(refit, result)
+    refit.diagnostics["iterations"] += result.diagnostics["iterations"]
+    return refit_name, refit, [(name, result)] + [item for i, item in enumerate(refits) if i != k]
+
+
 def _most_frames(extensions: list[tuple]) -> list[tuple]:
     """The ``extensions`` [(..., Result), ...] whose Result solved the most frames: one that
     solved fewer explains less of the sequence (and the costs are compared over the frames all
@@ -142,8 +178,8 @@ def _distinct(extensions: list[tuple], observations: Observations, camera: Camer
 
 
 def _released(name: str, result: Result, observations: Observations, camera: Camera, tree: KinematicTree,
-              options: BundleOptions, untested: dict) -> list[tuple[str, Result]]:
-    """[(name, Result)]: ``result`` over every frame with the joints it holds rigid fitted again,
+              options: BundleOptions, untested: dict, joints: list[int] | None = None) -> list[tuple[str, Result]]:
+    """[(name, Result)]: ``result`` over every frame with the joints it holds rigid (or ``joints``) fitted again,
     turning, through them from its own poses of their parents (:func:`.basins.joint_refit_starts`),
     the cheapest refit after the short adjustment adjusted in full where its angles are fitted
     and extended from there; [] where it holds none or no refit can be adjusted. A window's few
@@ -154,7 +190,7 @@ def _released(name: str, result: Result, observations: Observations, camera: Cam
     over the sequence) are no longer held; tested as they were (the turn over the refit's
     frames), their refits held the joint again. Untested against free links, as
     :func:`_extended_over`'s."""
-    held = [i for i in tree.joints if result.joint_reason[i] is not None]
+    held = [i for i in tree.joints if result.joint_reason[i] is not None] if joints is None else joints
     if not held:
         return []
     noise = result.diagnostics.get("per_link_noise_px", np.nan)
