@@ -437,3 +437,53 @@ def test_the_fit_from_the_windows_is_taken_back_from_its_depth_reversal():
 
     name, kept = bundle_windows._or_reversed("fit", fit, sc.observations, sc.camera, sc.tree, options)
     assert name == "fit" and kept is fit
+
+
+def _refits_costing(monkeypatch, result, costs, frames=None):
+    """bundle_windows._released stubbed to refit each joint into a copy of ``result`` (on
+    ``frames[joint]`` frames where given), and the charged costs stubbed to ``costs``; the
+    joints asked for."""
+    asked = []
+
+    def released(name, fit, observations, camera, tree, options, untested, joints=None):
+        asked.append(joints)
+        (joint,) = joints
+        refit = replace(fit, diagnostics={**fit.diagnostics, "iterations": 10})
+        if frames is not None and frames[joint] is not None:
+            refit = interpolated(refit, fit.frames[:frames[joint]])
+        return [(f"refit of {joint}", refit)]
+
+    monkeypatch.setattr(bundle_windows, "_released", released)
+    monkeypatch.setattr(bundle_windows, "charged_costs", lambda results, *over: np.array(costs[:len(results)]))
+    return asked
+
+
+def test_the_fit_taken_is_refitted_through_each_joint_and_the_cheapest_refit_taken(monkeypatch):
+    sc = simulate_scene(SceneConfig(n_links=3, n_frames=8), 0)
+    taken = replace(sc.truth, diagnostics={"iterations": 100})
+    asked = _refits_costing(monkeypatch, taken, [50.0, 49.0, 45.0])
+    name, result, others = bundle_windows._or_refitted("taken", taken, sc.observations, sc.camera, sc.tree, None)
+    assert asked == [[1], [2]]
+    assert name == "refit of 2" and result.diagnostics["iterations"] == 110
+    assert [n for n, _ in others] == ["taken", "refit of 1"] and others[0][1] is taken
+
+    _refits_costing(monkeypatch, taken, [50.0, 51.0, 50.0])
+    name, result, others = bundle_windows._or_refitted("taken", taken, sc.observations, sc.camera, sc.tree, None)
+    assert name == "taken" and result is taken and [n for n, _ in others] == ["refit of 1", "refit of 2"]
+
+
+def test_a_refit_that_solves_fewer_frames_is_not_taken(monkeypatch):
+    sc = simulate_scene(SceneConfig(n_links=3, n_frames=8), 0)
+    taken = replace(sc.truth, diagnostics={"iterations": 100})
+    _refits_costing(monkeypatch, taken, [50.0, 55.0], frames={1: 6, 2: None})  # refit 1 not even costed
+    name, result, others = bundle_windows._or_refitted("taken", taken, sc.observations, sc.camera, sc.tree, None)
+    assert name == "taken" and result is taken and [n for n, _ in others] == ["refit of 2"]
+
+
+def test_the_truths_fit_refitted_through_its_joints_stays_in_its_basin():
+    sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0), 0)
+    options = bundle.BundleOptions(windows=False)
+    fit, _ = bundle.adjust(sc.truth, sc.observations, sc.camera, sc.tree, options)
+    name, result, refits = bundle_windows._or_refitted("fit", fit, sc.observations, sc.camera, sc.tree, options)
+    assert refits  # each joint was refitted
+    assert np.nanmax(np.abs(result.angles - fit.angles)) < np.radians(0.1)
