@@ -45,7 +45,8 @@ frames (steps 2-5 without scoring the tracks again), then grown (step 6). The st
 no longer grows with the sequence; the adjustment over all frames does, linearly. A sequence of
 tracks short against it goes through all of this on a window about as long as a track first,
 and is extended from there a few frames at a time (:mod:`.windows`), the fit taken competing
-with its depth reversal over every frame (:func:`.bundle_windows._or_reversed`); that search
+with its depth reversal over every frame (:func:`.bundle_windows._or_reversed`) and then with its
+refits through each joint in turn (:func:`.bundle_windows._or_refitted`); that search
 is made again without the tracks seen in fewer than 3 frames, and the fit that costs less over
 every track is kept (:func:`_or_without_short_tracks`).
 

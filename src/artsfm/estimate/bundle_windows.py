@@ -39,7 +39,8 @@ def _from_window(observations: Observations, camera: Camera, tree: KinematicTree
     rigid competes with its refit turning them (:func:`_released`). A window without the
     reference frame is solved with its frame nearest to it as the reference, and the fit taken
     from it adjusted once more over every frame in the reference's gauge (:func:`_in_reference`).
-    The fit taken competes last with its depth reversal (:func:`_or_reversed`).
+    The fit taken competes last with its depth reversal (:func:`_or_reversed`), and then with its
+    refits through each joint (:func:`_or_refitted`).
     """
     frames = observations.frames
     ref_frame = int(frames[0] if reference_frame is None else reference_frame)
