@@ -225,8 +225,8 @@ def test_the_window_fits_extended_are_distinct_and_the_one_taken_first():
 def test_the_whole_sequence_decides_among_the_window_fits():
     """A window of 7 frames whose first fit is in a wrong basin (4.1 times the bound over the
     sequence): the fits of the window extended to every frame, the cheapest is the right one
-    (or its depth reversal over every frame is, which competes with it last: so on a machine
-    whose rounding differs, AMD EPYC, 0.70 times the bound)."""
+    (or its depth reversal over every frame, or a refit of either through a joint, which compete
+    with it last: so on a machine whose rounding differs, AMD EPYC, 0.70 times the bound)."""
     config = SceneConfig(n_links=3, points_per_link=24, track_lifetime=0.5, noise_px=1.0)
     sc = simulate_scene(config, 24)
     bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, config.noise_px)
@@ -235,7 +235,7 @@ def test_the_whole_sequence_decides_among_the_window_fits():
     assert len(compared) >= 2
     costs = [c["robust_cost"] for c in compared]
     cheapest = compared[int(np.argmin(costs))]["initialization"]
-    assert result.diagnostics["initialization"] in (cheapest, f"depth reversal of {cheapest}")
+    assert cheapest in result.diagnostics["initialization"]
     assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound.angle_rmse_deg
 
 
