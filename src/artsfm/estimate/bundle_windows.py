@@ -131,11 +131,11 @@ def _or_refitted(name: str, result: Result, observations: Observations, camera: 
 
     The windows' extensions keep the basin a joint took on a window's few frames: its axis
     tilted out of the image plane and its turns shrunk, or a run of frames in another basin
-    (tracks-mid seed 93: joint 1's axis 65 deg off, 7.0 times the bound; from the refit of
-    link2, 0.82, 73.0 px^2 cheaper, where the truth's basin is 73.3 cheaper; seed 44: 2.5 ->
-    1.3, 6.8 px^2 cheaper, from the refit of link1). Each joint alone: refitted together, only
-    the refit of lowest cost after the short adjustment is adjusted in full, and on seed 93 that
-    was link1's (the dearer)."""
+    (tracks-mid seed 93: joint 1's axis 65 deg off, 5.10 times the bound; its refit of link2
+    73.0 px^2 cheaper, where the truth's basin is 73.3 cheaper, and the answer 0.61; seed 44:
+    1.84 -> 0.99, the refit of link1 6.8 px^2 cheaper). Each joint alone: refitted together,
+    only the refit of lowest cost after the short adjustment is adjusted in full, and on seed
+    93 that was link1's (the dearer)."""
     untested = {}
     refits = []
     for joint in tree.joints:
