@@ -297,7 +297,8 @@ def competing_fits(taken: Result, others: list[tuple[str, Result]], costs, noise
     ``taken``, the one the search took: ``costs`` (1 + n,) their charged costs (px^2,
     :func:`charged_costs`, ``taken``'s first) at the noise ``noise`` (px). Listed, cheapest first,
     where a fit costs less than COMPETING_CHI2 noise variances more than ``taken`` (or less: one the
-    test against free links rejected) and turns a joint by more than COMPETING_SIGMAS of its
+    search did not take, as the test against free links rejected it or it could not be carried
+    to the reference's gauge) and turns a joint by more than COMPETING_SIGMAS of its
     sigmas (at least MIN_JOINT_RANGE) otherwise: ``[{"initialization", "cost_above_px2",
     "chi2_above", "angle_rms_difference_deg": {joint: deg}}, ...]``, ``chi2_above`` being the
     cost difference in noise variances (twice the log of the likelihood ratio). The sigmas of
