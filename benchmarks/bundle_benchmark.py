@@ -182,6 +182,7 @@ def run_trial(job: tuple) -> dict:
         return row
     row["time_s"], row["cpu_s"] = time.perf_counter() - start, time.process_time() - start_cpu
     row["iterations"] = result.diagnostics.get("iterations", np.nan)
+    row["converged"] = result.diagnostics.get("converged")
     # what the estimator saw of its own fit, to trace failures from the rows alone
     row["noise_px"] = result.diagnostics.get("noise_px")
     row["per_link_noise_px"] = result.diagnostics.get("per_link_noise_px")
@@ -349,6 +350,7 @@ def summarize(rows: list[dict], scenarios) -> dict:
             has = np.isfinite(rmse) & np.isfinite(crb)
             gross = int(np.sum(has & (rmse > GROSS_FACTOR * crb)))
             success = sum(1 for r in mine if r["cause"] is None)
+            flagged = [r["converged"] for r in mine if r.get("converged") is not None]  # rows before it: none
             inside = sum(r["inside_1sigma"] for r in mine)
             n_sigma = sum(r["n_sigma"] for r in mine)
             good = [r for r in mine if np.isfinite(r["angle_rmse_deg"]) and np.isfinite(r["crb_deg"])
@@ -357,6 +359,7 @@ def summarize(rows: list[dict], scenarios) -> dict:
             n_sigma_good = sum(r["n_sigma"] for r in good)
             out[name, method] = {
                 "trials": len(mine), "success": success,
+                "converged": (sum(flagged), len(flagged)),
                 "simulated": sum(1 for r in mine if r["cause"] != "scene not simulated"),
                 "with_angles": int(np.sum(np.isfinite(rmse))), "gross": gross,
                 "causes": causes, "messages": messages, "notes": notes,
@@ -430,6 +433,12 @@ def _paired(a: dict, b: dict):
     return x[ok], y[ok]
 
 
+def _converged_note(ba: dict) -> str:
+    """Of the trials whose rows record it, how many ended with the last adjustment converged."""
+    converged, recorded = ba.get("converged", (0, 0))
+    return f" (converged: {converged}/{recorded})" if recorded else ""
+
+
 def target_table(summary: dict, scenarios) -> str:
     head = ("| scenario | ba / CRB (RMS) | its 68% interval (bootstrap over the trials) | target | met "
             "| ba success | ba <= paper (paired trials) "
@@ -446,7 +455,7 @@ def target_table(summary: dict, scenarios) -> str:
         lo, hi = ba["ratio_interval"]
         cells = [name, fmt(ba["ratio_rms"], 3), f"{fmt(lo, 3)} - {fmt(hi, 3)}", f"<= {target:g}",
                  "yes" if ba["ratio_rms"] <= target else "no",
-                 f"{100.0 * ba['success'] / max(ba['trials'], 1):.1f}%"]
+                 f"{100.0 * ba['success'] / max(ba['trials'], 1):.1f}%" + _converged_note(ba)]
         for other in ("paper", "opencv"):
             if (name, other) not in summary:
                 cells += ["n/a"] if other == "paper" else []
@@ -655,7 +664,10 @@ initialization (no ground truth).
 
 - **success**: status "ok", every frame of the truth in the result, every joint determined and
   every observable angle a number (a trial that fails any of these is counted with its cause below;
-  its RMSE, over the finite angles, stays in the error columns).
+  its RMSE, over the finite angles, stays in the error columns). "converged" counts the trials
+  whose answer's last Levenberg-Marquardt run met its stopping test (`diagnostics["converged"]`)
+  instead of ending at its iteration cap, among those whose rows record it (rows before
+  2026-12-17 do not).
 - **angle RMSE** of a trial: over all joints and the non-reference frames of the result, only the
   angles that are observable at all (some point of a link the joint moves is seen in that frame;
   links that leave the image make a few angles of the 8-link chain unobservable), after the sign

@@ -119,6 +119,20 @@ def test_gross_outliers_are_found_and_do_not_pull_the_solution():
     assert e_dirty.angle_rmse_deg < 2.0 * e_clean.angle_rmse_deg + 0.2
 
 
+def test_the_final_least_squares_runs_to_convergence_past_the_robust_runs_cap():
+    sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, points_per_link=10), 0)
+    start = _perturbed_truth(sc, 0)
+    capped, _ = bundle.adjust(start, sc.observations, sc.camera, sc.tree, BundleOptions(max_iterations=1, final_iterations=1))
+    assert not capped.diagnostics["converged"]
+    full, _ = bundle.adjust(start, sc.observations, sc.camera, sc.tree, BundleOptions(max_iterations=1))
+    assert full.diagnostics["converged"]
+    usual, _ = bundle.adjust(start, sc.observations, sc.camera, sc.tree)
+    assert usual.diagnostics["converged"]
+    # the same minimum as from robust runs of the usual length (their inliers the same here)
+    assert full.diagnostics["inlier_observations"] == usual.diagnostics["inlier_observations"]
+    np.testing.assert_allclose(full.angles, usual.angles, atol=1e-5)
+
+
 def test_angle_uncertainty_is_calibrated():
     """About 68% of the angle errors inside one standard deviation (Gaussian noise, from a start
     in the right basin so the test is about the covariance, not the initialization)."""

@@ -34,7 +34,11 @@ ROBUST_TOLERANCE = 1e-3
 
 @dataclass(frozen=True)
 class BundleOptions:
-    """max_iterations: per Levenberg-Marquardt run; robust: use the Cauchy loss and reject
+    """max_iterations: per robust Levenberg-Marquardt run; final_iterations: the final least
+    squares' cap (per pass holding still joints), which runs to convergence from where the robust
+    runs end: at 50, as the robust runs, 10 of chain3-4px seeds 0-17 ended unconverged in a
+    curved valley (up to 460 iterations in all to converge), their sigmas and test against
+    free links taken short of the minimum; robust: use the Cauchy loss and reject
     outliers (off: plain least squares on every observation); robust_rounds: at most this many
     robust runs, each with the noise scale re-estimated from the last; screen_iterations: the
     short robust adjustment that ranks the closed-form starts; adjusted_starts: how many of
@@ -100,6 +104,7 @@ class BundleOptions:
     CPU with the top-down starts, 43 s without; a window's links are thin at its ends)."""
 
     max_iterations: int = 50
+    final_iterations: int = 500
     robust: bool = True
     robust_rounds: int = 4
     screen_iterations: int = 25
@@ -448,7 +453,7 @@ def _adjust(start: _Start, observations: Observations, options: BundleOptions, a
     reasons = list(reasons)
     turning, held_params = None, 0  # the pass before the last joints were held, their line and angle parameters
     while True:  # each pass holds at least one more joint rigid, or is the last
-        sol = levenberg_marquardt(final, state, options.max_iterations)
+        sol = levenberg_marquardt(final, state, options.final_iterations)
         state, iterations = sol.state, iterations + sol.iterations
         r = residuals(state, tree, final.observed.tuple, final.observed.whiten)
         if turning is not None and _turn_shows(r, turning[3], turning[4], held_params):

@@ -350,7 +350,8 @@ def _extended_over(solutions: list[tuple[str, Result]], observations: Observatio
         # sequence shows it (tracks-mid seed 2: joint 2 turns 12 deg in every window, 40 over all);
         # a step before the last is adjusted again by the next (EXTENSION_STEP_ITERATIONS)
         step_options = options if covered.all() else replace(options, hold_still=False,
-                                                             max_iterations=EXTENSION_STEP_ITERATIONS)
+                                                             max_iterations=EXTENSION_STEP_ITERATIONS,
+                                                             final_iterations=EXTENSION_STEP_ITERATIONS)
         adjusted = []  # (name, Result, robust cost, iterations, fit)
         for name, result, iterations in live:
             # the tracks the new frames bring are triangulated on their poses before the
