@@ -36,9 +36,10 @@ ROBUST_TOLERANCE = 1e-3
 class BundleOptions:
     """max_iterations: per robust Levenberg-Marquardt run; final_iterations: the final least
     squares' cap (per pass holding still joints), which runs to convergence from where the robust
-    runs end: at 50, as the robust runs, 10 of chain3-4px seeds 0-17 ended unconverged in a
-    curved valley (up to 460 iterations in all to converge), their sigmas and test against
-    free links taken short of the minimum; robust: use the Cauchy loss and reject
+    runs end: capped at 50, as the robust runs are, 14 of the answers of chain3-4px seeds 0-39
+    ended short of their minimum (up to 537 iterations in all to converge), with their sigmas
+    and test against free links, and a fit not converged is not consistent
+    (:func:`.bundle_select._consistent`): the search went on for it; robust: use the Cauchy loss and reject
     outliers (off: plain least squares on every observation); robust_rounds: at most this many
     robust runs, each with the noise scale re-estimated from the last; screen_iterations: the
     short robust adjustment that ranks the closed-form starts; adjusted_starts: how many of
