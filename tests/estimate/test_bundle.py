@@ -131,6 +131,10 @@ def test_the_final_least_squares_runs_to_convergence_past_the_robust_runs_cap():
     # the same minimum as from robust runs of the usual length (their inliers the same here)
     assert full.diagnostics["inlier_observations"] == usual.diagnostics["inlier_observations"]
     np.testing.assert_allclose(full.angles, usual.angles, atol=1e-5)
+    # a fit far above the noise the per-link fits saw is in a wrong basin: not gone on with
+    noisier = replace(start, diagnostics={**start.diagnostics, "per_link_noise_px": 0.01})
+    left, _ = bundle.adjust(noisier, sc.observations, sc.camera, sc.tree, BundleOptions(max_iterations=1))
+    assert not left.diagnostics["converged"] and left.diagnostics["noise_px"] > 2 * 0.01
 
 
 def test_angle_uncertainty_is_calibrated():

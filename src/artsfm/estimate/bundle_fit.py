@@ -16,7 +16,7 @@ from ..observations import Observations
 from ..result import SCALE_GAUGE, Result, continuous_angles
 from . import robust, track_labels
 from .bundle_model import Layout, State, depths, residuals
-from .bundle_solver import Observed, Problem, levenberg_marquardt
+from .bundle_solver import Observed, Problem, Solution, levenberg_marquardt
 from .grow import with_new_tracks
 from .model_check import free_links_test
 from .sparse_links import TURN_SIGNIFICANCE, fill_nearest, nearest_index
@@ -35,11 +35,12 @@ ROBUST_TOLERANCE = 1e-3
 @dataclass(frozen=True)
 class BundleOptions:
     """max_iterations: per robust Levenberg-Marquardt run; final_iterations: the final least
-    squares' cap (per pass holding still joints), which runs to convergence from where the robust
-    runs end: capped at 50, as the robust runs are, 14 of the answers of chain3-4px seeds 0-39
-    ended short of their minimum (up to 537 iterations in all to converge), with their sigmas
-    and test against free links, and a fit not converged is not consistent
-    (:func:`.bundle_select._consistent`): the search went on for it; robust: use the Cauchy loss and reject
+    squares' cap (per pass holding still joints), which runs to convergence from where the
+    robust runs end where its fit can be consistent (:func:`_final_run`): capped at 50, as the
+    robust runs are, 14 of the answers of chain3-4px seeds 0-39 ended short of their minimum
+    (up to 537 iterations in all to converge), their sigmas and test against free links with
+    them, and a fit not converged is not consistent (:func:`.bundle_select._consistent`): the
+    search went on for it; robust: use the Cauchy loss and reject
     outliers (off: plain least squares on every observation); robust_rounds: at most this many
     robust runs, each with the noise scale re-estimated from the last; screen_iterations: the
     short robust adjustment that ranks the closed-form starts; adjusted_starts: how many of
@@ -454,7 +455,7 @@ def _adjust(start: _Start, observations: Observations, options: BundleOptions, a
     reasons = list(reasons)
     turning, held_params = None, 0  # the pass before the last joints were held, their line and angle parameters
     while True:  # each pass holds at least one more joint rigid, or is the last
-        sol = levenberg_marquardt(final, state, options.final_iterations)
+        sol = _final_run(final, state, options, init.diagnostics.get("per_link_noise_px", np.nan))
         state, iterations = sol.state, iterations + sol.iterations
         r = residuals(state, tree, final.observed.tuple, final.observed.whiten)
         if turning is not None and _turn_shows(r, turning[3], turning[4], held_params):
@@ -513,6 +514,29 @@ def _adjust(start: _Start, observations: Observations, options: BundleOptions, a
     # poses it ended at (they were held where the robust runs left them).
     robust_cost = _robust_cost(start, _receded_points_fitted(state, layout, observed, far, depth), observed)
     return result, robust_cost, fit
+
+
+# A fit whose residuals are about the noise the per-link fits see (below this many times it) can
+# be the answer (:func:`.bundle_select._consistent`).
+CONSISTENT_NOISE_RATIO = 2.0
+
+
+def _final_run(final: Problem, state: State, options: BundleOptions, per_link_noise_px: float) -> Solution:
+    """The final least squares from ``state``: ``options.max_iterations``, continued (as one
+    run) up to ``options.final_iterations`` where it has not converged and its residuals are
+    about the noise the per-link fits see (or they see none). A fit far above that noise is in
+    a wrong basin and is not taken as consistent whatever its convergence: going on with it
+    costs iterations for nothing (outliers seed 0: a fit with a point at depth 3.5e13 ran to
+    500; seeds 0-5 took 20-40% more iterations in all where every fit went on)."""
+    sol = levenberg_marquardt(final, state, options.max_iterations)
+    more = options.final_iterations - sol.iterations
+    if sol.converged or more <= 0:
+        return sol
+    noise = np.sqrt(2.0 * sol.cost / _residual_dof(2 * len(final.observed.frame), final.layout))
+    if np.isfinite(per_link_noise_px) and not noise < CONSISTENT_NOISE_RATIO * per_link_noise_px + 1e-6:
+        return sol
+    rest = levenberg_marquardt(final, sol.state, more, resume=sol)
+    return replace(rest, iterations=sol.iterations + rest.iterations)
 
 
 def _robust_rounds(start: _Start, state: State, layout: Layout, observed: Observed, options: BundleOptions,

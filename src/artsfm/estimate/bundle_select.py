@@ -13,7 +13,7 @@ from ..model import KinematicTree
 from ..observations import Observations
 from ..result import Result
 from . import robust
-from .bundle_fit import MIN_JOINT_RANGE, _checked, _labels, _prepare, _robust_cost
+from .bundle_fit import CONSISTENT_NOISE_RATIO, MIN_JOINT_RANGE, _checked, _labels, _prepare, _robust_cost
 from .grow import points_on_links, with_points
 from .keyframes import interpolated
 from .model_check import FREE_LINKS_P
@@ -252,7 +252,7 @@ def _consistent(result: Result) -> bool:
     per-link fits see (which knows nothing of the joints), with few outliers."""
     d = result.diagnostics
     n_obs = d["inlier_observations"] + d["outlier_observations"]
-    return (d["converged"] and d["noise_px"] < 2.0 * d["per_link_noise_px"] + 1e-6
+    return (d["converged"] and d["noise_px"] < CONSISTENT_NOISE_RATIO * d["per_link_noise_px"] + 1e-6
             and d["outlier_observations"] < 0.25 * n_obs)
 
 
