@@ -559,8 +559,8 @@ def test_a_fit_is_charged_for_the_frames_another_solved_and_it_dropped():
 def test_where_no_fit_passes_the_free_links_test_every_link_is_refitted_through_its_joint(monkeypatch):
     """Missing40 seed 127: no start of the links' own motions or top-down gives a fit the test
     against free links accepts (the one taken without refits p 1.6e-6, 2.99 times the bound);
-    link2 refitted through its joint from a fit's own base and link1 poses reaches the truth's
-    basin (0.72). The same with OpenBLAS's Haswell, Sandybridge and Nehalem kernels, whose
+    a link refitted through its joint from a fit's own poses reaches the truth's basin (0.72).
+    The same with OpenBLAS's Haswell, Sandybridge and Nehalem kernels, whose
     rounding differs (seed 90, the example before, took other paths with two of them)."""
     from artsfm.estimate import basins
     from artsfm.estimate.crb import cramer_rao
@@ -572,7 +572,9 @@ def test_where_no_fit_passes_the_free_links_test_every_link_is_refitted_through_
     monkeypatch.setattr(bundle_search, "refit_choices", lambda *a: refitted.append(a[-1]) or choices(*a))
     result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
     assert refitted[0] == [1, 2]  # both joints, though neither link is sparse
-    assert result.diagnostics["initialization"].startswith("joint refit of link2")
+    # the refits of link1 and link2 end in the same minimum (0.72) once their final least
+    # squares converge: which of the two is taken is a matter of rounding
+    assert result.diagnostics["initialization"].startswith("joint refit of link")
     assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound
     monkeypatch.setattr(bundle_search, "refit_choices", lambda *a: [])
     without = reconstruct_ba(sc.observations, sc.camera, sc.tree)
