@@ -124,7 +124,8 @@ def test_the_final_least_squares_runs_to_convergence_past_the_robust_runs_cap():
     start = _perturbed_truth(sc, 0)
     capped, _ = bundle.adjust(start, sc.observations, sc.camera, sc.tree, BundleOptions(max_iterations=1, final_iterations=1))
     assert not capped.diagnostics["converged"]
-    full, _ = bundle.adjust(start, sc.observations, sc.camera, sc.tree, BundleOptions(max_iterations=1))
+    going_on = BundleOptions(max_iterations=1, final_iterations=500)
+    full, _ = bundle.adjust(start, sc.observations, sc.camera, sc.tree, going_on)
     assert full.diagnostics["converged"]
     usual, _ = bundle.adjust(start, sc.observations, sc.camera, sc.tree)
     assert usual.diagnostics["converged"]
@@ -133,7 +134,7 @@ def test_the_final_least_squares_runs_to_convergence_past_the_robust_runs_cap():
     np.testing.assert_allclose(full.angles, usual.angles, atol=1e-5)
     # a fit far above the noise the per-link fits saw is in a wrong basin: not gone on with
     noisier = replace(start, diagnostics={**start.diagnostics, "per_link_noise_px": 0.01})
-    left, _ = bundle.adjust(noisier, sc.observations, sc.camera, sc.tree, BundleOptions(max_iterations=1))
+    left, _ = bundle.adjust(noisier, sc.observations, sc.camera, sc.tree, going_on)
     assert not left.diagnostics["converged"] and left.diagnostics["noise_px"] > 2 * 0.01
 
 
@@ -559,8 +560,8 @@ def test_a_fit_is_charged_for_the_frames_another_solved_and_it_dropped():
 def test_where_no_fit_passes_the_free_links_test_every_link_is_refitted_through_its_joint(monkeypatch):
     """Missing40 seed 127: no start of the links' own motions or top-down gives a fit the test
     against free links accepts (the one taken without refits p 1.6e-6, 2.99 times the bound);
-    a link refitted through its joint from a fit's own poses reaches the truth's basin (0.72).
-    The same with OpenBLAS's Haswell, Sandybridge and Nehalem kernels, whose
+    link2 refitted through its joint from a fit's own base and link1 poses reaches the truth's
+    basin (0.72). The same with OpenBLAS's Haswell, Sandybridge and Nehalem kernels, whose
     rounding differs (seed 90, the example before, took other paths with two of them)."""
     from artsfm.estimate import basins
     from artsfm.estimate.crb import cramer_rao
@@ -572,9 +573,7 @@ def test_where_no_fit_passes_the_free_links_test_every_link_is_refitted_through_
     monkeypatch.setattr(bundle_search, "refit_choices", lambda *a: refitted.append(a[-1]) or choices(*a))
     result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
     assert refitted[0] == [1, 2]  # both joints, though neither link is sparse
-    # the refits of link1 and link2 end in the same minimum (0.72) once their final least
-    # squares converge: which of the two is taken is a matter of rounding
-    assert result.diagnostics["initialization"].startswith("joint refit of link")
+    assert result.diagnostics["initialization"].startswith("joint refit of link2")
     assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound
     monkeypatch.setattr(bundle_search, "refit_choices", lambda *a: [])
     without = reconstruct_ba(sc.observations, sc.camera, sc.tree)

@@ -40,7 +40,9 @@ class BundleOptions:
     robust runs are, 14 of the answers of chain3-4px seeds 0-39 ended short of their minimum
     (up to 537 iterations in all to converge), their sigmas and test against free links with
     them, and a fit not converged is not consistent (:func:`.bundle_select._consistent`): the
-    search went on for it; robust: use the Cauchy loss and reject
+    search went on for it. At 500 (tried on 2026-12-17; benchmarks/RESULTS.md) all 40 converged
+    at the same accuracy, but static-base seed 188 lost its refit (0.59 -> 8.9 times the
+    bound): not the default until that is understood; robust: use the Cauchy loss and reject
     outliers (off: plain least squares on every observation); robust_rounds: at most this many
     robust runs, each with the noise scale re-estimated from the last; screen_iterations: the
     short robust adjustment that ranks the closed-form starts; adjusted_starts: how many of
@@ -106,7 +108,7 @@ class BundleOptions:
     CPU with the top-down starts, 43 s without; a window's links are thin at its ends)."""
 
     max_iterations: int = 50
-    final_iterations: int = 500
+    final_iterations: int = 50
     robust: bool = True
     robust_rounds: int = 4
     screen_iterations: int = 25
