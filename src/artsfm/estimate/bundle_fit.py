@@ -529,7 +529,8 @@ def _final_run(final: Problem, state: State, options: BundleOptions, per_link_no
     about the noise the per-link fits see (or they see none). A fit far above that noise is in
     a wrong basin and is not taken as consistent whatever its convergence: going on with it
     costs iterations for nothing (outliers seed 0: a fit with a point at depth 3.5e13 ran to
-    500; seeds 0-5 took 20-40% more iterations in all where every fit went on)."""
+    500; seeds 0-5 took 28% more iterations in all where every fit went on, 21% with this
+    test: fits near the noise whose points recede still go on)."""
     sol = levenberg_marquardt(final, state, options.max_iterations)
     more = options.final_iterations - sol.iterations
     if sol.converged or more <= 0:
