@@ -34,15 +34,15 @@ ROBUST_TOLERANCE = 1e-3
 
 @dataclass(frozen=True)
 class BundleOptions:
-    """max_iterations: per robust Levenberg-Marquardt run; final_iterations: the final least
-    squares' cap (per pass holding still joints), which runs to convergence from where the
-    robust runs end where its fit can be consistent (:func:`_final_run`): capped at 50, as the
-    robust runs are, 14 of the answers of chain3-4px seeds 0-39 ended short of their minimum
-    (up to 537 iterations in all to converge), their sigmas and test against free links with
-    them, and a fit not converged is not consistent (:func:`.bundle_select._consistent`): the
-    search went on for it. At 500 (tried on 2026-12-17; benchmarks/RESULTS.md) all 40 converged
-    at the same accuracy, but static-base seed 188 lost its refit (0.59 -> 8.9 times the
-    bound): not the default until that is understood; robust: use the Cauchy loss and reject
+    """max_iterations: per robust Levenberg-Marquardt run; final_iterations: the cap of the
+    final least squares (per pass holding still joints), which goes on past max_iterations
+    only where its fit can be consistent (:func:`_final_run`). At the default 50 (as the robust
+    runs) 14 of the answers of chain3-4px seeds 0-39 and 10 of static-base seeds 0-19 end
+    short of their minimum, their sigmas and test against free links with them, and a fit
+    not converged is not consistent (:func:`.bundle_select._consistent`): the search goes on
+    for it. At 500 (2026-12-17, benchmarks/RESULTS.md) those converged at the same accuracy,
+    but static-base seed 188 lost its refit (0.59 -> 8.9 times the bound) and tracks-mid
+    seeds 0-19 went 1.26 -> 1.36: not the default; robust: use the Cauchy loss and reject
     outliers (off: plain least squares on every observation); robust_rounds: at most this many
     robust runs, each with the noise scale re-estimated from the last; screen_iterations: the
     short robust adjustment that ranks the closed-form starts; adjusted_starts: how many of
