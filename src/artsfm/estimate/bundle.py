@@ -87,21 +87,54 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
     the adjustment of lowest cost the test against free links accepts wins (:func:`.bundle_select._accepted`).
     """
     clock = time.perf_counter()
+    result = _searched(observations, camera, tree, reference_frame, options)
+    if result.ok:
+        result = _converged(result, observations, camera, tree, options)
+    result.diagnostics["runtime_s"] = time.perf_counter() - clock
+    return result
+
+
+def _converged(result: Result, observations: Observations, camera: Camera, tree: KinematicTree,
+               options: BundleOptions) -> Result:
+    """``result``, or where its final least squares stopped short of its minimum, that least
+    squares continued up to ``options.answer_iterations`` (on the observations it keeps, the
+    points it has, its joints held as it holds them; no robust run, no search): the search
+    stays as it was, and the answer, its sigmas and its test are those of its minimum."""
+    d = result.diagnostics
+    if d.get("converged", True) or options.answer_iterations <= options.final_iterations:
+        return result
+    kept = _kept_by(result, observations)
+    plain = replace(options, robust=False, max_iterations=options.answer_iterations,
+                    final_iterations=options.answer_iterations)
+    fitted = _adjusted_or_none(result, kept, camera, tree, plain)
+    if fitted is None:
+        return result
+    other = fitted[0]
+    od = other.diagnostics
+    new = dict(d)
+    new.update({key: od[key] for key in ("reprojection_rmse_px", "noise_px", "converged", "inlier_observations",
+                                         "angles_not_observed", "free_links_test")})
+    new["iterations"] = d["iterations"] + od["iterations"]
+    new["depth_not_observable"] = d["depth_not_observable"] + [t for t in od["depth_not_observable"]
+                                                               if t not in d["depth_not_observable"]]
+    other.diagnostics = new
+    return other
+
+
+def _searched(observations: Observations, camera: Camera, tree: KinematicTree, reference_frame: int | None,
+              options: BundleOptions) -> Result:
+    """:func:`reconstruct_ba`'s search, its answer as the search leaves it."""
     if options.windows:
         windows = start_windows(observations, observations.frames[0] if reference_frame is None else reference_frame)
         result = _from_window(observations, camera, tree, reference_frame, windows, options) if windows else None
         if result is not None:
-            result = _or_without_short_tracks(result, observations, camera, tree, reference_frame, options)
-            result.diagnostics["runtime_s"] = time.perf_counter() - clock
-            return result
+            return _or_without_short_tracks(result, observations, camera, tree, reference_frame, options)
         options = replace(options, windows=False)  # long tracks, or the window failed: every frame from the start
     if options.keyframes is not None and len(observations.frames) > options.keyframes:
         result = _from_keyframes(observations, camera, tree, reference_frame, options)
         if result is not None:
             result = _grow(result, observations, camera, tree, options)
-            result = _or_without_outliers(result, observations, camera, tree, reference_frame, options)
-            result.diagnostics["runtime_s"] = time.perf_counter() - clock
-            return result
+            return _or_without_outliers(result, observations, camera, tree, reference_frame, options)
         options = replace(options, keyframes=None)  # the keyframes alone failed: every frame from the start
     attempts, fits = _adjusted_starts(observations, camera, tree, reference_frame, options)
     if _best(attempts) is None:
@@ -111,9 +144,7 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
     result.diagnostics.update(_starts_report(name, attempts))
     result.diagnostics["competing_fits"] = competing_among(result, [(n, r) for n, r, _ in attempts if r is not None],
                                                            observations, camera, tree)
-    result = _or_without_outliers(result, observations, camera, tree, reference_frame, options)
-    result.diagnostics["runtime_s"] = time.perf_counter() - clock
-    return result
+    return _or_without_outliers(result, observations, camera, tree, reference_frame, options)
 
 
 # A fit that leaves out more than this fraction of the observations, or any track, or moves a
@@ -172,7 +203,7 @@ def _solved_again(result: Result, observations: Observations, camera: Camera, tr
         return None, searched
     wide = replace(options, again_without_outliers=False, adjusted_starts=max(options.adjusted_starts, options.again_starts),
                    abandon_ratio=None)
-    again = reconstruct_ba(kept, camera, tree, reference_frame, wide)
+    again = _searched(kept, camera, tree, reference_frame, wide)
     if not again.ok:
         return None, kept
     fitted = _adjusted_or_none(again, observations, camera, tree, options, check=False)
@@ -280,7 +311,7 @@ def _from_keyframes(observations: Observations, camera: Camera, tree: KinematicT
     frames = observations.frames
     ref_frame = int(frames[0] if reference_frame is None else reference_frame)
     keys = frames[select_keyframes(frames, ref_frame, options.keyframes)]
-    keyed = reconstruct_ba(in_frames(observations, keys), camera, tree, reference_frame,
+    keyed = _searched(in_frames(observations, keys), camera, tree, reference_frame,
                            replace(options, keyframes=None))
     if not keyed.ok:
         return None

@@ -109,6 +109,7 @@ class BundleOptions:
 
     max_iterations: int = 50
     final_iterations: int = 50
+    answer_iterations: int = 500
     robust: bool = True
     robust_rounds: int = 4
     screen_iterations: int = 25

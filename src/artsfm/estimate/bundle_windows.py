@@ -252,9 +252,9 @@ def _window_fits(part: Observations, camera: Camera, tree: KinematicTree, refere
     options = replace(options, reversal=False, top_down=False, top_down_where_doubtful=False,
                       refit_thin_links=False)
     if options.keyframes is not None and len(part.frames) > options.keyframes:  # a long window: on its keyframes
-        from .bundle import reconstruct_ba  # the whole search, on the window's keyframes
+        from .bundle import _searched  # the whole search, on the window's keyframes
 
-        solved = reconstruct_ba(part, camera, tree, reference_frame, options)
+        solved = _searched(part, camera, tree, reference_frame, options)
         return ([(solved.diagnostics["initialization"], solved)] if solved.ok else [],
                 {key: solved.diagnostics.get(key) for key in _START_KEYS})
     attempts, fits = _adjusted_starts(part, camera, tree, reference_frame, options)
