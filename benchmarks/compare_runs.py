@@ -61,9 +61,16 @@ def compare(base: dict, new: dict, scenario: str, resamples: int = 4000) -> list
              f"{[r['seed'] for r in a if search_failure(r)]} -> {[r['seed'] for r in b if search_failure(r)]}",
              f"  CPU median {np.median([r['cpu_s'] for r in a]):.1f} -> {np.median([r['cpu_s'] for r in b]):.1f} s, "
              f"total {np.sum([r['cpu_s'] for r in a]):.0f} -> {np.sum([r['cpu_s'] for r in b]):.0f} s",
+             f"  answers converged {_converged(a)} -> {_converged(b)}",
              f"  moved by more than 0.05 of the bound: {len(moved)}"]
     lines += [f"    seed {s}: {x:.2f} -> {y:.2f}" for s, x, y in moved]
     return lines + competing_lines(b)
+
+
+def _converged(rows: list[dict]) -> str:
+    """"n of m": the rows whose answer converged, of those recording it ("not recorded": none)."""
+    have = [r["converged"] for r in rows if r.get("converged") is not None]
+    return f"{sum(have)} of {len(have)}" if have else "not recorded"
 
 
 def competing_lines(rows: list[dict]) -> list[str]:

@@ -138,6 +138,44 @@ def test_the_final_least_squares_runs_to_convergence_past_the_robust_runs_cap():
     assert not left.diagnostics["converged"] and left.diagnostics["noise_px"] > 2 * 0.01
 
 
+def test_points_that_recede_in_the_long_final_run_are_left_out():
+    """A static base's points have no parallax: the final least squares, run long, pushes some
+    of them away, and the depth prior shrinks the rest to keep their mean."""
+    sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, static_base=True), 1)
+    result, _ = bundle.adjust(_perturbed_truth(sc, 0), sc.observations, sc.camera, sc.tree,
+                              BundleOptions(final_iterations=500))
+    d = result.diagnostics
+    assert d["converged"]
+    z = result.points[:, 2]
+    assert np.all((z > np.median(z) / 20) & (z < 20 * np.median(z)))
+    assert not set(d["depth_not_observable"]) & set(result.point_tracks)
+
+
+def test_the_answer_is_continued_to_its_minimum_on_what_it_keeps():
+    sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, points_per_link=10, outlier_fraction=0.05), 0)
+    obs = sc.observations
+    start = _perturbed_truth(sc, 0)
+    capped, _ = bundle.adjust(start, obs, sc.camera, sc.tree, BundleOptions(max_iterations=2, final_iterations=2))
+    d = capped.diagnostics
+    assert not d["converged"] and d["outlier_observations"] > 0
+    d["initialization"] = "a start"  # the search's report stays as it was
+    done = bundle._converged(capped, obs, sc.camera, sc.tree, BundleOptions())
+    dd = done.diagnostics
+    assert dd["converged"] and dd["iterations"] > d["iterations"] and dd["initialization"] == "a start"
+    # no robust run: the observations it left out stay out, none more
+    assert dd["outlier_observation_ids"] == d["outlier_observation_ids"]
+    assert dd["inlier_observations"] == d["inlier_observations"]
+    assert dd["noise_px"] < d["noise_px"]
+    # the minimum of plain least squares over what it keeps
+    kept = bundle._kept_by(capped, obs)
+    plain, _ = bundle.adjust(start, kept, sc.camera, sc.tree, BundleOptions(robust=False, final_iterations=500))
+    assert plain.diagnostics["converged"]
+    np.testing.assert_allclose(done.angles, plain.angles, atol=1e-5)
+    np.testing.assert_allclose(done.angles_std, plain.angles_std, rtol=1e-3)
+    assert bundle._converged(capped, obs, sc.camera, sc.tree, BundleOptions(answer_iterations=50)) is capped
+    assert bundle._converged(plain, kept, sc.camera, sc.tree, BundleOptions()) is plain
+
+
 def test_angle_uncertainty_is_calibrated():
     """About 68% of the angle errors inside one standard deviation (Gaussian noise, from a start
     in the right basin so the test is about the covariance, not the initialization)."""

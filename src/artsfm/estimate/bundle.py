@@ -38,6 +38,9 @@
    with more of the starts adjusted in full (``BundleOptions.again_starts``),
    that solution adjusted once more over every observation, and the cheaper fit over every
    track kept (:func:`_or_without_outliers`).
+8. Last, where the answer's final least squares stopped at its cap (``BundleOptions.final_iterations``,
+   part of the search), it is continued to its minimum over the observations and points it
+   keeps (:func:`_converged`).
 
 A sequence of more frames than ``BundleOptions.keyframes`` goes through steps 1-5 on that many
 keyframes first (:mod:`.keyframes`); their solution, carried to every frame, is adjusted over all
@@ -104,8 +107,7 @@ def _converged(result: Result, observations: Observations, camera: Camera, tree:
     if d.get("converged", True) or options.answer_iterations <= options.final_iterations:
         return result
     kept = _kept_by(result, observations)
-    plain = replace(options, robust=False, max_iterations=options.answer_iterations,
-                    final_iterations=options.answer_iterations)
+    plain = replace(options, robust=False, final_iterations=options.answer_iterations)
     fitted = _adjusted_or_none(result, kept, camera, tree, plain)
     if fitted is None:
         return result
