@@ -138,19 +138,6 @@ def test_the_final_least_squares_runs_to_convergence_past_the_robust_runs_cap():
     assert not left.diagnostics["converged"] and left.diagnostics["noise_px"] > 2 * 0.01
 
 
-def test_points_that_recede_in_the_long_final_run_are_left_out():
-    """A static base's points have no parallax: the final least squares, run long, pushes some
-    of them away, and the depth prior shrinks the rest to keep their mean."""
-    sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, static_base=True), 1)
-    result, _ = bundle.adjust(_perturbed_truth(sc, 0), sc.observations, sc.camera, sc.tree,
-                              BundleOptions(final_iterations=500))
-    d = result.diagnostics
-    assert d["converged"]
-    z = result.points[:, 2]
-    assert np.all((z > np.median(z) / 20) & (z < 20 * np.median(z)))
-    assert not set(d["depth_not_observable"]) & set(result.point_tracks)
-
-
 def test_the_answer_is_continued_to_its_minimum_on_what_it_keeps():
     sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, points_per_link=10, outlier_fraction=0.05), 0)
     obs = sc.observations

@@ -454,16 +454,15 @@ def _adjust(start: _Start, observations: Observations, options: BundleOptions, a
         solved &= ~unfit
         layout = replace(layout, free_frames=layout.free_frames & solved)
         outlier_obs |= unfit[observed.frame]
-    kept_points = layout.free_points & ~bad_tracks
-    far = _receding(state, kept_points)
-    layout = replace(layout, free_points=kept_points & ~far)
+    far = _receding(state, layout.free_points & ~bad_tracks)
+    layout = replace(layout, free_points=layout.free_points & ~bad_tracks & ~far)
     inlier = ~outlier_obs & layout.free_points[observed.track]
     final = Problem(layout, observed.subset(inlier), None, depth)
     reasons = list(reasons)
     turning, held_params = None, 0  # the pass before the last joints were held, their line and angle parameters
     while True:  # each pass holds at least one more joint rigid, or is the last
-        sol, final = _final_run(final, state, options, init.diagnostics.get("per_link_noise_px", np.nan))
-        state, iterations, layout = sol.state, iterations + sol.iterations, final.layout
+        sol = _final_run(final, state, options, init.diagnostics.get("per_link_noise_px", np.nan))
+        state, iterations = sol.state, iterations + sol.iterations
         r = residuals(state, tree, final.observed.tuple, final.observed.whiten)
         if turning is not None and _turn_shows(r, turning[3], turning[4], held_params):
             # the Wald test leaves out the angles' correlations through the axis, and at high
@@ -488,8 +487,6 @@ def _adjust(start: _Start, observations: Observations, options: BundleOptions, a
         state = replace(state, angles=angles)
         layout = replace(layout, free_joints=layout.free_joints & ~still)
         final = Problem(layout, final.observed, None, depth)
-    far = kept_points & ~layout.free_points  # with those that receded in the final runs
-    inlier &= layout.free_points[observed.track]
     seen = np.zeros((len(frames), len(tree)), bool)
     seen[final.observed.frame, final.observed.link] = True
     observable = (seen.astype(int) @ tree.moved_by().astype(int)) > 0
@@ -530,39 +527,23 @@ def _adjust(start: _Start, observations: Observations, options: BundleOptions, a
 CONSISTENT_NOISE_RATIO = 2.0
 
 
-def _final_run(final: Problem, state: State, options: BundleOptions, per_link_noise_px: float
-               ) -> tuple[Solution, Problem]:
-    """The final least squares from ``state``: ``options.max_iterations``, continued up to
-    ``options.final_iterations`` where it has not converged and its residuals are about the
-    noise the per-link fits see (or they see none), ``options.max_iterations`` at a time; a
-    point that recedes on the way (:func:`_receding`) is left out, as one that receded before
-    the run (static-base seed 7: a point went from 100 to 1e4 times the median depth in 500
-    iterations, shrinking the rest through the depth prior, the angles still after 50). A fit
-    far above that noise is in a wrong basin and is not taken as consistent whatever its
-    convergence: going on with it costs iterations for nothing (outliers seed 0: a fit with a
-    point at depth 3.5e13 ran to 500; seeds 0-5 took 28% more iterations in all where every
-    fit went on, 21% with this test: fits near the noise whose points recede still go on).
-    returns: the Solution and the problem it ended on (without the points that receded)"""
+def _final_run(final: Problem, state: State, options: BundleOptions, per_link_noise_px: float) -> Solution:
+    """The final least squares from ``state``: ``options.max_iterations``, continued (as one
+    run) up to ``options.final_iterations`` where it has not converged and its residuals are
+    about the noise the per-link fits see (or they see none). A fit far above that noise is in
+    a wrong basin and is not taken as consistent whatever its convergence: going on with it
+    costs iterations for nothing (outliers seed 0: a fit with a point at depth 3.5e13 ran to
+    500; seeds 0-5 took 28% more iterations in all where every fit went on, 21% with this
+    test: fits near the noise whose points recede still go on)."""
     sol = levenberg_marquardt(final, state, options.max_iterations)
-    done = sol.iterations
-    if sol.converged or done >= options.final_iterations:
-        return sol, final
+    more = options.final_iterations - sol.iterations
+    if sol.converged or more <= 0:
+        return sol
     noise = np.sqrt(2.0 * sol.cost / _residual_dof(2 * len(final.observed.frame), final.layout))
     if np.isfinite(per_link_noise_px) and not noise < CONSISTENT_NOISE_RATIO * per_link_noise_px + 1e-6:
-        return sol, final
-    while not sol.converged and done < options.final_iterations:
-        chunk = min(options.max_iterations, options.final_iterations - done)
-        far = _receding(sol.state, final.layout.free_points)
-        if far.any():
-            layout = replace(final.layout, free_points=final.layout.free_points & ~far)
-            # the depth prior's target where the points kept are (a change of gauge, not of fit)
-            depth = float(np.exp(np.mean(np.log(sol.state.xyz[layout.free_points, 2]))))
-            final = Problem(layout, final.observed.subset(~far[final.observed.track]), None, depth)
-            sol = levenberg_marquardt(final, sol.state, chunk)
-        else:
-            sol = levenberg_marquardt(final, sol.state, chunk, resume=sol)
-        done += sol.iterations
-    return replace(sol, iterations=done), final
+        return sol
+    rest = levenberg_marquardt(final, sol.state, more, resume=sol)
+    return replace(rest, iterations=sol.iterations + rest.iterations)
 
 
 def _robust_rounds(start: _Start, state: State, layout: Layout, observed: Observed, options: BundleOptions,
