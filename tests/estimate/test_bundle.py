@@ -163,6 +163,31 @@ def test_the_answer_is_continued_to_its_minimum_on_what_it_keeps():
     assert bundle._converged(plain, kept, sc.camera, sc.tree, BundleOptions()) is plain
 
 
+def test_points_pushed_far_in_depth_are_left_out_of_the_answer_in_its_gauge():
+    sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, points_per_link=10), 0)
+    truth = replace(sc.truth, diagnostics={"depth_not_observable": ["x"]}, point_std=np.full(3, 0.01))
+    assert bundle._without_receded(truth) is truth
+    points = truth.points.copy()
+    far = int(np.nonzero(truth.point_links == 2)[0][0])
+    points[far] *= 1e4  # along its ray from the reference camera: the same images
+    out = bundle._without_receded(replace(truth, points=points))
+    keep = np.arange(len(points)) != far
+    assert out.diagnostics["depth_not_observable"] == ["x", truth.point_tracks[far]]
+    assert out.point_tracks == tuple(np.array(truth.point_tracks)[keep])
+    np.testing.assert_array_equal(out.point_links, truth.point_links[keep])
+    assert np.median(out.points[:, 2]) == pytest.approx(1.0)
+    factor = np.median(out.points[:, 2]) / np.median(truth.points[keep, 2])
+    np.testing.assert_allclose(out.points, truth.points[keep] * factor)
+    np.testing.assert_allclose(out.base_translation, truth.base_translation * factor)
+    np.testing.assert_allclose(out.point_std, 0.01 * factor)
+    np.testing.assert_array_equal(out.angles, truth.angles)
+    # the joint point of the link that lost a point: on its axis, across from its kept points' centre
+    n, q = truth.joint_axis[2], out.joint_point[2] / factor
+    np.testing.assert_allclose(np.cross(q - truth.joint_point[2], n), 0.0, atol=1e-12)
+    assert (truth.points[keep & (truth.point_links == 2)].mean(axis=0) - q) @ n == pytest.approx(0.0, abs=1e-12)
+    np.testing.assert_allclose(out.joint_point[1], truth.joint_point[1] * factor)
+
+
 def test_angle_uncertainty_is_calibrated():
     """About 68% of the angle errors inside one standard deviation (Gaussian noise, from a start
     in the right basin so the test is about the covariance, not the initialization)."""
@@ -678,7 +703,7 @@ def test_the_search_again_runs_on_what_the_fit_kept_and_is_taken_where_it_costs_
         searched.append((observations, options))
         return again
 
-    monkeypatch.setattr(bundle, "reconstruct_ba", search)
+    monkeypatch.setattr(bundle, "_searched", search)
     monkeypatch.setattr(bundle, "_adjusted_or_none", lambda init, *args, **kwargs: (
         replace(init, diagnostics={"iterations": 3, "noise_px": 1.0, **KEPT_ALL}), 0.0, None))
     monkeypatch.setattr(bundle, "_grow", lambda result, *args, **kwargs: result)
@@ -711,7 +736,7 @@ def test_the_search_again_must_also_beat_the_first_fit_adjusted_once_more(monkey
     first, *_ = _misled(sc)
     again = replace(sc.truth, diagnostics={"initialization": "again", "initializations_tried": ["again"],
                                            "initializations_left": [], "iterations": 5})
-    monkeypatch.setattr(bundle, "reconstruct_ba", lambda *args, **kwargs: again)
+    monkeypatch.setattr(bundle, "_searched", lambda *args, **kwargs: again)
     from_first = []  # the objects themselves: an id() of a freed object can be reused
 
     def adjusted(init, *args, **kwargs):
@@ -744,7 +769,7 @@ def test_the_search_again_is_made_from_each_fit_taken_while_it_keeps_other_obser
     again = replace(sc.truth, diagnostics={"initialization": "again", "initializations_tried": ["again"],
                                            "initializations_left": [], "iterations": 5})
     searched = []
-    monkeypatch.setattr(bundle, "reconstruct_ba", lambda observations, *args, **kwargs: searched.append(observations) or again)
+    monkeypatch.setattr(bundle, "_searched", lambda observations, *args, **kwargs: searched.append(observations) or again)
 
     def adjusted(init, *args, **kwargs):
         # each fit taken leaves out one more observation than the last, or what the first did
@@ -766,7 +791,7 @@ def test_a_fit_that_kept_everything_is_not_solved_again(monkeypatch):
     sc = simulate_scene(SceneConfig(n_links=3, n_frames=8), 0)
     clean = replace(sc.truth, diagnostics={"outlier_observations": 1, "outlier_observation_ids": [],
                                            "outlier_tracks": [], "relabelled_tracks": []})
-    monkeypatch.setattr(bundle, "reconstruct_ba", lambda *args, **kwargs: pytest.fail("searched again"))
+    monkeypatch.setattr(bundle, "_searched", lambda *args, **kwargs: pytest.fail("searched again"))
     assert bundle._or_without_outliers(clean, sc.observations, sc.camera, sc.tree, None, BundleOptions()) is clean
     first, *_ = _misled(sc)
     off = BundleOptions(again_without_outliers=False)
@@ -781,14 +806,14 @@ def test_a_search_again_that_fails_or_solves_fewer_frames_is_not_taken(monkeypat
     monkeypatch.setattr(bundle_select, "_compared_costs", lambda *args: [1e9, 0.0])
     monkeypatch.setattr(bundle, "_grow", lambda result, *args, **kwargs: result)
     failed = Result.failure(sc.tree, 0, "no start", {"method": "ba"})
-    monkeypatch.setattr(bundle, "reconstruct_ba", lambda *args, **kwargs: failed)
+    monkeypatch.setattr(bundle, "_searched", lambda *args, **kwargs: failed)
     assert bundle._or_without_outliers(first, sc.observations, sc.camera, sc.tree, None, BundleOptions()) is first
     fewer = replace(interpolated(sc.truth, sc.truth.frames[:-1]), diagnostics={"iterations": 1, "noise_px": 1.0})
-    monkeypatch.setattr(bundle, "reconstruct_ba", lambda *args, **kwargs: fewer)
+    monkeypatch.setattr(bundle, "_searched", lambda *args, **kwargs: fewer)
     monkeypatch.setattr(bundle, "_adjusted_or_none", lambda init, *args, **kwargs: (init, 0.0, None))
     assert bundle._or_without_outliers(first, sc.observations, sc.camera, sc.tree, None, BundleOptions()) is first
     monkeypatch.setattr(bundle, "_adjusted_or_none", lambda *args, **kwargs: None)
-    monkeypatch.setattr(bundle, "reconstruct_ba", lambda *args, **kwargs: sc.truth)
+    monkeypatch.setattr(bundle, "_searched", lambda *args, **kwargs: sc.truth)
     assert bundle._or_without_outliers(first, sc.observations, sc.camera, sc.tree, None, BundleOptions()) is first
 
 

@@ -71,7 +71,7 @@ from ..camera import Camera
 from ..model import KinematicTree
 from ..observations import Observations
 from ..result import Result
-from .bundle_fit import BundleOptions, adjust, _adjusted_from, _adjusted_or_none, _carry_left_out, _grow
+from .bundle_fit import BundleOptions, adjust, far_in_depth, _adjusted_from, _adjusted_or_none, _carry_left_out, _grow
 from .bundle_search import _START_KEYS, _adjusted_starts, _best, _no_start, _starts_report
 from .bundle_select import _accepted, _costs_less, charged_costs, competing_among
 from .bundle_windows import _from_window
@@ -92,7 +92,7 @@ def reconstruct_ba(observations: Observations, camera: Camera, tree: KinematicTr
     clock = time.perf_counter()
     result = _searched(observations, camera, tree, reference_frame, options)
     if result.ok:
-        result = _converged(result, observations, camera, tree, options)
+        result = _without_receded(_converged(result, observations, camera, tree, options))
     result.diagnostics["runtime_s"] = time.perf_counter() - clock
     return result
 
@@ -121,6 +121,34 @@ def _converged(result: Result, observations: Observations, camera: Camera, tree:
                                                                if t not in d["depth_not_observable"]]
     other.diagnostics = new
     return other
+
+
+def _without_receded(result: Result) -> Result:
+    """``result`` without the points its final least squares pushed far from the others in depth
+    (:func:`.bundle_fit.far_in_depth`, as the points left out before that run): their depth is
+    not held by the data, and the number the run left would be made up (static-base seed 7: a
+    point at 1e4 times the median depth after the continuation). They are reported with
+    ``depth_not_observable``; each canonical joint point is taken again from the child points
+    kept, and every length scaled back to the gauge (median depth 1). Only the written answer:
+    the fit, its angles and sigmas, are those of every point."""
+    z = result.points[:, 2]
+    far = far_in_depth(z, np.ones(len(z), bool))
+    if not far.any():
+        return result
+    keep = ~far
+    joint_point = result.joint_point.copy()
+    for i in result.tree.joints:
+        child = keep & (result.point_links == i)
+        n, q = result.joint_axis[i], joint_point[i]
+        if child.any() and np.all(np.isfinite(n)):
+            joint_point[i] = q + n * ((result.points[child].mean(axis=0) - q) @ n)
+    factor = 1.0 / float(np.median(z[keep]))
+    d = dict(result.diagnostics)
+    d["depth_not_observable"] = d["depth_not_observable"] + [t for t, f in zip(result.point_tracks, far) if f]
+    return replace(result, points=result.points[keep] * factor, point_links=result.point_links[keep],
+                   point_tracks=tuple(t for t, k in zip(result.point_tracks, keep) if k),
+                   joint_point=joint_point * factor, base_translation=result.base_translation * factor,
+                   point_std=None if result.point_std is None else result.point_std * factor, diagnostics=d)
 
 
 def _searched(observations: Observations, camera: Camera, tree: KinematicTree, reference_frame: int | None,

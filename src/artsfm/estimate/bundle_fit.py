@@ -713,10 +713,15 @@ def _receded_points_fitted(state: State, layout: Layout, observed: Observed, far
 RECEDED_ITERATIONS = 20
 
 
-def _receding(state: State, candidates, factor: float = 20.0) -> np.ndarray:
+def _receding(state: State, candidates) -> np.ndarray:
     """(P,) bool: points the adjustment pushed far beyond the others, whose depth the data does not
-    hold (no parallax, or observations the model cannot explain)."""
-    z = state.xyz[:, 2]
+    hold (no parallax, or observations the model cannot explain): :func:`far_in_depth`."""
+    return far_in_depth(state.xyz[:, 2], candidates)
+
+
+def far_in_depth(z, candidates, factor: float = 20.0) -> np.ndarray:
+    """(P,) bool: the ``candidates`` (P,) bool whose depth ``z`` (P,) is not within ``factor``
+    of the candidates' median depth, either way."""
     median = np.median(z[candidates])
     return candidates & ~((z > median / factor) & (z < median * factor))
 
