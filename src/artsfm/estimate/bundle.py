@@ -40,7 +40,8 @@
    track kept (:func:`_or_without_outliers`).
 8. Last, where the answer's final least squares stopped at its cap (``BundleOptions.final_iterations``,
    part of the search), it is continued to its minimum over the observations and points it
-   keeps (:func:`_converged`).
+   keeps (:func:`_converged`); points that run pushed far in depth are left out of the answer
+   written (:func:`_without_receded`).
 
 A sequence of more frames than ``BundleOptions.keyframes`` goes through steps 1-5 on that many
 keyframes first (:mod:`.keyframes`); their solution, carried to every frame, is adjusted over all
