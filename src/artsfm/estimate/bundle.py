@@ -342,8 +342,7 @@ def _from_keyframes(observations: Observations, camera: Camera, tree: KinematicT
     frames = observations.frames
     ref_frame = int(frames[0] if reference_frame is None else reference_frame)
     keys = frames[select_keyframes(frames, ref_frame, options.keyframes)]
-    keyed = _searched(in_frames(observations, keys), camera, tree, reference_frame,
-                           replace(options, keyframes=None))
+    keyed = _searched(in_frames(observations, keys), camera, tree, reference_frame, replace(options, keyframes=None))
     if not keyed.ok:
         return None
     try:
