@@ -138,7 +138,7 @@ def test_the_final_least_squares_runs_to_convergence_past_the_robust_runs_cap():
     assert not left.diagnostics["converged"] and left.diagnostics["noise_px"] > 2 * 0.01
 
 
-def test_the_answer_is_continued_to_its_minimum_on_what_it_keeps():
+def test_the_answer_is_continued_to_its_minimum_on_what_it_keeps(monkeypatch):
     sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, points_per_link=10, outlier_fraction=0.05), 0)
     obs = sc.observations
     start = _perturbed_truth(sc, 0)
@@ -161,6 +161,9 @@ def test_the_answer_is_continued_to_its_minimum_on_what_it_keeps():
     np.testing.assert_allclose(done.angles_std, plain.angles_std, rtol=1e-3)
     assert bundle._converged(capped, obs, sc.camera, sc.tree, BundleOptions(answer_iterations=50)) is capped
     assert bundle._converged(plain, kept, sc.camera, sc.tree, BundleOptions()) is plain
+    # the search's answer is what reconstruct_ba continues
+    monkeypatch.setattr(bundle, "_searched", lambda *args, **kwargs: capped)
+    np.testing.assert_array_equal(reconstruct_ba(obs, sc.camera, sc.tree).angles, done.angles)
 
 
 def test_points_pushed_far_in_depth_are_left_out_of_the_answer_in_its_gauge():
