@@ -29,7 +29,7 @@ from artsfm.estimate import bundle  # noqa: E402
 
 def paired_rows(scenario: str, seed: int) -> tuple[dict, dict, float]:
     """The benchmark rows of the search's answer and of the answer returned, and the CPU
-    seconds of the continuation (0 where the answer had converged)."""
+    seconds of the continuation (about 0 where the search's answer had converged)."""
     seen = {}
     continued = bundle._converged
 

@@ -101,6 +101,12 @@ class Result:
         return forward_kinematics(self.tree, self.cam_from_ref_base(), axes, pts, angles)
 
 
+def canonical_joint_point(axis, point_on_axis, child_points) -> np.ndarray:
+    """(3,) the formats spec's canonical joint point: the point of the axis line (unit ``axis``
+    (3,) through ``point_on_axis`` (3,)) closest to the centroid of ``child_points`` (K, 3)."""
+    return point_on_axis + axis * ((child_points.mean(axis=0) - point_on_axis) @ axis)
+
+
 def continuous_angles(angles, ref_row: int) -> np.ndarray:
     """Each joint's ``angles`` (F, L) (rad, NaN where unknown) moved by whole turns so that no
     two of its consecutive known angles differ by more than pi, the one at row ``ref_row``

@@ -16,7 +16,7 @@ from .camera import Camera
 from .geometry import se3, so3
 from .model import KinematicTree
 from .observations import Observations
-from .result import Result
+from .result import Result, canonical_joint_point
 
 TRUTH_SCALE_GAUGE = "simulation units (ground truth)"
 
@@ -122,8 +122,7 @@ def _canonical_joint_points(tree, axes, points_on_axis, link_points, point_links
     """
     out = np.full((len(tree), 3), np.nan)
     for i in tree.joints:
-        centroid = link_points[point_links == i].mean(axis=0)
-        out[i] = points_on_axis[i] + axes[i] * np.dot(axes[i], centroid - points_on_axis[i])
+        out[i] = canonical_joint_point(axes[i], points_on_axis[i], link_points[point_links == i])
     return out
 
 

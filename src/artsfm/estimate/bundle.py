@@ -71,7 +71,7 @@ import numpy as np
 from ..camera import Camera
 from ..model import KinematicTree
 from ..observations import Observations
-from ..result import Result
+from ..result import Result, canonical_joint_point
 from .bundle_fit import BundleOptions, adjust, far_in_depth, _adjusted_from, _adjusted_or_none, _carry_left_out, _grow
 from .bundle_search import _START_KEYS, _adjusted_starts, _best, _no_start, _starts_report
 from .bundle_select import _accepted, _costs_less, charged_costs, competing_among
@@ -114,12 +114,11 @@ def _converged(result: Result, observations: Observations, camera: Camera, tree:
         return result
     other = fitted[0]
     od = other.diagnostics
+    _carry_left_out(od, d)
     new = dict(d)
     new.update({key: od[key] for key in ("reprojection_rmse_px", "noise_px", "converged", "inlier_observations",
-                                         "angles_not_observed", "free_links_test")})
+                                         "angles_not_observed", "free_links_test", "depth_not_observable")})
     new["iterations"] = d["iterations"] + od["iterations"]
-    new["depth_not_observable"] = d["depth_not_observable"] + [t for t in od["depth_not_observable"]
-                                                               if t not in d["depth_not_observable"]]
     other.diagnostics = new
     return other
 
@@ -142,7 +141,7 @@ def _without_receded(result: Result) -> Result:
         child = keep & (result.point_links == i)
         n, q = result.joint_axis[i], joint_point[i]
         if child.any() and np.all(np.isfinite(n)):
-            joint_point[i] = q + n * ((result.points[child].mean(axis=0) - q) @ n)
+            joint_point[i] = canonical_joint_point(n, q, result.points[child])
     factor = 1.0 / float(np.median(z[keep]))
     d = dict(result.diagnostics)
     d["depth_not_observable"] = d["depth_not_observable"] + [t for t, f in zip(result.point_tracks, far) if f]

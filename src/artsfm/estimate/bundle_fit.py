@@ -13,7 +13,7 @@ from scipy.stats import chi2
 from ..camera import Camera
 from ..model import KinematicTree
 from ..observations import Observations
-from ..result import SCALE_GAUGE, Result, continuous_angles
+from ..result import SCALE_GAUGE, Result, canonical_joint_point, continuous_angles
 from . import robust, track_labels
 from .bundle_model import Layout, State, depths, residuals
 from .bundle_solver import Observed, Problem, Solution, levenberg_marquardt
@@ -747,8 +747,7 @@ def _assemble(state, layout, solved, frames, ref, observations, track_link, reas
         n, q = state.axes[i], state.points_on_axis[i] * scale
         child = points_ok & (track_link == i)
         if child.any():
-            centre = xyz[child].mean(axis=0)
-            q = q + n * ((centre - q) @ n)
+            q = canonical_joint_point(n, q, xyz[child])
         axes[i], joint_point[i] = n, q
         block = cov_struct[4 * slot[i]:4 * slot[i] + 4, 4 * slot[i]:4 * slot[i] + 4] * sigma2
         with np.errstate(invalid="ignore"):

@@ -29,7 +29,7 @@ from ..camera import Camera
 from ..geometry import se3, so3
 from ..model import KinematicTree, forward_kinematics
 from ..observations import Observations
-from ..result import SCALE_GAUGE, Result, continuous_angles
+from ..result import SCALE_GAUGE, Result, canonical_joint_point, continuous_angles
 from . import paper_equations as eqs
 from .solve import levenberg_marquardt
 from .init import LinkMotions, joint_from_two_motions, noise_px, per_link_motions, signed_angle
@@ -291,8 +291,7 @@ def _assemble(data: _Data, observations, camera, axes, points, motion, diagnosti
     for i in tree.joints:
         child = np.isfinite(xyz).all(axis=1) & (track_link == i)
         if child.any():
-            centre = xyz[child].mean(axis=0)
-            points[i] = points[i] + axes[i] * ((centre - points[i]) @ axes[i])
+            points[i] = canonical_joint_point(axes[i], points[i], xyz[child])
     keep = np.isfinite(xyz).all(axis=1)
     diagnostics = dict(diagnostics, failed_frames=failed_frames,
                        reprojection_rmse_px=_reprojection_rmse(camera, data.uv, track_link, cam_from_ref_link, xyz),
