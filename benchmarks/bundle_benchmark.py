@@ -740,6 +740,8 @@ def main(argv=None) -> int:
     parser.add_argument("--trials", type=int, default=200, help="seeded trials per scenario (ba and opencv)")
     parser.add_argument("--paper-trials", type=int, default=None,
                         help="trials of the paper method per scenario (default: --trials)")
+    parser.add_argument("--methods", default=",".join(METHODS),
+                        help="comma-separated methods of the Monte Carlo trials (default all): " + ", ".join(METHODS))
     parser.add_argument("--seed", type=int, default=0, help="seed of the first trial")
     parser.add_argument("--workers", type=int, default=2, help="worker processes")
     parser.add_argument("--scenarios", default=",".join(SCENARIOS),
@@ -765,6 +767,9 @@ def main(argv=None) -> int:
     if unknown:
         parser.error(f"unknown scenario(s) {', '.join(unknown)}; choose from {', '.join(SCENARIOS)}")
     paper_trials = args.trials if args.paper_trials is None else args.paper_trials
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    if [m for m in methods if m not in METHODS]:
+        parser.error(f"unknown method(s) in {args.methods!r}; choose from {', '.join(METHODS)}")
 
     jobs = []
     for f in reversed(SPEED_FRAMES):  # the longest first, for the balance of the pool
@@ -773,12 +778,13 @@ def main(argv=None) -> int:
              for i in range(args.speed_trials and max(args.speed_trials, 5))]
     if args.trials_of:
         listed = {(row["scenario"], row["method"], row["seed"]) for path in args.trials_of
-                  for row in _load_run(path)["rows"] if row["kind"] == "mc" and row["scenario"] in scenarios}
+                  for row in _load_run(path)["rows"] if row["kind"] == "mc" and row["scenario"] in scenarios
+                  and row["method"] in methods}
         jobs += [("mc", name, method, seed, args.thorough) for name, method, seed in sorted(listed)]
     else:
         for i in range(args.trials):
             for name in scenarios:
-                for method in METHODS:
+                for method in methods:
                     if method == "paper" and i >= paper_trials:
                         continue
                     jobs.append(("mc", name, method, args.seed + i, args.thorough))
