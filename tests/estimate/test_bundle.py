@@ -85,6 +85,10 @@ def test_noise_free_scenes_are_recovered_exactly(scene):
     assert result.diagnostics["outlier_observations"] == 0
     assert result.diagnostics["reprojection_rmse_px"] < 1e-6
     assert result.diagnostics["competing_fits"] == []  # noise free: any other fit costs many noise variances more
+    # no start can end below an exact fit: none of the top-down starts, refits or reversals is made
+    assert result.diagnostics["free_links_test"]["p_value"] is None
+    assert not any(word in name for name in result.diagnostics["initializations_tried"]
+                   for word in ("top-down", "refit", "reversal"))
 
 
 @pytest.mark.parametrize("seed", range(3))

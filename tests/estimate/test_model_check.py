@@ -49,3 +49,12 @@ def test_links_with_too_few_tracks_leave_the_test_undefined():
     got = _test_from(_truth_start(scene, 1.0), scene)
     assert got["statistic"] is None and got["p_value"] is None
     assert got["reason"] == "link 'link1' has 3 tracks with points; a free link needs 4"
+
+
+def test_an_exact_fit_leaves_the_test_undefined():
+    # noise free: the free links' sigma would be the rounding's, and so the statistic
+    scene = simulate_scene(SceneConfig(n_links=3, noise_px=0.0), seed=0)
+    got = _test_from(_truth_start(scene, 1e-3), scene)
+    assert got["statistic"] is None and got["p_value"] is None
+    assert got["reason"].startswith("the fit is exact (residual RMS ")
+    assert got["reason"].endswith("px, below 1e-06): there is no noise to test it against")

@@ -15,7 +15,7 @@ from ..result import Result
 from .basins import align_signs, refit_choices, refitted_links, reversal_choices
 from .bundle_fit import (BundleOptions, EARLY_ABANDON_MARGIN, _Abandoned, _Start, _adjust, _checked, _prepare,
                          _robust_cost, _screen_frames)
-from .bundle_select import _accepted, _consistent, _doubtful, _p_value, _passes, _wrong_basin
+from .bundle_select import _accepted, _consistent, _doubtful, _exact, _p_value, _passes, _wrong_basin
 from .bundle_solver import Problem, levenberg_marquardt
 from .initialize import MirrorStarts, initializations
 from .model_check import FREE_LINKS_P
@@ -82,6 +82,8 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
         if start is not None:
             _run(*start, observations, options, attempts, _best_cost(attempts), fits)
     best = _best(attempts)
+    if best is not None and _exact(best[2]):
+        return attempts, fits  # no start can end below an exact fit
     misled = best is None or _wrong_basin(_checked(best[2], fits[id(best[2])]))
     doubted = not misled and options.top_down_where_doubtful and _doubtful(best[2], bool(refitted_links(mirror, False)))
     most = options.doubted_starts if misled or doubted else options.adjusted_starts  # top-down starts, refits

@@ -16,7 +16,7 @@ from . import robust
 from .bundle_fit import CONSISTENT_NOISE_RATIO, MIN_JOINT_RANGE, _checked, _labels, _prepare, _robust_cost
 from .grow import points_on_links, with_points
 from .keyframes import interpolated
-from .model_check import FREE_LINKS_P
+from .model_check import EXACT_NOISE_PX, FREE_LINKS_P
 from .sparse_links import turn_threshold
 
 
@@ -234,6 +234,16 @@ DOUBT_P = 0.1
 # 400, 67 of them at 0.67-1.48 deg; no answer moved, at twice the CPU), and every fit it mended
 # had 1.58 deg or more (chain3-2px 10, 94: 1.58, 1.79; static-base 37, 101: 1.78, 3.69).
 DOUBT_SIGMA = np.radians(1.5)
+
+
+def _exact(result: Result) -> bool:
+    """The fit explains every track in every frame to rounding (EXACT_NOISE_PX), leaving out no
+    frame, track or observation: no other fit can cost less, and the test against free links,
+    whose scale is that rounding, says nothing of it (a noise-free 5-link tree: p 0.013, doubted,
+    and 18 starts adjusted in full, 45 s, to the answer of the first; :data:`.model_check.EXACT_NOISE_PX`)."""
+    d = result.diagnostics
+    return bool(d["noise_px"] < EXACT_NOISE_PX and d["outlier_observations"] == 0 and not d["outlier_tracks"]
+                and not d["depth_not_observable"] and not d["failed_frames"])
 
 
 def _passes(result: Result) -> bool:

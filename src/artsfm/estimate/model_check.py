@@ -29,6 +29,9 @@ ITERATIONS = 20
 # A fit whose test has a lower p-value is taken for a wrong basin (:mod:`.bundle`) and reported
 # as doubtful (:mod:`artsfm.caveats`).
 FREE_LINKS_P = 1e-3
+# A fit whose residuals' RMS is below this (px) is exact to the precision of the arithmetic (no
+# tracker measures to a millionth of a pixel): the test has no noise to measure it against.
+EXACT_NOISE_PX = 1e-6
 
 
 @dataclass(frozen=True)
@@ -55,6 +58,11 @@ def free_links_test(state: State, layout: Layout, observed: Observed) -> FreeLin
     tree = layout.tree
     r = residuals(state, tree, observed.tuple, observed.whiten)
     rss_articulated = float(np.sum(r**2))
+    if rss_articulated < EXACT_NOISE_PX**2 * r.size:
+        # its sigma would be that of rounding, and the statistic the rounding's (a noise-free
+        # 5-link tree: p 0.013 and 1e-35 for two fits exact to 1e-13 px)
+        return FreeLinksTest(None, None, None, f"the fit is exact (residual RMS {np.sqrt(rss_articulated / r.size):.2g} px, "
+                                               f"below {EXACT_NOISE_PX:g}): there is no noise to test it against")
     n_articulated = layout.n_params
     poses = state.cam_from_ref_link(tree)  # (F, L, 4, 4)
     rss_free, n_free = 0.0, 0
