@@ -639,11 +639,14 @@ def section(args, scenarios, summary: dict, tables: dict, elapsed_s: float, load
     paper_trials = args.paper_trials if args.paper_trials is not None else args.trials
     trials_note = ""
     fewer = [f"{name}: {ba['trials']}" for (name, method), ba in summary.items() if method == "ba" and ba["trials"] < 200]
+    fewer_paper = [f"{name}: {s['trials']}" for (name, method), s in summary.items()
+                   if method == "paper" and s["trials"] < paper_trials]
     if fewer or paper_trials < args.trials:
         per_scenario = (f"{args.trials} seeded trials of ba and opencv per scenario"
                         + (f" ({'; '.join(fewer)})" if fewer and args.trials >= 200 else ""))
         trials_note = (f"\n**Fewer trials than the issue's 200 per scenario**: {per_scenario} and {paper_trials} "
-                       "of the paper method (its reconstructions take several seconds each); the statistics below "
+                       + (f"({'; '.join(fewer_paper)}) " if fewer_paper else "")
+                       + "of the paper method (its reconstructions take several seconds each); the statistics below "
                        "carry the matching Monte Carlo uncertainty.\n")
     return f"""{SECTION}
 
