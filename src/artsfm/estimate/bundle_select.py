@@ -240,7 +240,7 @@ def _exact(result: Result) -> bool:
     """The fit explains every track in every frame to rounding (EXACT_NOISE_PX), leaving out no
     frame, track or observation: no other fit can cost less, and the test against free links,
     whose scale is that rounding, says nothing of it (a noise-free 5-link tree: p 0.013, doubted,
-    and 18 starts adjusted in full, 45 s, to the answer of the first; :data:`.model_check.EXACT_NOISE_PX`)."""
+    and 18 starts adjusted in full, about 50 s, to the answer of the first; :data:`.model_check.EXACT_NOISE_PX`)."""
     d = result.diagnostics
     return bool(d["noise_px"] < EXACT_NOISE_PX and d["outlier_observations"] == 0 and not d["outlier_tracks"]
                 and not d["depth_not_observable"] and not d["failed_frames"])
