@@ -443,19 +443,16 @@ def _outliers_scene(seed=65):
 
 def test_a_fit_misled_by_outliers_is_mended_by_solving_again_without_them(monkeypatch):
     """Outliers seed 65: the first fit finds every outlier and both wrong labels but ends in a
-    basin near the right one (4.4 times the bound); solved again without them, about 1. (Its
-    fit fails the test against free links, and refitting its dense links through their joints
-    mends it as well: the refits are left to the sparse links here.)"""
+    basin near the right one (4.4 times the bound, benchmarks/search_cases.py); solved again
+    without them, about 1. (Its fit fails the test against free links, and refitting its dense
+    links through their joints mends it as well: the refits are left to the sparse links here.)"""
     from artsfm.estimate import basins
     from artsfm.estimate.crb import cramer_rao
 
     monkeypatch.setattr(bundle_search, "refit_choices", lambda *args: basins.refit_choices(*args[:5]))
     sc = _outliers_scene()
     bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, 1.0)
-    first = reconstruct_ba(sc.observations, sc.camera, sc.tree, options=BundleOptions(again_without_outliers=False))
     result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
-    assert "solved_again_without" not in first.diagnostics
-    assert evaluate(first, sc.truth).angle_rmse_deg > 3.0 * bound.angle_rmse_deg
     assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound.angle_rmse_deg
     again = result.diagnostics["solved_again_without"]
     assert again["relabelled_tracks"] == 2 and again["outlier_observations"] >= int(sc.outlier.sum())
@@ -477,13 +474,11 @@ def test_the_search_again_adjusts_more_starts_in_full():
 def test_where_no_start_can_be_adjusted_the_top_down_starts_are_tried():
     """Outliers seed 133: link2's rigid reconstructions are 150-180 deg off in both mirror
     images, and every closed-form start and the paper's put points behind the camera; the
-    top-down start (link2 through its joint) gives a fit (4.2 times the bound), which the
-    searches again without its outliers take to 1.06."""
+    top-down start (link2 through its joint) gives a fit (4.2 times the bound, the first search's
+    in benchmarks/search_cases.py), which the searches again without its outliers take to 1.06."""
     from artsfm.estimate.crb import cramer_rao
 
     sc = _outliers_scene(133)
-    first = reconstruct_ba(sc.observations, sc.camera, sc.tree, options=BundleOptions(again_without_outliers=False))
-    assert first.ok and "top-down" in first.diagnostics["initialization"]
     bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, 1.0)
     result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
     assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound.angle_rmse_deg
@@ -528,7 +523,9 @@ def test_a_refit_where_the_fit_is_doubted_may_not_hold_a_joint_the_doubted_fit_t
 
 def test_where_the_test_accepts_the_cheapest_fit_at_a_low_p_value_the_top_down_starts_are_tried():
     """Chain3-2px seed 134: the fit of the links' own motions the test accepts at p 0.03 is
-    11 deg off in joint 1 (3.1 times the bound); a top-down start reaches the truth's basin (0.6)."""
+    11 deg off in joint 1 (3.1 times the bound, benchmarks/search_cases.py: the search without
+    the doubt's starts, as the windows of a sequence of short tracks are searched); a top-down
+    start reaches the truth's basin (0.6)."""
     from artsfm.estimate.crb import cramer_rao
 
     sc = simulate_scene(SceneConfig(n_links=3, noise_px=2.0), 134)
@@ -536,17 +533,13 @@ def test_where_the_test_accepts_the_cheapest_fit_at_a_low_p_value_the_top_down_s
     assert "top-down" in result.diagnostics["initialization"]
     bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, 2.0)
     assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound.angle_rmse_deg
-    # as the windows of a sequence of short tracks are searched: without them
-    without = reconstruct_ba(sc.observations, sc.camera, sc.tree, options=BundleOptions(top_down_where_doubtful=False))
-    assert not any("top-down" in name for name in without.diagnostics["initializations_tried"])
-    assert 1e-3 <= without.diagnostics["free_links_test"]["p_value"] < bundle_select.DOUBT_P
-    assert evaluate(without, sc.truth).angle_rmse_deg > 2.0 * bound.angle_rmse_deg
 
 
 def test_where_the_fit_is_doubted_every_link_is_refitted_through_its_joint():
     """Chain3-2px seed 161: the fit of the links' own motions, accepted at p 0.086 with angle
     sigmas of 2.4 deg, is 8.3 times the bound; the top-down fit 2.2, and link2 refitted through
-    its joint from that fit's poses of link1 reaches the truth's basin (0.93)."""
+    its joint from that fit's poses of link1 reaches the truth's basin (0.93). Without the doubt's
+    starts and refits: benchmarks/search_cases.py."""
     from artsfm.estimate.crb import cramer_rao
 
     sc = simulate_scene(SceneConfig(n_links=3, noise_px=2.0), 161)
@@ -554,14 +547,12 @@ def test_where_the_fit_is_doubted_every_link_is_refitted_through_its_joint():
     bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, 2.0)
     assert result.diagnostics["initialization"].startswith("joint refit of link2")
     assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound.angle_rmse_deg
-    without = reconstruct_ba(sc.observations, sc.camera, sc.tree, options=BundleOptions(top_down_where_doubtful=False))
-    assert bundle_select._doubtful(without)
-    assert evaluate(without, sc.truth).angle_rmse_deg > 5.0 * bound.angle_rmse_deg
 
 
 def test_where_the_fit_is_doubted_more_top_down_starts_and_refits_are_adjusted_in_full():
     """Chain3-2px seed 168: with 2 of them adjusted in full, as elsewhere, the answer is 4.6
-    times the bound; the top-down start of the truth's basin is ranked lower (1.06)."""
+    times the bound (benchmarks/search_cases.py); the top-down start of the truth's basin is
+    ranked lower (1.06)."""
     from artsfm.estimate.crb import cramer_rao
 
     sc = simulate_scene(SceneConfig(n_links=3, noise_px=2.0), 168)
@@ -569,13 +560,12 @@ def test_where_the_fit_is_doubted_more_top_down_starts_and_refits_are_adjusted_i
     result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
     assert "top-down" in result.diagnostics["initialization"]
     assert evaluate(result, sc.truth).angle_rmse_deg < 1.3 * bound
-    narrow = reconstruct_ba(sc.observations, sc.camera, sc.tree, options=BundleOptions(doubted_starts=2))
-    assert evaluate(narrow, sc.truth).angle_rmse_deg > 3.0 * bound
 
 
 def test_where_the_test_cannot_be_made_the_fit_is_doubted():
     """Sparse3 seed 26 (3 tracks on each non-base link: no link can be fitted alone): 6.97
-    times the bound without the doubt's top-down starts and refits, 0.53 with them."""
+    times the bound without the doubt's top-down starts and refits (benchmarks/search_cases.py),
+    0.53 with them."""
     from artsfm.estimate.crb import cramer_rao
 
     sc = simulate_scene(SceneConfig(n_links=3, points_per_link=(12, 3, 3), noise_px=1.0), 26)
@@ -583,21 +573,6 @@ def test_where_the_test_cannot_be_made_the_fit_is_doubted():
     result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
     assert result.diagnostics["free_links_test"]["p_value"] is None
     assert evaluate(result, sc.truth).angle_rmse_deg < 1.3 * bound
-    without = reconstruct_ba(sc.observations, sc.camera, sc.tree, options=BundleOptions(top_down_where_doubtful=False))
-    assert evaluate(without, sc.truth).angle_rmse_deg > 3.0 * bound
-
-
-def test_where_the_first_fit_is_misled_more_top_down_starts_and_refits_are_adjusted_in_full():
-    """Chain3-2px seed 114: the first fit fails the test against free links; with 2 top-down
-    starts and refits adjusted in full the answer is 5.4 times the bound, with 8 1.18. On a
-    machine whose rounding differs (AMD EPYC: the same numbers to 1e-13 elsewhere) both end in
-    the same wrong basin, 5.33: what holds on both is that the wider search ends at no dearer a
-    fit over every track."""
-    sc = simulate_scene(SceneConfig(n_links=3, noise_px=2.0), 114)
-    result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
-    narrow = reconstruct_ba(sc.observations, sc.camera, sc.tree, options=BundleOptions(doubted_starts=2))
-    costs = bundle.charged_costs([result, narrow], sc.observations, sc.camera, sc.tree)
-    assert costs[0] <= costs[1] + 1e-6 * abs(costs[1])
 
 
 def test_a_fit_is_charged_for_the_frames_another_solved_and_it_dropped():
@@ -616,7 +591,8 @@ def test_a_fit_is_charged_for_the_frames_another_solved_and_it_dropped():
 
 def test_where_no_fit_passes_the_free_links_test_every_link_is_refitted_through_its_joint(monkeypatch):
     """Missing40 seed 127: no start of the links' own motions or top-down gives a fit the test
-    against free links accepts (the one taken without refits p 1.6e-6, 2.99 times the bound);
+    against free links accepts (the one taken without refits p 1.6e-6, 2.99 times the bound,
+    benchmarks/search_cases.py);
     link2 refitted through its joint from a fit's own base and link1 poses reaches the truth's
     basin (0.72). The same with OpenBLAS's Haswell, Sandybridge and Nehalem kernels, whose
     rounding differs (seed 90, the example before, took other paths with two of them)."""
@@ -632,10 +608,6 @@ def test_where_no_fit_passes_the_free_links_test_every_link_is_refitted_through_
     assert refitted[0] == [1, 2]  # both joints, though neither link is sparse
     assert result.diagnostics["initialization"].startswith("joint refit of link2")
     assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound
-    monkeypatch.setattr(bundle_search, "refit_choices", lambda *a: [])
-    without = reconstruct_ba(sc.observations, sc.camera, sc.tree)
-    assert without.diagnostics["free_links_test"]["p_value"] < FREE_LINKS_P
-    assert evaluate(without, sc.truth).angle_rmse_deg > 2.0 * bound
 
 
 def test_where_the_test_cannot_be_made_on_the_fit_taken_every_link_is_refitted(monkeypatch):

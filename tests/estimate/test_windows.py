@@ -102,22 +102,6 @@ def test_widening_adds_frames_on_both_sides_up_to_the_ends():
     assert extension_step(covered) == 2
 
 
-def test_short_tracks_are_solved_through_a_window():
-    """A sequence whose tracks each run over half of it: solved on a window first, every frame
-    in the end, and the angles within twice the Cramer-Rao bound of the truth (2.6 deg at 1 px
-    with a third of the tracks seen in a frame; this seed ends at 1.1 times it, a wrong basin
-    above 5 times)."""
-    config = SceneConfig(n_links=3, points_per_link=24, track_lifetime=0.5, noise_px=1.0)
-    sc = simulate_scene(config, 9)
-    bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, config.noise_px)
-    result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
-    assert result.ok and result.reference_frame == 0
-    window = result.diagnostics["window"]
-    assert len(window) < len(sc.observations.frames) and np.all(np.diff(window) == 1)
-    np.testing.assert_array_equal(result.frames, sc.observations.frames)
-    assert evaluate(result, sc.truth).angle_rmse_deg < 2.0 * bound.angle_rmse_deg
-
-
 def _with_short_tracks(seed=0):
     """A scene of short tracks with some seen in fewer than MIN_TRACK_FRAMES frames."""
     sc = simulate_scene(SceneConfig(n_links=3, points_per_link=12, track_lifetime=0.3, noise_px=1.0), seed)
@@ -222,23 +206,6 @@ def test_the_window_fits_extended_are_distinct_and_the_one_taken_first():
     assert names == ["taken", "other", "third"][:bundle_windows.WINDOW_CANDIDATES]
 
 
-def test_the_whole_sequence_decides_among_the_window_fits():
-    """A window of 7 frames whose first fit is in a wrong basin (4.1 times the bound over the
-    sequence): the fits of the window extended to every frame, the cheapest is the right one
-    (or its depth reversal over every frame, or a refit of either through a joint, which compete
-    with it last: so on a machine whose rounding differs, AMD EPYC, 0.70 times the bound)."""
-    config = SceneConfig(n_links=3, points_per_link=24, track_lifetime=0.5, noise_px=1.0)
-    sc = simulate_scene(config, 24)
-    bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, config.noise_px)
-    result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
-    compared = result.diagnostics["window_candidates"]
-    assert len(compared) >= 2
-    costs = [c["robust_cost"] for c in compared]
-    cheapest = compared[int(np.argmin(costs))]["initialization"]
-    assert cheapest in result.diagnostics["initialization"]
-    assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound.angle_rmse_deg
-
-
 def _scene_and_fitted_truth():
     """A short 3-link scene, its bound at 1 px, and its truth with the diagnostics of a fit."""
     config = SceneConfig(n_links=3, noise_px=1.0, n_frames=8)
@@ -276,13 +243,19 @@ def test_angles_a_window_fit_lost_start_at_their_nearest_frames_in_the_reference
 
 
 def test_the_fits_of_several_windows_compete_over_the_whole_sequence():
-    """tracks-mid seed 20: the window at the reference frame ends in a wrong basin (9.2 times
-    the bound over the sequence); the cheapest of the windows' extended fits comes from another
-    window and is right."""
+    """tracks-mid seed 20 (tracks each over half the sequence): solved on windows of frames
+    first and every frame in the end. The window at the reference frame ends in a wrong basin
+    (9.2 times the bound over the sequence); the cheapest of the windows' extended fits comes
+    from another window and is right. (A window whose own first fit is wrong, mended by the
+    sequence: tracks-mid seed 24 in benchmarks/search_cases.py.)"""
     config = SceneConfig(n_links=3, points_per_link=24, track_lifetime=0.5, noise_px=1.0)
     sc = simulate_scene(config, 20)
     bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, config.noise_px)
     result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
+    assert result.ok
+    window = result.diagnostics["window"]
+    assert len(window) < len(sc.observations.frames) and np.all(np.diff(window) == 1)
+    np.testing.assert_array_equal(result.frames, sc.observations.frames)
     compared = result.diagnostics["window_candidates"]
     assert len({c["window"][0] for c in compared}) >= 2
     cheapest = compared[int(np.argmin([c["robust_cost"] for c in compared]))]
