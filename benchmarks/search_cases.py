@@ -10,7 +10,7 @@ test_windows.py); this script shows what each part is for, which would double th
 Each row is one reconstruction (``artsfm.estimate.bundle.reconstruct_ba``, as the tests call it) of the benchmark's
 scenario at that seed: its angle RMSE over the Cramer-Rao bound, the start its answer came from,
 the p-value of its test against free links, and whether the row holds what the case says of it.
-A case of two rows marked "cost" holds where the default's answer costs no more over every track
+A case of two rows marked "cost" holds where the first row's answer costs no more over every track
 (``bundle.charged_costs``) than the other's. The numbers depend on the machine's rounding (several
 of these seeds take other paths under other BLAS kernels); the RESULTS section names the machine.
 """
@@ -71,8 +71,11 @@ CASES = (
          {DEFAULT: ({}, None, ("<", 1.5)), "no joint refits": ({}, "no_refits", (">", 2.0))},
          "no start gives a fit the test accepts; link2 refitted from a fit's own base and link1 poses"),
     Case("solved again without the outliers found", "outliers", 65,
-         {DEFAULT: ({}, None, ("<", 1.5)), "again_without_outliers off": ({"again_without_outliers": False}, None, (">", 3.0))},
-         "the first fit finds every outlier and both wrong labels but ends in a basin near the right one"),
+         {"joint refits of sparse links only": ({}, "sparse_refits", ("<", 1.5)),
+          "the same, again_without_outliers off": ({"again_without_outliers": False}, "sparse_refits", (">", 3.0))},
+         "the first fit finds every outlier and both wrong labels but ends in a basin near the right one; it "
+         "fails the test against free links, and refitting its dense links through their joints mends it as "
+         "well, so both rows refit the sparse links only (none here), as the test does"),
     Case("the top-down start where no start can be adjusted", "outliers", 133,
          {DEFAULT: ({}, None, ("<", 1.5)), "again_without_outliers off": ({"again_without_outliers": False}, None, (">", 1.5))},
          "link2's rigid fits are 150-180 deg off; only the top-down start gives a fit, which the search again mends"),
@@ -82,10 +85,15 @@ CASES = (
 )
 
 
-def _no_refits():
-    from artsfm.estimate import bundle_search
+def _patched(patch):
+    """Turn off the joint refits (no_refits), or leave them to the links of too few tracks to be
+    fitted alone (sparse_refits: ``basins.refit_choices`` without the links the search asks for)."""
+    from artsfm.estimate import basins, bundle_search
 
-    bundle_search.refit_choices = lambda *args: []
+    if patch == "no_refits":
+        bundle_search.refit_choices = lambda *args: []
+    elif patch == "sparse_refits":
+        bundle_search.refit_choices = lambda *args: basins.refit_choices(*args[:5])
 
 
 def run_variant(job):
@@ -99,8 +107,7 @@ def run_variant(job):
 
     case = CASES[index]
     keywords, patch, _ = case.variants[label]
-    if patch == "no_refits":
-        _no_refits()
+    _patched(patch)
     _, config, _ = SCENARIOS[case.scenario]
     config = SceneConfig(**config)
     scene = simulate_scene(config, case.seed)
@@ -124,8 +131,8 @@ def _holds(case, rows, results):
             from artsfm.simulate import SceneConfig, simulate_scene
 
             scene = simulate_scene(SceneConfig(**SCENARIOS[case.scenario][1]), case.seed)
-            other = next(k for k in case.variants if k != DEFAULT)
-            costs = charged_costs([results[DEFAULT], results[other]], scene.observations, scene.camera, scene.tree)
+            first, other = case.variants
+            costs = charged_costs([results[first], results[other]], scene.observations, scene.camera, scene.tree)
             out[label] = bool(costs[0] <= costs[1] + 1e-6 * abs(costs[1]))
         else:
             op, bound = check
@@ -143,6 +150,8 @@ def render(rows, results, cpu_note) -> str:
              "| part of the search | scenario, seed | run | RMSE / CRB | expected | holds | answer's start | test p | CPU (s) |",
              "|---|---|---|---|---|---|---|---|---|"]
     for index, case in enumerate(CASES):
+        if (index, next(iter(case.variants))) not in rows:
+            continue
         held = _holds(case, {k: rows[index, k] for k in case.variants}, {k: results[index, k] for k in case.variants})
         for label, (_, _, check) in case.variants.items():
             r = rows[index, label]
@@ -151,7 +160,8 @@ def render(rows, results, cpu_note) -> str:
             lines.append(f"| {case.part} | {case.scenario} {case.seed} | {label} | {fmt(r['ratio'])} | {expected} "
                          f"| {'yes' if held[label] else '**no**'} | {r['initialization']} | {p} | {r['cpu']:.0f} |")
     lines += ["", "What each case is:", ""]
-    lines += [f"- {case.scenario} seed {case.seed}: {case.says}." for case in CASES]
+    lines += [f"- {case.scenario} seed {case.seed}: {case.says}." for index, case in enumerate(CASES)
+              if (index, next(iter(case.variants))) in rows]
     return "\n".join(lines) + "\n"
 
 
@@ -172,8 +182,14 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--workers", type=int, default=1, help="processes (one reconstruction each)")
     parser.add_argument("--out", default="-", help="RESULTS.md to write the section into, or - to print it")
+    parser.add_argument("--cases", default=None, help="comma-separated scenario:seed to run (default all; with "
+                        "--out -)")
     args = parser.parse_args(argv)
-    jobs = [(i, label) for i, case in enumerate(CASES) for label in case.variants]
+    chosen = None if args.cases is None else set(args.cases.split(","))
+    if chosen is not None and args.out != "-":
+        parser.error("--cases: the section holds every case; print a part with --out -")
+    jobs = [(i, label) for i, case in enumerate(CASES) for label in case.variants
+            if chosen is None or f"{case.scenario}:{case.seed}" in chosen]
     # a fresh process per job: a patched variant must not leak into the next job
     with multiprocessing.get_context("spawn").Pool(args.workers, maxtasksperchild=1) as pool:
         done = pool.map(run_variant, jobs, chunksize=1)

@@ -106,8 +106,11 @@ def test_joint_that_never_turns_is_undetermined_with_its_reason():
 
     # through the bundle adjustment, with a well-tracked parent (link1 has its own motion):
     # here the start's joint fit keeps a small turn, which the adjustment's test of the angles
-    # (bundle_fit._still_joints) finds within the noise
-    scene = simulate_scene(replace(SPARSE3, points_per_link=(12, 12, 3)), seed=2)
+    # (bundle_fit._still_joints) finds within the noise, or the search's fit turns it 15 deg
+    # and more about an axis its 3 tracks hardly see, and that fit held rigid costs less
+    # (bundle_search._run_holds: this draw, before it, got a made-up axis). 10 frames: over 20
+    # the search, which cannot test a link of 3 tracks against free links, takes 56 s.
+    scene = simulate_scene(replace(SPARSE3, points_per_link=(12, 12, 3), n_frames=10), seed=2)
     angles = scene.truth.angles.copy()
     angles[:, 2] = 0.0
     obs = reprojected(scene, replace(scene.truth, angles=angles), rng, 1.0)

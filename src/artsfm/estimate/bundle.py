@@ -17,7 +17,9 @@
    and every link is where no fit so far passes the test against free links (or it could not
    be made on the fit taken) or the first was doubted.
    Last, the depth reversal of the fit taken so far, the whole object reflected through a
-   plane across the line of sight (:func:`.basins.reversal_choices`), is adjusted too.
+   plane across the line of sight (:func:`.basins.reversal_choices`), is adjusted too, and the fit
+   taken with each turning joint held rigid whose angles it knows to worse than HOLD_SIGMA or
+   whose link has too few tracks of its own (:func:`.bundle_search._run_holds`).
    The lowest cost over every track any fit keeps (:func:`.bundle_select.charged_costs`) among the fits the
    test accepts wins (else, among those leaving the fewest angles undetermined).
 2. Robust refinement: Levenberg-Marquardt on the reprojection error in pixels with a Cauchy loss

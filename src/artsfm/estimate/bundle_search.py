@@ -137,7 +137,42 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
             _leave_out_if_held(attempts, best[2], tree)
     if options.reversal:  # the object's depth reversal of the fit taken: no start above is near it
         _run_reversals(mirror, attempts, fits, screened, observations, camera, tree, options)
+    _run_holds(attempts, fits, observations, camera, tree, options, refitted_links(mirror, False))
     return attempts, fits
+
+
+# A turning joint whose angles the fit knows to worse than this (rad, the RMS of their sigmas) is
+# also tried held rigid, as is that of every link of too few tracks to be fitted alone: such a
+# link whose joint never turns can be fitted turning by 15-145 deg about an axis its 3 tracks
+# hardly see, the angles 4-45 deg uncertain, at a cost below the rigid link's that the turn
+# threshold does not pay for (3 tracks held still relative to the parent, at 1 px: 2 of 6 noise
+# draws over 20 frames, 4 of 6 over 10; the start's fit of the joint, with its parent fixed,
+# had beaten its threshold).
+HOLD_SIGMA = np.radians(5.0)
+
+
+def _run_holds(attempts, fits, observations, camera, tree, options, sparse: list[int]) -> None:
+    """The fit taken, adjusted again with each of its turning joints held rigid whose angles it
+    knows to worse than HOLD_SIGMA or whose link is in ``sparse``, to compete with it (each
+    turning joint charged its turn threshold, :func:`.bundle_select._accepted`)."""
+    name, taken = _accepted(attempts, fits, (observations, camera, tree))
+    if taken.angles_std is None:
+        return
+    for j in tree.joints:
+        sigmas = taken.angles_std[:, j]
+        sigmas = sigmas[np.isfinite(sigmas) & (sigmas > 0.0)]
+        if taken.joint_reason[j] is not None or not sigmas.size:
+            continue
+        if j not in sparse and np.sqrt(np.mean(sigmas**2)) < HOLD_SIGMA:
+            continue
+        reasons = list(taken.joint_reason)
+        reasons[j] = (f"the joint does not turn as far as the data can tell: turning, its angles were known to "
+                      f"{np.degrees(np.sqrt(np.mean(sigmas**2))):.0f} deg RMS, and held rigid the fit costs less, "
+                      "each turning joint charged its turn threshold")
+        start = _usable_start(f"{name}, joint {tree.names[j]} held rigid", replace(taken, joint_reason=tuple(reasons)),
+                              observations, camera, tree, attempts)
+        if start is not None:
+            _run(*start, observations, options, attempts, _best_cost(attempts), fits)
 
 
 def _held_where_turning(result: Result, turning: Result, tree: KinematicTree) -> list[str]:
