@@ -163,12 +163,13 @@ def _run_holds(attempts, fits, observations, camera, tree, options, sparse: list
         sigmas = sigmas[np.isfinite(sigmas) & (sigmas > 0.0)]
         if taken.joint_reason[j] is not None or not sigmas.size:
             continue
-        if j not in sparse and np.sqrt(np.mean(sigmas**2)) < HOLD_SIGMA:
+        sigma = float(np.sqrt(np.mean(sigmas**2)))
+        if j not in sparse and sigma < HOLD_SIGMA:
             continue
         reasons = list(taken.joint_reason)
         reasons[j] = (f"the joint does not turn as far as the data can tell: turning, its angles were known to "
-                      f"{np.degrees(np.sqrt(np.mean(sigmas**2))):.0f} deg RMS, and held rigid the fit costs less, "
-                      "each turning joint charged its turn threshold")
+                      f"{np.degrees(sigma):.0f} deg RMS, and held rigid the fit costs less, each turning joint "
+                      "charged its turn threshold")
         start = _usable_start(f"{name}, joint {tree.names[j]} held rigid", replace(taken, joint_reason=tuple(reasons)),
                               observations, camera, tree, attempts)
         if start is not None:
