@@ -560,3 +560,22 @@ def test_version():
     result = run("--version")
     assert result.exit_code == 0
     assert re.search(r"\d+\.\d+", result.stdout)
+
+
+def test_commands_run_on_one_blas_thread_unless_the_environment_sets_a_count(monkeypatch):
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    from artsfm.cli import one_blas_thread
+
+    def counts():
+        return {pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"}
+
+    for name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        monkeypatch.delenv(name, raising=False)
+    with threadpool_limits(2, user_api="blas"):  # the test process's own limits come back after
+        monkeypatch.setenv("OPENBLAS_NUM_THREADS", "2")
+        one_blas_thread()
+        assert counts() == {2}
+        monkeypatch.delenv("OPENBLAS_NUM_THREADS")
+        one_blas_thread()
+        assert counts() == {1}

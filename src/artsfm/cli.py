@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import math
+import os
 import sys
 import time
 from contextlib import contextmanager
@@ -137,6 +138,27 @@ def main():
       artsfm export result.json --urdf arm.urdf --scale-depth 0.8
       artsfm track-pose result.json new_frames.csv --camera camera.json -o poses.csv
     """
+    one_blas_thread()
+
+
+# A thread count the user asks for in the environment is kept.
+BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def one_blas_thread() -> None:
+    """One BLAS thread for the command, unless the environment sets a count: OpenBLAS's threads
+    spin more than they help on the estimators' small matrices (``artsfm demo`` on 2 cores:
+    31.6 s of CPU and 22.0 s of wall time with its default threads, 19.5 and 20.1 with one;
+    benchmarks/RESULTS.md). threadpoolctl reaches the BLAS libraries already loaded, so SciPy's
+    own is loaded first."""
+    if any(os.environ.get(name) for name in BLAS_THREAD_VARIABLES):
+        return
+    import importlib
+
+    from threadpoolctl import threadpool_limits
+
+    importlib.import_module("scipy.linalg")
+    threadpool_limits(1, user_api="blas")
 
 
 @main.command()
