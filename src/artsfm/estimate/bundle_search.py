@@ -146,7 +146,7 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
 # link whose joint never turns can be fitted turning by 15-145 deg about an axis its 3 tracks
 # hardly see, the angles 4-45 deg uncertain, at a cost below the rigid link's that the turn
 # threshold does not pay for (3 tracks held still relative to the parent, at 1 px: 2 of 6 noise
-# draws over 20 frames, 4 of 6 over 10; the start's fit of the joint, with its parent fixed,
+# draws over 20 frames, 3 of 6 over 10; the start's fit of the joint, with its parent fixed,
 # had beaten its threshold).
 HOLD_SIGMA = np.radians(5.0)
 
