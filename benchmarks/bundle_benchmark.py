@@ -771,8 +771,8 @@ def main(argv=None) -> int:
         parser.error(f"unknown scenario(s) {', '.join(unknown)}; choose from {', '.join(SCENARIOS)}")
     paper_trials = args.trials if args.paper_trials is None else args.paper_trials
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    if [m for m in methods if m not in METHODS]:
-        parser.error(f"unknown method(s) in {args.methods!r}; choose from {', '.join(METHODS)}")
+    if not methods or [m for m in methods if m not in METHODS]:
+        parser.error(f"--methods {args.methods!r}: name one or more of {', '.join(METHODS)}")
 
     jobs = []
     for f in reversed(SPEED_FRAMES):  # the longest first, for the balance of the pool
