@@ -812,25 +812,30 @@ def test_a_fit_without_residual_degrees_of_freedom_is_no_fit():
 def test_joints_whose_angles_are_uncertain_or_whose_links_are_sparse_are_tried_held_rigid(monkeypatch):
     """The fit taken is adjusted again with a turning joint held rigid where its angles are
     known to worse than HOLD_SIGMA or its link has too few tracks to be fitted alone; the start
-    holds that joint with its reason, the others as the fit does."""
+    holds that joint with its reason, the others as the fit does. Where no fit adjusted has such
+    a joint, the fit taken is not even chosen."""
     sc = simulate_scene(SceneConfig(n_links=4, n_frames=6), 0)
     sigmas = np.tile(np.radians([0.0, 1.0, 1.0, 1.0]), (6, 1))
     sigmas[:, 2] = bundle_search.HOLD_SIGMA * 1.01
-    taken = replace(sc.truth, angles_std=sigmas, joint_reason=(None, None, None, None))
-    monkeypatch.setattr(bundle_search, "_accepted", lambda *args: ("fit", taken))
-    starts, runs = [], []
+    starts, runs, chosen = [], [], []
     monkeypatch.setattr(bundle_search, "_usable_start",
                         lambda name, init, *args: starts.append((name, init.joint_reason)) or (name, init))
     monkeypatch.setattr(bundle_search, "_run", lambda name, *args, **kw: runs.append(name))
-    bundle_search._run_holds([], {}, sc.observations, sc.camera, sc.tree, BundleOptions(), sparse=[3])
+
+    def run_holds(taken):
+        monkeypatch.setattr(bundle_search, "_accepted", lambda *args: chosen.append(taken) or ("fit", taken))
+        bundle_search._run_holds([("fit", taken, 1.0), ("failed", None, "why")], {}, sc.observations, sc.camera,
+                                 sc.tree, BundleOptions(), sparse=[3])
+
+    taken = replace(sc.truth, angles_std=sigmas, joint_reason=(None, None, None, None))
+    run_holds(taken)
     assert runs == ["fit, joint link2 held rigid", "fit, joint link3 held rigid"]
     assert [reasons[1] for _, reasons in starts] == [None, None]
     assert "does not turn" in starts[0][1][2] and starts[0][1][3] is None
     assert starts[1][1][2] is None and "does not turn" in starts[1][1][3]
     # a joint the fit already holds, or a fit without sigmas: nothing to try
     runs.clear()
-    taken = replace(taken, joint_reason=(None, None, "held", "held"))
-    bundle_search._run_holds([], {}, sc.observations, sc.camera, sc.tree, BundleOptions(), sparse=[3])
-    taken = replace(taken, angles_std=None)
-    bundle_search._run_holds([], {}, sc.observations, sc.camera, sc.tree, BundleOptions(), sparse=[3])
-    assert runs == []
+    chosen.clear()
+    run_holds(replace(taken, joint_reason=(None, None, "held", "held")))
+    run_holds(replace(taken, angles_std=None))
+    assert runs == [] and chosen == []

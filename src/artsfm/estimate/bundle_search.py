@@ -155,17 +155,10 @@ def _run_holds(attempts, fits, observations, camera, tree, options, sparse: list
     """The fit taken, adjusted again with each of its turning joints held rigid whose angles it
     knows to worse than HOLD_SIGMA or whose link is in ``sparse``, to compete with it (each
     turning joint charged its turn threshold, :func:`.bundle_select._accepted`)."""
+    if not any(_to_hold(result, tree, sparse) for _, result, _ in attempts if result is not None):
+        return  # none could be the one taken: the choice, over every track, is not made twice
     name, taken = _accepted(attempts, fits, (observations, camera, tree))
-    if taken.angles_std is None:
-        return
-    for j in tree.joints:
-        sigmas = taken.angles_std[:, j]
-        sigmas = sigmas[np.isfinite(sigmas) & (sigmas > 0.0)]
-        if taken.joint_reason[j] is not None or not sigmas.size:
-            continue
-        sigma = float(np.sqrt(np.mean(sigmas**2)))
-        if j not in sparse and sigma < HOLD_SIGMA:
-            continue
+    for j, sigma in _to_hold(taken, tree, sparse):
         reasons = list(taken.joint_reason)
         reasons[j] = (f"the joint does not turn as far as the data can tell: turning, its angles were known to "
                       f"{np.degrees(sigma):.0f} deg RMS, and held rigid the fit costs less, each turning joint "
@@ -174,6 +167,22 @@ def _run_holds(attempts, fits, observations, camera, tree, options, sparse: list
                               observations, camera, tree, attempts)
         if start is not None:
             _run(*start, observations, options, attempts, _best_cost(attempts), fits)
+
+
+def _to_hold(result: Result, tree: KinematicTree, sparse: list[int]) -> list[tuple[int, float]]:
+    """(joint, RMS of its angle sigmas in rad) of ``result``'s turning joints that
+    :func:`_run_holds` tries held rigid."""
+    if result.angles_std is None:
+        return []
+    out = []
+    for j in tree.joints:
+        sigmas = result.angles_std[:, j]
+        sigmas = sigmas[np.isfinite(sigmas) & (sigmas > 0.0)]
+        if result.joint_reason[j] is None and sigmas.size:
+            sigma = float(np.sqrt(np.mean(sigmas**2)))
+            if j in sparse or sigma >= HOLD_SIGMA:
+                out.append((j, sigma))
+    return out
 
 
 def _held_where_turning(result: Result, turning: Result, tree: KinematicTree) -> list[str]:
