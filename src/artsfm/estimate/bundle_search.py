@@ -15,7 +15,7 @@ from ..result import Result
 from .basins import align_signs, refit_choices, refitted_links, reversal_choices
 from .bundle_fit import (BundleOptions, EARLY_ABANDON_MARGIN, _Abandoned, _Start, _adjust, _checked, _prepare,
                          _robust_cost, _screen_frames)
-from .bundle_select import _accepted, _consistent, _doubtful, _exact, _p_value, _passes, _wrong_basin
+from .bundle_select import _accepted, _angle_sigma, _consistent, _doubtful, _exact, _p_value, _passes, _wrong_basin
 from .bundle_solver import Problem, levenberg_marquardt
 from .initialize import MirrorStarts, initializations
 from .model_check import FREE_LINKS_P
@@ -172,17 +172,8 @@ def _run_holds(attempts, fits, observations, camera, tree, options, sparse: list
 def _to_hold(result: Result, tree: KinematicTree, sparse: list[int]) -> list[tuple[int, float]]:
     """(joint, RMS of its angle sigmas in rad) of ``result``'s turning joints that
     :func:`_run_holds` tries held rigid."""
-    if result.angles_std is None:
-        return []
-    out = []
-    for j in tree.joints:
-        sigmas = result.angles_std[:, j]
-        sigmas = sigmas[np.isfinite(sigmas) & (sigmas > 0.0)]
-        if result.joint_reason[j] is None and sigmas.size:
-            sigma = float(np.sqrt(np.mean(sigmas**2)))
-            if j in sparse or sigma >= HOLD_SIGMA:
-                out.append((j, sigma))
-    return out
+    sigmas = {j: _angle_sigma(result, j) for j in tree.joints if result.joint_reason[j] is None}
+    return [(j, sigma) for j, sigma in sigmas.items() if sigma > 0.0 and (j in sparse or sigma >= HOLD_SIGMA)]
 
 
 def _held_where_turning(result: Result, turning: Result, tree: KinematicTree) -> list[str]:

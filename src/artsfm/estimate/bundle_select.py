@@ -204,12 +204,12 @@ def _doubtful(result: Result, sparse: bool = False) -> bool:
                 and _angle_sigma(result) >= DOUBT_SIGMA)
 
 
-def _angle_sigma(result: Result) -> float:
-    """RMS of the result's joint-angle sigmas (rad) over the turning joints and the frames where
-    they are estimated; 0 where it has none."""
+def _angle_sigma(result: Result, joint: int | None = None) -> float:
+    """RMS of the result's joint-angle sigmas (rad) over the turning joints (or ``joint`` alone)
+    and the frames where they are estimated; 0 where it has none."""
     if result.angles_std is None:
         return 0.0
-    sigmas = result.angles_std[:, 1:]
+    sigmas = result.angles_std[:, 1:] if joint is None else result.angles_std[:, joint]
     sigmas = sigmas[np.isfinite(sigmas) & (sigmas > 0.0)]
     return float(np.sqrt(np.mean(sigmas ** 2))) if sigmas.size else 0.0
 
