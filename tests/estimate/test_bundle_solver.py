@@ -2,6 +2,7 @@
 covariance against dense linear algebra on the stacked Jacobian, and Levenberg-Marquardt's stop."""
 
 import warnings
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -46,7 +47,7 @@ def _dense(problem, state):
     _, w = problem._robust(r)
     sw = np.ones(len(r)) if w is None else np.sqrt(w)
     fs, nf, nj, npt = lay.frame_size, lay.n_frames, lay.n_joint_params, lay.n_points
-    jj = jj[:, :, np.repeat(lay.free_joints[1:], 4)]
+    jj = jj[:, :, np.repeat(lay.free_lines[1:], 4)]
     jf = jf.copy()
     jf[:, :, 6 + np.nonzero(~lay.free_joints[1:])[0]] = 0.0  # a joint without a line holds its angles
     n = len(r)
@@ -65,9 +66,13 @@ def _dense(problem, state):
 
 
 @pytest.mark.parametrize("points_first", [False, True])
-@pytest.mark.parametrize("seed,scale_px", [(0, None), (1, 2.0), (2, None)])
-def test_normal_equations_and_step_match_dense_linear_algebra(seed, scale_px, points_first):
+@pytest.mark.parametrize("seed,scale_px,lines_held", [(0, None, False), (1, 2.0, False), (2, None, False),
+                                                      (4, 2.0, True)])
+def test_normal_equations_and_step_match_dense_linear_algebra(seed, scale_px, lines_held, points_first):
     problem, state = _problem(seed, scale_px)
+    if lines_held:  # the free joints' angles free, their lines held (a local adjustment)
+        problem = Problem(replace(problem.layout, lines_held=True), problem.observed, scale_px, depth_target=5.0)
+        assert problem.layout.n_joint_params == 0 and problem.layout.free_joints.any()
     problem.points_first = points_first  # either elimination gives the same step
     jac, res = _dense(problem, state)
     h, g = jac.T @ jac, jac.T @ res
@@ -172,3 +177,18 @@ def test_a_problem_without_free_frames_steps_its_structure_alone(points_first):
     h, g = jac.T @ jac, jac.T @ res
     damped = h + 1e-3 * np.diag(np.diag(h)) + 1e-12 * np.eye(len(h))
     np.testing.assert_allclose(held.solve(ne, 1e-3), np.linalg.solve(damped, -g), rtol=1e-8, atol=1e-12)
+
+
+def test_held_lines_stay_where_they_are_and_the_angles_move():
+    """A layout with its lines held (a local adjustment): the free joints' angles move, their
+    lines do not, the held joint keeps its angles too."""
+    problem, state = _problem(6, None)
+    layout = replace(problem.layout, lines_held=True)
+    held = Problem(layout, problem.observed, None, depth_target=5.0)
+    start = bm.retract(state, layout, 1e-2 * np.random.default_rng(3).normal(size=_dense(held, state)[0].shape[1]))
+    sol = levenberg_marquardt(held, start, 50)
+    assert sol.cost < held.cost(start)
+    np.testing.assert_array_equal(sol.state.axes, start.axes)
+    np.testing.assert_array_equal(sol.state.points_on_axis, start.points_on_axis)
+    np.testing.assert_array_equal(sol.state.angles[:, 2], start.angles[:, 2])
+    assert np.abs(sol.state.angles[:, 1] - start.angles[:, 1]).max() > 0

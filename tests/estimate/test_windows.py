@@ -317,25 +317,59 @@ def test_window_fits_that_join_during_their_extension_are_extended_once():
     assert 0.0 <= bundle_select._p_value(bundle_fit._checked(result, untested[id(result)])) <= 1.0
 
 
-def test_the_steps_before_the_last_run_fewer_iterations(monkeypatch):
-    """Every adjustment of an extension's steps but the last (and the growth after them) runs at
-    most EXTENSION_STEP_ITERATIONS iterations, the last step's at most the options' own."""
-    sc, window, fit = _truth_on_a_window()
-    frames = sc.observations.frames
-    calls = []  # (frames covered, max_iterations) of each adjustment
-    adjusted_from = bundle_fit._adjusted_from
+def _recorded_extension(monkeypatch, sc, window, fit, options):
+    """The Result of extending ``fit`` from ``window`` and its steps in order: ("local", frames
+    covered, frames free, max_iterations) or ("all", frames covered, max_iterations) of each
+    adjustment (the growth's after a step's included)."""
+    calls = []
+    adjusted_from, locally = bundle_fit._adjusted_from, bundle_windows.locally_adjusted
 
     def recording(init, observations, camera, tree, options, **how):
-        calls.append((len(observations.frames), options.max_iterations))
+        calls.append(("all", len(observations.frames), options.max_iterations))
         return adjusted_from(init, observations, camera, tree, options, **how)
 
+    def recording_local(result, observations, camera, tree, free, max_iterations):
+        calls.append(("local", len(observations.frames), observations.frames[free], max_iterations))
+        return locally(result, observations, camera, tree, free, max_iterations)
+
     monkeypatch.setattr(bundle_fit, "_adjusted_from", recording)
-    options = bundle.BundleOptions(max_iterations=60)
+    monkeypatch.setattr(bundle_windows, "locally_adjusted", recording_local)
     extended = bundle_windows._extended_over([("fit", fit)], sc.observations, sc.camera, sc.tree, window, options, {})
-    np.testing.assert_array_equal(extended[0][1].frames, frames)
-    assert min(n for n, _ in calls) < len(frames) == max(n for n, _ in calls)
-    assert all(most == (60 if n == len(frames) else bundle_windows.EXTENSION_STEP_ITERATIONS) for n, most in calls)
+    return extended[0][1], calls
+
+
+def test_the_steps_before_the_last_run_fewer_iterations(monkeypatch):
+    """Every adjustment of an extension's steps but the last (local or over all the frames
+    covered, and the growth after them) runs at most EXTENSION_STEP_ITERATIONS iterations, the
+    last step's at most the options' own."""
+    sc, window, fit = _truth_on_a_window()
+    frames = sc.observations.frames
+    result, calls = _recorded_extension(monkeypatch, sc, window, fit, bundle.BundleOptions(max_iterations=60))
+    np.testing.assert_array_equal(result.frames, frames)
+    assert any(c[0] == "local" for c in calls) and calls[-1][:2] == ("all", len(frames))
+    assert all(c[-1] == (60 if c[:2] == ("all", len(frames)) else bundle_windows.EXTENSION_STEP_ITERATIONS)
+               for c in calls)
     assert bundle_windows.EXTENSION_STEP_ITERATIONS < bundle.BundleOptions().max_iterations
+
+
+def test_the_steps_adjust_every_frame_covered_only_when_those_frames_have_doubled(monkeypatch):
+    """A 24-frame sequence of tracks followed over 6 frames, extended from its first window of
+    6: the steps to 8 and 10 frames adjust the new frames and those within a window's length of
+    them alone, the step to 12 every frame covered (twice the window), those to 14-22 alone
+    again (below 24) and the last every frame; the extension ends solved in every frame."""
+    sc = simulate_scene(SceneConfig(n_links=3, points_per_link=24, track_lifetime=0.25, noise_px=1.0, n_frames=24), 3)
+    window = start_window(sc.observations, 0)
+    assert np.nonzero(window)[0].tolist() == list(range(6))
+    fit = replace(interpolated(sc.truth, sc.observations.frames[window]),
+                  diagnostics={"noise_px": 1.0, "per_link_noise_px": 1.0, "iterations": 2,
+                               "outlier_tracks": [], "depth_not_observable": []})
+    result, calls = _recorded_extension(monkeypatch, sc, window, fit, bundle.BundleOptions())
+    steps = [(c[0], c[1]) for c in calls]
+    assert [s for s in steps if s[0] == "local"] == [("local", n) for n in (8, 10, 14, 16, 18, 20, 22)]
+    assert [n for kind, n in steps if kind == "all"][0] == 12 and steps[-1] == ("all", 24)
+    for kind, n, free, _ in (c for c in calls if c[0] == "local"):
+        np.testing.assert_array_equal(free, np.arange(max(0, n - 2 - 6), n))  # 2 new frames, 6 before them
+    np.testing.assert_array_equal(result.frames, sc.observations.frames)
 
 
 def test_tracks_whose_depth_the_window_did_not_hold_are_triangulated_again_as_it_widens(monkeypatch):
@@ -352,13 +386,13 @@ def test_tracks_whose_depth_the_window_did_not_hold_are_triangulated_again_as_it
     left = _without_track(_without_track(fit, both[1]), both[0])
     left.diagnostics.update(depth_not_observable=[far], outlier_tracks=[outlier])
     starts = []  # the tracks with a point in each adjustment's start
-    adjusted_from = bundle_fit._adjusted_from
+    locally = bundle_windows.locally_adjusted
 
-    def recording(init, observations, camera, tree, options, **how):
+    def recording(init, observations, camera, tree, *args):
         starts.append(set(init.point_tracks))
-        return adjusted_from(init, observations, camera, tree, options, **how)
+        return locally(init, observations, camera, tree, *args)
 
-    monkeypatch.setattr(bundle_fit, "_adjusted_from", recording)
+    monkeypatch.setattr(bundle_windows, "locally_adjusted", recording)
     bundle_windows._extended_over([("fit", left)], sc.observations, sc.camera, sc.tree, window,
                                   bundle.BundleOptions(), {})
     assert far in starts[0] and outlier not in starts[0]

@@ -86,14 +86,17 @@ class Layout:
     """Which parameters are free, and where they sit in the parameter vector.
 
     free_frames: (F,) bool, the reference frame and unsolved frames are not free
-    free_joints: (L,) bool, the base and undetermined joints are not free
+    free_joints: (L,) bool, the base and undetermined joints are not free: their angles are held
     free_points: (P,) bool
+    lines_held: the free joints' angles are free and their lines held (a local adjustment
+    inside fixed structure, :mod:`.bundle_local`)
     """
 
     tree: KinematicTree
     free_frames: np.ndarray
     free_joints: np.ndarray
     free_points: np.ndarray
+    lines_held: bool = False
 
     @property
     def frame_size(self) -> int:
@@ -104,8 +107,13 @@ class Layout:
         return int(np.count_nonzero(self.free_frames))
 
     @property
+    def free_lines(self) -> np.ndarray:
+        """(L,) bool: the joints whose lines are free."""
+        return np.zeros_like(self.free_joints) if self.lines_held else self.free_joints
+
+    @property
     def n_joint_params(self) -> int:
-        return 4 * int(np.count_nonzero(self.free_joints))
+        return 4 * int(np.count_nonzero(self.free_lines))
 
     @property
     def n_points(self) -> int:
@@ -121,7 +129,7 @@ class Layout:
         return np.where(self.free_frames, np.cumsum(self.free_frames) - 1, -1)
 
     def joint_slot(self) -> np.ndarray:
-        return np.where(self.free_joints, np.cumsum(self.free_joints) - 1, -1)
+        return np.where(self.free_lines, np.cumsum(self.free_lines) - 1, -1)
 
     def point_slot(self) -> np.ndarray:
         return np.where(self.free_points, np.cumsum(self.free_points) - 1, -1)
@@ -378,7 +386,7 @@ def retract(state: State, layout: Layout, delta, pivots=None, basis=None) -> Sta
     trans[ff] = pivot + np.einsum("fij,fj->fi", turn, trans[ff] - pivot) + d_frame[:, 3:6]
     angles[ff, 1:] += d_frame[:, 6:6 + n_joints]
     axes, points_on_axis = state.axes.copy(), state.points_on_axis.copy()
-    fj = layout.free_joints
+    fj = layout.free_lines
     if fj.any():
         if basis is None:
             basis = across_basis(axes[fj])

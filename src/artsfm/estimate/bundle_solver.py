@@ -134,7 +134,7 @@ class Problem:
         self.point_slot = layout.point_slot()[self._sorted.track]
         self._free_points = np.nonzero(layout.free_points)[0]
         self._rows = SortedRows(layout.tree, self._sorted.frame, self._sorted.link, len(layout.free_frames),
-                                np.nonzero(layout.free_joints[1:])[0] + 1)
+                                np.nonzero(layout.free_lines[1:])[0] + 1)
         # the angle columns of the joints that are not free: a joint without a line holds its
         # link rigid to its parent (its angles stay where they are, 0), it does not turn the
         # link about whatever axis it was left with

@@ -12,6 +12,7 @@ from ..model import KinematicTree
 from ..observations import Observations
 from ..result import Result, rereference
 from .basins import align_signs, joint_refit_starts, reflected_starts
+from .bundle_local import locally_adjusted
 from .bundle_fit import BundleOptions, _adjusted_or_none, _carry_left_out, _checked, _grow
 from .bundle_search import _START_KEYS, _adjusted_starts, _best, _run, _screen, _starts_report, _usable_start
 from .bundle_select import _accepted, _common_noise, _compared_costs, _turn_charges, charged_costs, competing_among
@@ -333,8 +334,11 @@ def _extended_over(solutions: list[tuple[str, Result]], observations: Observatio
                    untested: dict) -> list[tuple[str, Result]]:
     """[(name, Result), ...]: the ``solutions`` on the frames ``window`` (F,) extended
     together a few frames at a time on both sides (:func:`.windows.widened`, the new frames
-    posed against each by :func:`.windows.extended`), each time adjusted over every frame they
-    cover and grown over the tracks they reach (:func:`.bundle_fit._grow`); a fit whose extension breaks
+    posed against each by :func:`.windows.extended`). Where the frames covered have grown to
+    GLOBAL_GROWTH times those of the last adjustment over all of them, and at the end, each is
+    adjusted over every frame it covers and grown over the tracks it reaches
+    (:func:`.bundle_fit._grow`); at the steps between, only the new frames and those within a
+    window's length of them are adjusted (:func:`_locally`). A fit whose extension breaks
     down is dropped, and so is one that joins another's fit on the way (the same robust cost
     and angles, :func:`_same_fit`: tracks-mid seeds 1 and 2, two of a window's fits). The
     Results are not tested against free links (an adjustment per link): their fits go to
@@ -343,9 +347,15 @@ def _extended_over(solutions: list[tuple[str, Result]], observations: Observatio
     frames = observations.frames
     live = [(name, result, result.diagnostics["iterations"]) for name, result in solutions]
     covered, step = window, extension_step(window)
+    adjusted_over = int(window.sum())  # frames of the last adjustment over all the frames covered
     while live and not covered.all():
-        covered = widened(covered, step)
+        before, covered = covered, widened(covered, step)
         part = in_frames(observations, frames[covered])
+        if not covered.all() and covered.sum() < GLOBAL_GROWTH * adjusted_over:
+            free = _near_new(before, covered, int(window.sum()))[covered]
+            live = [(name, *_locally(result, part, camera, tree, free, iterations)) for name, result, iterations in live]
+            continue
+        adjusted_over = int(covered.sum())
         # a joint that turns too little in the frames covered so far is held only where the
         # sequence shows it (tracks-mid seed 2: joint 2 turns 12 deg in every window, 40 over all);
         # a step before the last is adjusted again by the next (EXTENSION_STEP_ITERATIONS)
@@ -374,3 +384,31 @@ def _extended_over(solutions: list[tuple[str, Result]], observations: Observatio
     for _, result, iterations in live:
         result.diagnostics["iterations"] = iterations
     return [(name, result) for name, result, _ in live]
+
+
+# An extension's step is adjusted over every frame covered once these many times the frames of
+# the last such adjustment are covered, and at its end; the steps between adjust the frames near
+# the new ones alone (:func:`_locally`), so that the cost grows as the frames, not their square.
+GLOBAL_GROWTH = 2.0
+
+
+def _near_new(before: np.ndarray, covered: np.ndarray, reach: int) -> np.ndarray:
+    """(F,) bool: the frames ``covered`` (F,) adds to ``before`` (F,) and those of ``before``
+    within ``reach`` frames of them: where the tracks the new frames see were seen too."""
+    new = np.nonzero(covered & ~before)[0]
+    if not len(new):
+        return np.zeros_like(covered)
+    near = np.abs(np.arange(len(covered))[:, None] - new[None, :]).min(axis=1) <= reach
+    return near & covered
+
+
+def _locally(result: Result, part: Observations, camera: Camera, tree: KinematicTree, free: np.ndarray,
+             iterations: int) -> tuple[Result, int]:
+    """(Result, iterations): ``result`` posed in the frames of ``part`` it lacks, the tracks they
+    bring triangulated (as :func:`_extended_over` does), and adjusted on the frames ``free``
+    (``part``'s, (F',) bool) alone (:func:`.bundle_local.locally_adjusted`)."""
+    d = result.diagnostics
+    posed, _, _ = with_new_tracks(extended(result, part, camera), part, camera, tree, d["noise_px"],
+                                  set(d["outlier_tracks"]))
+    adjusted, spent = locally_adjusted(posed, part, camera, tree, free, EXTENSION_STEP_ITERATIONS)
+    return adjusted, iterations + spent
