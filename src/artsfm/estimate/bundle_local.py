@@ -29,8 +29,8 @@ from .sparse_links import fill_nearest
 def locally_adjusted(result: Result, observations: Observations, camera: Camera, tree: KinematicTree,
                      free: np.ndarray, max_iterations: int) -> tuple[Result, int]:
     """(Result, iterations): ``result`` (solved in every frame of ``observations``) with the
-    frames ``free`` (F,) bool and the points of the tracks seen there adjusted, robustly at its
-    noise scale (diagnostics["noise_px"]), over every observation of those tracks; the joint
+    frames ``free`` (F,) bool and the points of the tracks seen there adjusted, robustly (down
+    to its noise scale, diagnostics["noise_px"]), over every observation of those tracks; the joint
     lines, the other frames and every other point held, and so the gauge. A frame of too few
     observations of reconstructed tracks to pose (6 + N) is held as well. The decisions on the
     tracks (outliers, links) are the result's: the adjustment over every frame that follows
@@ -69,12 +69,11 @@ def locally_adjusted(result: Result, observations: Observations, camera: Camera,
         previous, scale = scale, max(robust.inlier_scale(residuals(state, tree, observed.tuple, observed.whiten)), noise)
         if scale > 0.9 * previous:
             break
-    s = state
     rows = np.searchsorted(frames, result.frames)
     index = {t: k for k, t in enumerate(observations.track_ids)}
-    points = s.xyz[[index[t] for t in result.point_tracks]]
-    angles = np.where(free_joints, s.angles[rows], result.angles)
-    return replace(result, base_rotation=s.rot[rows], base_translation=s.trans[rows], angles=angles,
+    points = state.xyz[[index[t] for t in result.point_tracks]]
+    angles = np.where(free_joints, state.angles[rows], result.angles)
+    return replace(result, base_rotation=state.rot[rows], base_translation=state.trans[rows], angles=angles,
                    points=points), iterations
 
 
