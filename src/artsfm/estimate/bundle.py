@@ -60,7 +60,8 @@ The code: this module holds the entry points and the steps over a whole sequence
 windows, the searches again without outliers or short tracks); :mod:`.bundle_search` the
 search over one sequence's starts (step 1), :mod:`.bundle_select` the choice among its fits,
 :mod:`.bundle_fit` one start's adjustment (steps 2-6), :mod:`.bundle_windows` the windows of
-short tracks (:mod:`.bundle_local` their extensions' local steps); :mod:`.bundle_model` and :mod:`.bundle_solver` the model and the solver.
+short tracks (:mod:`.bundle_local` their extensions' local steps); :mod:`.bundle_model` and
+:mod:`.bundle_solver` the model and the solver.
 """
 
 from __future__ import annotations

@@ -371,9 +371,8 @@ def _extended_over(solutions: list[tuple[str, Result]], observations: Observatio
             # 49: the truth's fit on frames 12-19, extended, ended with 3 tracks fewer and 19.0
             # px^2 above the truth's basin, and in it with them; the trial 4.33 -> 2.72 deg of
             # RMSE, the truth-started fit's 2.73)
-            posed, _, _ = with_new_tracks(extended(result, part, camera), part, camera, tree,
-                                          result.diagnostics["noise_px"], set(result.diagnostics["outlier_tracks"]))
-            fitted = _adjusted_or_none(posed, part, camera, tree, step_options, check=False)
+            fitted = _adjusted_or_none(_posed(result, part, camera, tree), part, camera, tree, step_options,
+                                       check=False)
             if fitted is not None and not any(_same_fit(fitted[0], fitted[1], r, c) for _, r, c, _, _ in adjusted):
                 adjusted.append((name, *fitted[:2], iterations, fitted[2]))
         live = []
@@ -388,7 +387,7 @@ def _extended_over(solutions: list[tuple[str, Result]], observations: Observatio
 
 # An extension's step is adjusted over every frame covered once these many times the frames of
 # the last such adjustment are covered, and at its end; the steps between adjust the frames near
-# the new ones alone (:func:`_locally`), so that the cost grows as the frames, not their square.
+# the new ones alone (:func:`_locally`) instead of every frame covered each time.
 GLOBAL_GROWTH = 2.0
 
 
@@ -404,11 +403,17 @@ def _near_new(before: np.ndarray, covered: np.ndarray, reach: int) -> np.ndarray
 
 def _locally(result: Result, part: Observations, camera: Camera, tree: KinematicTree, free: np.ndarray,
              iterations: int) -> tuple[Result, int]:
-    """(Result, iterations): ``result`` posed in the frames of ``part`` it lacks, the tracks they
-    bring triangulated (as :func:`_extended_over` does), and adjusted on the frames ``free``
-    (``part``'s, (F',) bool) alone (:func:`.bundle_local.locally_adjusted`)."""
+    """(Result, iterations): ``result`` :func:`_posed` over ``part`` and adjusted on the frames
+    ``free`` (``part``'s, (F',) bool) alone (:func:`.bundle_local.locally_adjusted`)."""
+    adjusted, spent = locally_adjusted(_posed(result, part, camera, tree), part, camera, tree, free,
+                                       EXTENSION_STEP_ITERATIONS)
+    return adjusted, iterations + spent
+
+
+def _posed(result: Result, part: Observations, camera: Camera, tree: KinematicTree) -> Result:
+    """``result`` posed in the frames of ``part`` it lacks (:func:`.windows.extended`) and the
+    tracks it has no point for triangulated there, but for its outlier tracks."""
     d = result.diagnostics
     posed, _, _ = with_new_tracks(extended(result, part, camera), part, camera, tree, d["noise_px"],
                                   set(d["outlier_tracks"]))
-    adjusted, spent = locally_adjusted(posed, part, camera, tree, free, EXTENSION_STEP_ITERATIONS)
-    return adjusted, iterations + spent
+    return posed
