@@ -312,7 +312,11 @@ def _or_without_short_tracks(result: Result, observations: Observations, camera:
     them), but neither search is the better one everywhere: of tracks-mid seeds 0-29, without
     them seeds 0 and 8 went from 7.4 and 7.8 times the bound to 1.2 and 0.9, and seed 21 from
     1.0 to 20.6. The costs over every track chose the better of the two on all six seeds
-    that differed most (0, 2, 6, 8, 11, 21)."""
+    that differed most (0, 2, 6, 8, 11, 21). At d09b55d this search's fit was taken in 29 of
+    tracks-mid's 100 seeds (1.808 times the bound without it, 1.328 with it); it is made
+    everywhere, as it mends trials whose short tracks all lie among the other points (seed 47:
+    4.15 -> 1.07), and a rule making it only where one is off in depth lost that (1.39 over
+    the 100, benchmarks/RESULTS.md)."""
     seen = np.bincount(observations.track, minlength=len(observations.track_ids))
     keep = seen[observations.track] >= MIN_TRACK_FRAMES
     if keep.all() or len(observations.frames) < MIN_TRACK_FRAMES:
