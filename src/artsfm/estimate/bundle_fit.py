@@ -19,7 +19,7 @@ from .bundle_model import Layout, State, depths, residuals
 from .bundle_solver import Observed, Problem, Solution, levenberg_marquardt
 from .grow import with_new_tracks
 from .model_check import free_links_test
-from .sparse_links import TURN_SIGNIFICANCE, fill_nearest, nearest_index
+from .sparse_links import TURN_SIGNIFICANCE, fill_nearest_columns, nearest_index
 
 
 MIN_JOINT_RANGE = np.deg2rad(0.5)
@@ -316,7 +316,7 @@ def _prepare(init: Result, observations: Observations, camera: Camera, tree: Kin
     # that frame) starts from the nearest frame's: a NaN would put the observations it moves
     # behind the camera, out of the adjustment for good (chain8 seed 11: a link's only
     # observation in a frame, left out so by the growth's adjustment, its angle reported NaN).
-    angles = np.stack([fill_nearest(column) for column in state.angles[nearest].T], axis=1)
+    angles = fill_nearest_columns(state.angles[nearest])
     state = replace(state, rot=state.rot[nearest], trans=state.trans[nearest], angles=angles)
     frame_row = np.searchsorted(frames, observations.frame)
     track_link = tree.link_indices(observations.track_links) if labels is None else labels

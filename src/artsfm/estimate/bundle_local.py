@@ -23,7 +23,7 @@ from .bundle_fit import _labels, _state_from
 from . import robust
 from .bundle_model import Layout, depths, residuals
 from .bundle_solver import Observed, Problem, levenberg_marquardt
-from .sparse_links import fill_nearest
+from .sparse_links import fill_nearest_columns
 
 
 def locally_adjusted(result: Result, observations: Observations, camera: Camera, tree: KinematicTree,
@@ -38,7 +38,7 @@ def locally_adjusted(result: Result, observations: Observations, camera: Camera,
     frames = observations.frames
     state, _, has_point = _state_from(result, frames, observations.track_ids, tree)
     free_joints = np.array([i > 0 and result.joint_reason[i] is None for i in range(len(tree))])
-    angles = np.stack([fill_nearest(column) for column in state.angles.T], axis=1)
+    angles = fill_nearest_columns(state.angles)
     angles[:, ~free_joints] = 0.0
     state = replace(state, angles=angles)
     row = np.searchsorted(frames, observations.frame)
@@ -50,7 +50,7 @@ def locally_adjusted(result: Result, observations: Observations, camera: Camera,
     free_points = np.zeros(len(has_point), bool)
     free_points[observations.track[on & free[row]]] = True
     x = camera.normalized_from_pixels(observations.uv)
-    keep = free_points[observations.track] & (link >= 0) & np.isfinite(x).all(axis=1)
+    keep = free_points[observations.track] & np.isfinite(x).all(axis=1)  # a free point's track has a link
     if not free.any() or not keep.any():
         return result, 0
     observed = Observed(row[keep], observations.track[keep], link[keep], x[keep],

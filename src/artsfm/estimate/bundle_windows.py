@@ -19,7 +19,7 @@ from .bundle_select import _accepted, _common_noise, _compared_costs, _turn_char
 from .grow import with_new_tracks
 from .initialize import SequenceRays
 from .keyframes import in_frames, interpolated
-from .sparse_links import fill_nearest
+from .sparse_links import fill_nearest_columns
 from .windows import extended, extension_step, widened
 
 
@@ -275,7 +275,7 @@ def _in_reference(result: Result, ref_frame: int, observations: Observations, ca
     # starts at its nearest frame's: at the new reference, else the link's points would keep
     # the configuration of the old one, and those observations stay outliers (tracks-mid seed
     # 29: 14 of link2's in frames 0 and 1, a joint held in the end)
-    angles = np.stack([fill_nearest(column) for column in result.angles.T], axis=1)
+    angles = fill_nearest_columns(result.angles)
     moved = rereference(replace(result, angles=angles), ref_frame)
     fitted = _adjusted_or_none(moved, observations, camera, tree, options, relabel=False)
     if fitted is None:

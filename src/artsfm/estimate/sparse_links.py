@@ -369,6 +369,11 @@ def fill_nearest(values) -> np.ndarray:
     return values[nearest_index(np.isfinite(values))]
 
 
+def fill_nearest_columns(values) -> np.ndarray:
+    """(F, L) each column of ``values`` (F, L) with its NaN entries filled as :func:`fill_nearest` fills them."""
+    return np.stack([fill_nearest(column) for column in values.T], axis=1)
+
+
 def turn_threshold(n_angles: int, noise_px: float) -> float:
     """Least drop of the cost (pixels^2, sum of squares) that shows a joint turning: the
     ``TURN_SIGNIFICANCE`` quantile of chi-square with the joint's 4 + ``n_angles`` parameters."""
