@@ -332,14 +332,12 @@ def test_the_starts_left_out_are_listed_with_why():
     sc = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, n_frames=10), 4)
     result = reconstruct_ba(sc.observations, sc.camera, sc.tree, options=BundleOptions(adjusted_starts=1))
     d = result.diagnostics
-    # one start adjusted in full, and the depth reversals of its fit, each to its end whatever
-    # its screened cost, left out only where the test against free links rejects it
-    own = [name for name in d["initializations_tried"] if "depth reversal" not in name]
-    assert len(own) == 1 and len(d["initializations_tried"]) > 1
-    assert d["initialization"] in d["initializations_tried"]
+    assert d["initializations_tried"] == [d["initialization"]]
     left = d["initializations_left"]
     assert left, "the scene has several closed-form starts"
-    assert all(item["why"].startswith("its fit fails the test" if "depth reversal" in item["initialization"]
+    # (the depth reversals of the answer are adjusted whatever their screened cost, and left
+    # after their first robust run where it is above the answer's)
+    assert all(item["why"].startswith("left after " if "depth reversal" in item["initialization"]
                                       else "left out: a higher cost") for item in left)
     assert d["initialization"] not in [item["initialization"] for item in left]
 
