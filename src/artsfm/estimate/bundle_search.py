@@ -245,10 +245,12 @@ def _reversal_competes(p_value: float | None, taken_p: float | None) -> bool:
 
 
 # A depth reversal is left after its first robust run where its cost is above this many times
-# the best fit's. In the 27 trials traced (chain3-1px, chain3-2px, tree6, missing40), every
-# reversal that ended below the best fit's cost was below 0.99 times it after that run (tree6
-# seed 12: 0.77), every other one above 1.016 there; none above 1 ended below 1.
-REVERSAL_ABANDON_RATIO = 1.0
+# the best fit's. In the 27 trials traced at 1-2 px (chain3-1px, chain3-2px, tree6, missing40),
+# every reversal that ended below the best fit's cost was below 0.99 times it after that run
+# (tree6 seed 12: 0.77), every other one above 1.016 there. At 4 px one 0.9% above ended 494 px^2
+# below it, in the truth's basin (chain3-4px seed 51: 4.50 -> 1.51 times the bound; at 1.0 it
+# was left). Run every reversal to its end instead, the 200-frame problem took 1.6 times the CPU.
+REVERSAL_ABANDON_RATIO = 1.02
 
 
 # The diagnostics of the starts: a solve from a first solution's (keyframes, window) reports its.
