@@ -223,29 +223,48 @@ def run_trial(job: tuple) -> dict:
         row["cause"] = "NaN angles in an ok result"
         row["message"] = f"{err.size - finite_err.size} of {err.size} observable angles are NaN"
     if method == "ba":
-        row.update(_oracle(scene, result, bound))
+        row.update(_oracle(scene, result, bound, held=row["cause"] == "joint undetermined"))
     return row
 
 
-def _oracle(scene, result, bound) -> dict:
+def _oracle(scene, result, bound, held: bool = False) -> dict:
     """The maximum-likelihood fit in the truth's basin (adjusted from the true values: an oracle
     no method has) and its charged cost against ba's over the tracks either keeps
     (``bundle.charged_costs``, as the search compares its fits). oracle_cost_below > 0: the
     truth's basin is cheaper (a search failure where that is by more than the noise and the fits
     differ, :func:`_oracle_summary`); <= 0: ba's answer is the better fit of the data (or the
-    truth's own basin), and its error is the estimator's, not the search's."""
+    truth's own basin), and its error is the estimator's, not the search's.
+
+    held: ba reports joints undetermined that the truth turns; the truth's fit is then adjusted
+    again with those joints held rigid, and oracle_held_below (its charged cost below the
+    turning one's) > 0 says the data do not show those turns from the truth either: the test of
+    a turn, not the search, left them undetermined."""
     from artsfm.estimate.bundle import adjust, charged_costs
     from artsfm.evaluate import evaluate
 
     try:
         fit, _ = adjust(scene.truth, scene.observations, scene.camera, scene.tree)
         err, _ = _angle_errors(fit, scene.truth, evaluate(fit, scene.truth), bound.observable, bound.frames)
-        costs = charged_costs([result, fit], scene.observations, scene.camera, scene.tree)
+        fits = [result, fit] + ([_held_as(fit, result, scene)] if held else [])
+        costs = charged_costs(fits, scene.observations, scene.camera, scene.tree)
     except Exception as exc:  # the oracle is a reference, not a trial: its failure is noted, not raised
         return {"oracle_rmse_deg": np.nan, "oracle_cost_below": np.nan, "oracle_note": f"{type(exc).__name__}: {exc}"[:200]}
     err = err[np.isfinite(err)]
-    return {"oracle_rmse_deg": float(np.degrees(np.sqrt(np.mean(err**2)))) if err.size else np.nan,
-            "oracle_cost_below": float(costs[0] - costs[1])}
+    out = {"oracle_rmse_deg": float(np.degrees(np.sqrt(np.mean(err**2)))) if err.size else np.nan,
+           "oracle_cost_below": float(costs[0] - costs[1])}
+    if held:
+        out["oracle_held_below"] = float(costs[1] - costs[2])
+    return out
+
+
+def _held_as(fit, result, scene):
+    """``fit`` adjusted again with the joints ``result`` reports undetermined held rigid."""
+    from dataclasses import replace
+
+    from artsfm.estimate.bundle import adjust
+
+    reasons = tuple(mine if mine is not None else theirs for mine, theirs in zip(result.joint_reason, fit.joint_reason))
+    return adjust(replace(fit, joint_reason=reasons), scene.observations, scene.camera, scene.tree)[0]
 
 
 def _track_decisions(scene, result) -> dict:
@@ -360,6 +379,8 @@ def summarize(rows: list[dict], scenarios) -> dict:
             out[name, method] = {
                 "trials": len(mine), "success": success,
                 "converged": (sum(flagged), len(flagged)),
+                "held_by_data": (sum(r.get("oracle_held_below", 0.0) > 0.0 for r in mine),
+                                 sum("oracle_held_below" in r for r in mine)),
                 "simulated": sum(1 for r in mine if r["cause"] != "scene not simulated"),
                 "with_angles": int(np.sum(np.isfinite(rmse))), "gross": gross,
                 "causes": causes, "messages": messages, "notes": notes,
@@ -434,9 +455,14 @@ def _paired(a: dict, b: dict):
 
 
 def _converged_note(ba: dict) -> str:
-    """Of the trials whose rows record it, how many ended with the last adjustment converged."""
+    """Of the trials whose rows record it, how many ended with the last adjustment converged,
+    and of those with a joint undetermined that the truth turns, how many the truth's fit holds
+    rigid too (:func:`_oracle`)."""
     converged, recorded = ba.get("converged", (0, 0))
-    return f" (converged: {converged}/{recorded})" if recorded else ""
+    by_data, held = ba.get("held_by_data", (0, 0))
+    notes = ([f"converged: {converged}/{recorded}"] if recorded else []) + (
+        [f"undetermined from the truth too: {by_data} of {held} trials with a turning joint undetermined"] if held else [])
+    return f" ({'; '.join(notes)})" if notes else ""
 
 
 def target_table(summary: dict, scenarios) -> str:
@@ -670,7 +696,11 @@ initialization (no ground truth).
   its RMSE, over the finite angles, stays in the error columns). "converged" counts the trials
   whose answer's last Levenberg-Marquardt run met its stopping test (`diagnostics["converged"]`)
   instead of ending at its iteration cap, among those whose rows record it (rows before
-  2026-12-17 do not).
+  2026-12-17 do not). "undetermined from the truth too" counts, of the trials where ba reports
+  undetermined a joint the truth turns, those where the truth's own fit with those joints held
+  rigid is charged less than turning them, as the search charges its fits (`bundle.charged_costs`):
+  the data do not show the turn at the test's level (`sparse_links.TURN_SIGNIFICANCE`), whichever
+  start the search had (rows before 2026-12-18 do not record it).
 - **angle RMSE** of a trial: over all joints and the non-reference frames of the result, only the
   angles that are observable at all (some point of a link the joint moves is seen in that frame;
   links that leave the image make a few angles of the 8-link chain unobservable), after the sign
