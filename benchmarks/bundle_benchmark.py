@@ -14,6 +14,7 @@ Gaussian noise 1 px unless said otherwise; see SCENARIOS):
   static-base   3-link chain whose base does not move (no parallax on the base)
   tracks-mid    3-link chain, 24 tracks per link, each followed over a run of half the frames
   held-joint    3-link chain, each joint at rest over a run of half the frames
+  still-joint   3-link chain whose end link's joint never turns (to be reported undetermined)
 
 Each trial simulates one seeded scene and runs every method through ``artsfm.pipeline.reconstruct``
 (where the pipeline refuses the input, the estimator itself, and the table says so). Errors:
@@ -88,6 +89,8 @@ SCENARIOS = {
                    dict(n_links=3, points_per_link=24, track_lifetime=0.5, noise_px=1.0), 1.15),
     "held-joint": ("3-link chain, 1 px, each joint at rest over a run of half the frames",
                    dict(n_links=3, hold_fraction=0.5, noise_px=1.0), 1.15),
+    "still-joint": ("3-link chain, 1 px, the end link's joint never turns: success reports it undetermined",
+                    dict(n_links=3, still_joints=(2,), noise_px=1.0), 1.15),
 }
 SPEED_FRAMES = (50, 100, 200, 400)
 SPEED_SMALL = ("3 links x 15 tracks/link x 20 frames", dict(n_links=3, points_per_link=15, n_frames=20, noise_px=1.0))
@@ -203,6 +206,8 @@ def run_trial(job: tuple) -> dict:
     ev = evaluate(result, scene.truth)
     err, std = _angle_errors(result, scene.truth, ev, bound.observable, bound.frames)
     ok_joints = [j for j in ev.joints if j.status == "ok"]
+    held_turning = [j for j in ev.joints if j.status != "ok" and j.truth_turns]
+    turned_still = [j for j in ev.joints if j.status == "spurious"]
     finite_err = err[np.isfinite(err)]
     row["angle_rmse_deg"] = float(np.degrees(np.sqrt(np.mean(finite_err**2)))) if finite_err.size else np.nan
     row["axis_error_deg"] = float(np.mean([j.axis_error_deg for j in ok_joints])) if ok_joints else np.nan
@@ -215,9 +220,14 @@ def run_trial(job: tuple) -> dict:
         failed = result.diagnostics.get("failed_frames") or []
         if failed:
             row["message"] += f": {failed[0]['reason']}"
-    elif len(ok_joints) < len(ev.joints):
+    elif held_turning:
         row["cause"] = "joint undetermined"
-        row["message"] = next(j.reason for j in ev.joints if j.status != "ok")[:200]
+        row["message"] = held_turning[0].reason[:200]
+    elif turned_still:
+        row["cause"] = "still joint turned"
+        name = turned_still[0].link
+        turn = np.degrees(np.ptp(result.angles[:, result.tree.index(name)]))
+        row["message"] = f"joint {name} fitted turning by {turn:.1f} deg: {turned_still[0].reason}"[:200]
     elif finite_err.size < err.size:
         # status "ok" with NaN angles: the RMSE above is over the finite ones only
         row["cause"] = "NaN angles in an ok result"
@@ -691,7 +701,8 @@ Seeds {args.seed}.. (trial i uses seed {args.seed} + i for every method, so the 
 scenes). Every method runs through `artsfm.pipeline.reconstruct(..., method=...)` from its own
 initialization (no ground truth).
 
-- **success**: status "ok", every frame of the truth in the result, every joint determined and
+- **success**: status "ok", every frame of the truth in the result, every joint the truth turns
+  determined and every one it does not (still-joint) reported undetermined, and
   every observable angle a number (a trial that fails any of these is counted with its cause below;
   its RMSE, over the finite angles, stays in the error columns). "converged" counts the trials
   whose answer's last Levenberg-Marquardt run met its stopping test (`diagnostics["converged"]`)

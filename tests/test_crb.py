@@ -1,5 +1,7 @@
 """Cramer-Rao bound: against a dense numerically differentiated Fisher matrix, and Monte Carlo."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -120,3 +122,18 @@ def test_an_angle_no_frame_observation_holds_has_no_bound():
     assert np.isfinite(bound.angle_std_deg[3, 1]) and bound.observable[3, 1]
     assert np.isfinite(bound.angle_rmse_deg) and np.isfinite(bound.joint_angle_rmse_deg[1:]).all()
     assert bound.observable.sum() == 5 * 2 - 1
+
+
+def test_a_joint_the_truth_holds_rigid_has_no_bound_and_leaves_the_others_no_looser():
+    sc = simulate_scene(SceneConfig(n_links=3, n_frames=8, still_joints=(2,)), 4)
+    held = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, 1.0)
+    assert not held.observable[:, 2].any() and np.isnan(held.axis_error_deg[2])
+    assert np.all(held.angle_std_deg[:, 2] == 0.0) and np.isfinite(held.joint_angle_rmse_deg[1])
+    # the same scene with the still joint's angles (all 0) and an axis left unknown: parameters
+    # added can only loosen the bound of the rest
+    axis, point = sc.truth.joint_axis.copy(), sc.truth.joint_point.copy()
+    axis[2], point[2] = (0.0, 0.6, 0.8), sc.truth.joint_point[1]
+    free = replace(sc.truth, joint_axis=axis, joint_point=point, joint_reason=(None,) * 3)
+    loose = cramer_rao(free, sc.observations, sc.camera, sc.tree, 1.0)
+    assert held.joint_angle_rmse_deg[1] <= loose.joint_angle_rmse_deg[1] * (1 + 1e-9)
+    assert held.axis_error_deg[1] <= loose.axis_error_deg[1] * (1 + 1e-9)

@@ -141,6 +141,21 @@ def test_missing_frames_undetermined_and_missing_joints():
         ev.joint("nope")
 
 
+def test_joint_that_never_turns_in_the_truth():
+    truth = simulate_scene(SceneConfig(n_links=4, n_frames=6, still_joints=(2,)), 0).truth
+    held = evaluate(truth, truth)  # the truth's own answer: undetermined, rightly
+    assert held.joint("link2").status == "undetermined" and not held.joint("link2").truth_turns
+    assert held.joint("link1").status == "ok" and held.joint("link1").truth_turns
+    assert held.angle_rmse_deg == pytest.approx(0.0, abs=1e-9)
+    axis, point = truth.joint_axis.copy(), truth.joint_point.copy()
+    axis[2], point[2] = (0.0, 0.0, 1.0), truth.joint_point[1]
+    turned = evaluate(replace(truth, joint_axis=axis, joint_point=point, joint_reason=(None,) * 4), truth)
+    assert turned.joint("link2").status == "spurious"
+    assert turned.joint("link2").reason == "the truth's joint has no axis (the joint never turns (simulated still))"
+    assert np.isnan(turned.joint("link2").axis_error_deg)
+    assert turned.angle_rmse_deg == pytest.approx(0.0, abs=1e-9) and turned.joint("link3").status == "ok"
+
+
 def test_table_rows(truth):
     rows = evaluation_table(evaluate(truth, truth))
     assert all(set(r) == {"item", "metric", "value", "unit"} for r in rows)

@@ -338,3 +338,25 @@ def test_scene_joints_hold_still_for_part_of_the_sequence():
 def test_scene_rejects_bad_fractions(knob, value):
     with pytest.raises(ValueError, match=knob):
         simulate_scene(SceneConfig(**{knob: value}), 0)
+
+
+def test_scene_still_joints_never_turn_and_have_no_axis():
+    config = SceneConfig(n_links=4, noise_px=0.0)
+    moving, still = simulate_scene(config, 5), simulate_scene(SceneConfig(n_links=4, noise_px=0.0, still_joints=(2,)), 5)
+    assert np.all(still.truth.angles[:, 2] == 0.0)
+    assert np.abs(moving.truth.angles[:, 2]).max() > 0.1
+    assert np.isnan(still.truth.joint_axis[2]).all() and np.isnan(still.truth.joint_point[2]).all()
+    assert still.truth.joint_reason[2] and still.truth.joint_reason[1] is None
+    # the other joints, the structure and the base move as without the knob
+    np.testing.assert_array_equal(still.truth.angles[:, [1, 3]], moving.truth.angles[:, [1, 3]])
+    np.testing.assert_array_equal(still.truth.points, moving.truth.points)
+    # the observations are the projections of the still truth
+    uv, _ = _projections(still)
+    rows, tracks = _rows(still)
+    np.testing.assert_allclose(still.observations.uv, uv[rows, tracks], atol=1e-6)
+
+
+@pytest.mark.parametrize("still", [(0,), (3,), (1.0,)])
+def test_scene_rejects_still_joints_that_are_not_joints(still):
+    with pytest.raises(ValueError, match=r"still_joints must be links 1\.\.2 \(the base has no joint\)"):
+        simulate_scene(SceneConfig(n_links=3, still_joints=still), 0)

@@ -20,13 +20,16 @@ from .result import Result, rereference
 class JointError:
     """Errors of one joint, named by its child link.
 
-    status: "ok", "undetermined" (the estimate has no axis) or "missing" (no such link)
+    status: "ok", "undetermined" (the estimate has no axis), "missing" (no such link) or
+        "spurious" (the estimate has an axis, the truth none: a joint that never turns)
     axis_error_deg: angle between the estimated and true axes, after the sign flip
     line_distance: distance of the scaled estimated joint line from the true one near the child
         link, relative to the median true depth at the reference frame
     angle_rmse_deg: RMSE of the joint angle over the common frames
     flipped: the estimated axis and angles were negated to match the truth
-    reason: why the joint is undetermined or missing
+    reason: why the joint is undetermined, missing or spurious
+    truth_turns: the truth has an axis for the joint (an undetermined estimate of one that has
+        none is the right answer)
     The three errors are NaN unless status is "ok".
     """
 
@@ -37,6 +40,7 @@ class JointError:
     angle_rmse_deg: float = np.nan
     flipped: bool = False
     reason: str = ""
+    truth_turns: bool = True
 
 
 @dataclass(frozen=True)
@@ -134,7 +138,7 @@ def evaluate(result: Result, truth: Result) -> Evaluation:
     determined = np.all(np.isfinite(result.joint_axis), axis=1)
     joint_pairs = [(result.tree.index(truth.tree.names[j]), j) for j in truth.tree.joints
                    if truth.tree.names[j] in result.tree.names]
-    joint_pairs = [(i, j) for i, j in joint_pairs if determined[i]]
+    joint_pairs = [(i, j) for i, j in joint_pairs if determined[i] and np.isfinite(truth.joint_axis[j]).all()]
     scale, scale_source = _scale(result, truth, joint_pairs)
 
     depth_source = truth.points[:, 2] if len(truth.points) else truth.joint_point[1:, 2]
@@ -151,8 +155,13 @@ def evaluate(result: Result, truth: Result) -> Evaluation:
             joints.append(JointError(name, "missing", reason="the result has no such link"))
             continue
         i = result.tree.index(name)
+        turns = bool(np.isfinite(truth.joint_axis[j]).all())
         if not determined[i]:
-            joints.append(JointError(name, "undetermined", reason=result.joint_reason[i] or ""))
+            joints.append(JointError(name, "undetermined", reason=result.joint_reason[i] or "", truth_turns=turns))
+            continue
+        if not turns:
+            joints.append(JointError(name, "spurious", reason=f"the truth's joint has no axis ({truth.joint_reason[j]})",
+                                     truth_turns=False))
             continue
         n_true, q_true = truth.joint_axis[j], truth.joint_point[j]
         n_est = result.joint_axis[i] / np.linalg.norm(result.joint_axis[i])

@@ -7,7 +7,7 @@ frame of the truth (base pose identity, joint angles 0), as in the formats spec.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -66,6 +66,8 @@ class SceneConfig:
         a tracker's tracks start and end mid-sequence; 1: every track over the whole sequence
     hold_fraction: fraction of the frames over which each joint holds its angle, one contiguous
         run at a random place: a link at rest on its parent for part of the sequence
+    still_joints: links whose joint never turns (angle 0 in every frame); the truth reports them
+        undetermined, as an estimator should (NaN axis and point, the reason in joint_reason)
     fx, width, height, distortion: the camera (fy = fx, principal point at the image centre)
     depth: distance of the object's centroid from the camera, simulation units
     link_length: length of each link, simulation units
@@ -85,6 +87,7 @@ class SceneConfig:
     missing_fraction: float = 0.0
     track_lifetime: float = 1.0
     hold_fraction: float = 0.0
+    still_joints: tuple[int, ...] = ()
     fx: float = 800.0
     width: int = 1280
     height: int = 960
@@ -151,6 +154,20 @@ def _truth(tree, axes, points_on_axis, base_rotation, base_translation, angles,
         points=link_points,
         diagnostics=diagnostics,
     )
+
+
+STILL_REASON = "the joint never turns (simulated still)"
+
+
+def _still(truth: Result, still_joints) -> Result:
+    """``truth`` with ``still_joints`` undetermined: a joint that never turns has no axis."""
+    if not still_joints:
+        return truth
+    axis, point, reasons = truth.joint_axis.copy(), truth.joint_point.copy(), list(truth.joint_reason)
+    for j in still_joints:
+        axis[j] = point[j] = np.nan
+        reasons[j] = STILL_REASON
+    return replace(truth, joint_axis=axis, joint_point=point, joint_reason=tuple(reasons))
 
 
 def _camera_points(truth: Result) -> np.ndarray:
@@ -439,6 +456,9 @@ def simulate_scene(config: SceneConfig, seed: int) -> SimulatedScene:
         raise ValueError(f"n_frames must be >= 2, got {config.n_frames}")
     if config.mislabel_fraction > 0 and config.n_links < 2:
         raise ValueError("mislabelling needs at least two links")
+    if not all(isinstance(j, (int, np.integer)) and 1 <= j < config.n_links for j in config.still_joints):
+        raise ValueError(f"still_joints must be links 1..{config.n_links - 1} (the base has no joint), "
+                         f"got {config.still_joints}")
     camera = config.camera()
     tree = KinematicTree(("base",) + tuple(f"link{i}" for i in range(1, config.n_links)),
                          _parents(config, rng))
@@ -467,6 +487,7 @@ def simulate_scene(config: SceneConfig, seed: int) -> SimulatedScene:
     # the knobs added later draw from their own stream, so the scenes without them are unchanged
     extra = np.random.default_rng((seed, 1))
     _hold(extra, angles, config.hold_fraction)
+    angles[:, list(config.still_joints)] = 0.0
     if config.static_base:
         rotvec = np.zeros((n_frames, 3))
         shift = np.zeros((n_frames, 3))
@@ -476,6 +497,7 @@ def simulate_scene(config: SceneConfig, seed: int) -> SimulatedScene:
     base_rotation, base_translation = _base_about(link_points.mean(axis=0), rotvec, shift)
     truth = _truth(tree, axes, joint_at, base_rotation, base_translation, angles,
                    link_points, point_links, {})
+    truth = _still(truth, config.still_joints)
 
     points_cam = _camera_points(truth)
     uv_clean = camera.project(points_cam)

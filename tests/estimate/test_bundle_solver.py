@@ -104,6 +104,13 @@ def test_covariance_matches_the_dense_inverse():
     for f in range(nf):
         block = cov[f * fs:(f + 1) * fs, f * fs:(f + 1) * fs]
         np.testing.assert_allclose(cov_frame[f], block, rtol=1e-6, atol=1e-9 * np.abs(cov).max())
+    # each joint's angles across the frames: the dense inverse's entries at its columns
+    _, _, across = problem.covariance_with_angles(state)
+    n_joints = fs - 6
+    assert across.shape == (n_joints, nf, nf)
+    for k in range(n_joints):
+        cols = np.arange(nf) * fs + 6 + k
+        np.testing.assert_allclose(across[k], cov[np.ix_(cols, cols)], rtol=1e-6, atol=1e-9 * np.abs(cov).max())
 
 
 def test_levenberg_marquardt_stops_at_the_minimum():

@@ -469,15 +469,15 @@ def _adjust(start: _Start, observations: Observations, options: BundleOptions, a
             # noise its linearization: the cost of holding the joints says they turn after all
             # (chain3-4px seed 18, truth-started: joint 1 turning 28 deg, Wald 37.9 against
             # 43.8, and the held fit failed the test against free links at p 7e-7)
-            sol, layout, final, r, sigma2, cov_struct, cov_frame, reasons = turning
+            sol, layout, final, r, sigma2, cov_struct, cov_frame, reasons, wald = turning
             state = sol.state
             break
         sigma2 = float(np.sum(r**2) / _residual_dof(r.size, layout))
-        cov_struct, cov_frame = final.covariance(state)
-        still, why, n_angles = _still_joints(state, layout, cov_frame, sigma2)
+        cov_struct, cov_frame, cov_angles = final.covariance_with_angles(state)
+        still, why, n_angles, wald = _still_joints(state, layout, cov_angles, sigma2)
         if not still.any() or not options.hold_still:
             break
-        turning = (sol, layout, final, r, sigma2, cov_struct, cov_frame, list(reasons))
+        turning = (sol, layout, final, r, sigma2, cov_struct, cov_frame, list(reasons), wald)
         held_params = int(np.sum(4 + n_angles[still[1:]]))
         # held rigid to its parent and adjusted again: an axis fitted to the noise is no axis
         for i in np.nonzero(still)[0]:
@@ -510,6 +510,8 @@ def _adjust(start: _Start, observations: Observations, options: BundleOptions, a
         angles_not_observed=_angles_not_observed(observable, solved, layout.free_joints, frames, tree),
         per_link_noise_px=init.diagnostics.get("per_link_noise_px", np.nan),
         iterations=iterations, converged=bool(sol.converged),
+        turn_test={tree.names[j]: {"statistic": float(wald[0][j - 1]), "threshold": float(wald[1][j - 1])}
+                   for j in np.nonzero(layout.free_joints)[0]},
     )
     result.diagnostics = diagnostics
     fit = (state, layout, final.observed)
@@ -645,22 +647,28 @@ def _turn_shows(r_held, r_turning, sigma2: float, n_params: int) -> bool:
     return increase > chi2.ppf(TURN_SIGNIFICANCE, n_params)
 
 
-def _still_joints(state: State, layout: Layout, cov_frame, sigma2: float):
-    """(L,) bool: the free joints whose angles are all within the noise of 0, the reasons, and
-    the frames (J,) each joint's test was over.
+def _still_joints(state: State, layout: Layout, cov_angles, sigma2: float):
+    """(L,) bool: the free joints whose angles are all within the noise of 0, the reasons, the
+    frames (J,) each joint's test was over and the test's statistic and threshold (J,), (J,).
 
-    A Wald test: the squared angles over their variances (the diagonal of the frames' covariance
-    blocks; their correlations through the axis are left out), summed over the free frames, is
-    chi-square with that many degrees of freedom where the joint does not turn. A sparse link
-    whose joint never turns can otherwise keep a small turn about some axis that fits its few
-    tracks' noise.
+    A Wald test: the angles over the free frames, weighted by the inverse of their covariance
+    across the frames (``cov_angles`` (J, F_free, F_free) in units of ``sigma2``), is chi-square
+    with that many degrees of freedom where the joint does not turn. A link whose joint never
+    turns can otherwise keep a turn about some axis that fits its tracks' noise. The frames'
+    correlations count: through the line they share, an offset of all the angles together is
+    far less certain than each angle alone (still-joint seeds 2, 4, 5, 6: a still joint fitted
+    turning by 2-7 deg lowered the cost by about chi-square's mean for its parameters, yet its
+    angles over their variances alone summed to about twice the threshold).
     """
     n_joints = len(layout.tree) - 1
-    var = np.einsum("fii->fi", cov_frame)[:, 6:6 + n_joints] * sigma2  # (F_free, J)
-    theta = state.angles[layout.free_frames][:, 1:]
+    theta = state.angles[layout.free_frames][:, 1:]  # (F_free, J)
+    var = np.einsum("jff->fj", cov_angles) * sigma2
     usable = np.isfinite(var) & (var > 0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        statistic = np.where(usable, theta**2 / var, 0.0).sum(axis=0)
+    statistic = np.zeros(n_joints)
+    for j in np.nonzero(usable.any(axis=0))[0]:
+        rows = usable[:, j]
+        weight = np.linalg.pinv(cov_angles[j][np.ix_(rows, rows)] * sigma2, hermitian=True)
+        statistic[j] = float(theta[rows, j] @ weight @ theta[rows, j])
     n = usable.sum(axis=0)
     threshold = chi2.ppf(TURN_SIGNIFICANCE, np.maximum(n, 1))
     still = np.zeros(len(layout.tree), bool)
@@ -668,7 +676,7 @@ def _still_joints(state: State, layout: Layout, cov_frame, sigma2: float):
     why = [None] + [f"the joint does not turn as far as the data can tell: its angles are within the noise of 0 "
                     f"(Wald statistic {statistic[j]:.1f} over {n[j]} frames; a turn shows above {threshold[j]:.1f})"
                     for j in range(n_joints)]
-    return still, why, n
+    return still, why, n, (statistic, threshold)
 
 
 def _few_per_link(flag, link, has_point, n_links: int, fraction: float = 1.0 / 3.0) -> np.ndarray:

@@ -149,19 +149,28 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
 # draws over 20 frames, 3 of 6 over 10; the start's fit of the joint, with its parent fixed,
 # had beaten its threshold).
 HOLD_SIGMA = np.radians(5.0)
+# So is one whose angles' Wald statistic against 0 (diagnostics "turn_test") is below this many
+# times its threshold: a fit in a wrong basin can turn a joint that never turns by 35 deg with
+# 3 deg sigmas, its statistic 86 against 43.8 over 19 frames, where the joint held rigid costs
+# 65 px^2 less (still-joint seed 1, before its charge).
+HOLD_WALD_FACTOR = 3.0
 
 
 def _run_holds(attempts, fits, observations, camera, tree, options, sparse: list[int]) -> None:
     """The fit taken, adjusted again with each of its turning joints held rigid whose angles it
-    knows to worse than HOLD_SIGMA or whose link is in ``sparse``, to compete with it (each
-    turning joint charged its turn threshold, :func:`.bundle_select._accepted`)."""
+    knows to worse than HOLD_SIGMA, whose turn their Wald statistic shows by less than
+    HOLD_WALD_FACTOR times its threshold or whose link is in ``sparse``, to compete with it
+    (each turning joint charged its turn threshold, :func:`.bundle_select._accepted`)."""
     if not any(_to_hold(result, tree, sparse) for _, result, _ in attempts if result is not None):
         return  # none could be the one taken: the choice, over every track, is not made twice
     name, taken = _accepted(attempts, fits, (observations, camera, tree))
+    tests = taken.diagnostics.get("turn_test") or {}
     for j, sigma in _to_hold(taken, tree, sparse):
         reasons = list(taken.joint_reason)
+        test = tests.get(tree.names[j])
+        wald = f", Wald statistic {test['statistic']:.1f} against 0 (threshold {test['threshold']:.1f})" if test else ""
         reasons[j] = (f"the joint does not turn as far as the data can tell: turning, its angles were known to "
-                      f"{np.degrees(sigma):.0f} deg RMS, and held rigid the fit costs less, each turning joint "
+                      f"{np.degrees(sigma):.0f} deg RMS{wald}, and held rigid the fit costs less, each turning joint "
                       "charged its turn threshold")
         start = _usable_start(f"{name}, joint {tree.names[j]} held rigid", replace(taken, joint_reason=tuple(reasons)),
                               observations, camera, tree, attempts)
@@ -173,7 +182,14 @@ def _to_hold(result: Result, tree: KinematicTree, sparse: list[int]) -> list[tup
     """(joint, RMS of its angle sigmas in rad) of ``result``'s turning joints that
     :func:`_run_holds` tries held rigid."""
     sigmas = {j: _angle_sigma(result, j) for j in tree.joints if result.joint_reason[j] is None}
-    return [(j, sigma) for j, sigma in sigmas.items() if sigma > 0.0 and (j in sparse or sigma >= HOLD_SIGMA)]
+    tests = result.diagnostics.get("turn_test") or {}
+
+    def weak(j):
+        test = tests.get(tree.names[j])
+        return test is not None and test["statistic"] < HOLD_WALD_FACTOR * test["threshold"]
+
+    return [(j, sigma) for j, sigma in sigmas.items()
+            if sigma > 0.0 and (j in sparse or sigma >= HOLD_SIGMA or weak(j))]
 
 
 def _held_where_turning(result: Result, turning: Result, tree: KinematicTree) -> list[str]:

@@ -371,6 +371,13 @@ class Problem:
         base points of a static base) gets no variance instead of inverted rounding noise, and
         the caller reports such quantities as undetermined.
         """
+        cov_struct, cov_frame, _ = self.covariance_with_angles(state, rcond, angles=False)
+        return cov_struct, cov_frame
+
+    def covariance_with_angles(self, state: State, rcond: float = COVARIANCE_RCOND, angles: bool = True):
+        """:meth:`covariance` and, with ``angles``, the covariance of each joint's angles across
+        the free frames (N, nF, nF) (else None): frames are correlated through the structure
+        they share, a joint's angles most through its own line."""
         ne = self.normal_equations(state)
         a_inv = np.linalg.pinv(ne.a, rcond=rcond, hermitian=True)
         a_inv_b = a_inv @ ne.b
@@ -380,7 +387,14 @@ class Problem:
         # a_inv_b cov a_inv_b^T per frame: one product over all frames, then batched (fs, S) x (S, fs)
         spread = (a_inv_b.reshape(-1, size) @ cov_struct).reshape(a_inv_b.shape)
         cov_frame = a_inv + spread @ np.swapaxes(a_inv_b, 1, 2)
-        return cov_struct, cov_frame
+        if not angles:
+            return cov_struct, cov_frame, None
+        cols = slice(6, self.layout.frame_size)
+        # frame f with frame g: a_inv_f delta_fg + (a_inv_b_f cov a_inv_b_g^T), per angle column
+        across = np.einsum("fks,gks->kfg", spread[:, cols], a_inv_b[:, cols])
+        diagonal = np.einsum("fkk->kf", a_inv[:, cols, cols])
+        across[:, np.arange(len(a_inv)), np.arange(len(a_inv))] += diagonal
+        return cov_struct, cov_frame, across
 
 
 @dataclass(frozen=True)

@@ -128,7 +128,9 @@ def cramer_rao(scene_truth: Result, observations: Observations, camera: Camera, 
         raise ValueError(f"the reference frame {truth.reference_frame} is not observed")
     free_frames = np.ones(len(frames), bool)
     free_frames[ref] = False
-    free_joints = np.arange(len(tree)) > 0
+    # a joint the truth holds rigid (one that never turns) has no axis to bound: the bound is
+    # that of the model ML with the right choice of turning joints attains
+    free_joints = (np.arange(len(tree)) > 0) & np.array([r is None for r in truth.joint_reason])
     layout = Layout(tree, free_frames, free_joints, has_point.copy())
     z = state.xyz[has_point, 2]
     if not np.all(z > 0.0):
@@ -145,13 +147,13 @@ def cramer_rao(scene_truth: Result, observations: Observations, camera: Camera, 
     seen = np.zeros((len(frames), len(tree)), bool)
     seen[observed.frame, observed.link] = True
     observable = (seen.astype(int) @ tree.moved_by().astype(int)) > 0
-    observable[:, 0] = False
+    observable[:, ~free_joints] = False
     observable[ref] = False
     angle_var[~observable & free_frames[:, None]] = np.nan
-    angle_var[:, 0] = 0.0
+    angle_var[:, ~free_joints] = 0.0
     axis = np.full(len(tree), np.nan)
     slot = layout.joint_slot()
-    for i in tree.joints:
+    for i in np.nonzero(free_joints)[0]:
         block = cov_struct[4 * slot[i]:4 * slot[i] + 2, 4 * slot[i]:4 * slot[i] + 2] * var
         axis[i] = np.degrees(np.sqrt(max(np.trace(block), 0.0)))
     per_joint = np.full(len(tree), np.nan)
