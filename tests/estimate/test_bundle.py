@@ -243,6 +243,25 @@ def test_a_joint_that_never_moves_is_reported_undetermined():
     assert np.nanmax(np.abs(free.angles[:, 2])) < np.radians(5.0)
 
 
+def test_a_still_joint_fitted_turning_by_an_offset_is_held_by_the_angles_covariance_across_frames():
+    """A joint that never turns, started turning by a common offset about a wrong axis: each
+    angle alone is several sigmas from 0, all of them together, through the line they share,
+    are not (still-joint seed 2: the Wald test on the diagonal alone kept it turning, 2-7 deg)."""
+    sc = simulate_scene(SceneConfig(n_links=3, still_joints=(2,)), 2)
+    truth = sc.truth
+    axis, point = truth.joint_axis.copy(), truth.joint_point.copy()
+    axis[2], point[2] = (0.6, 0.0, 0.8), truth.joint_point[1]
+    angles = truth.angles.copy()
+    angles[1:, 2] = np.radians(3.0)
+    start = replace(truth, joint_axis=axis, joint_point=point, angles=angles, joint_reason=(None,) * 3)
+    result, _ = bundle.adjust(start, sc.observations, sc.camera, sc.tree)
+    assert np.isnan(result.joint_axis[2]).all() and "Wald statistic" in result.joint_reason[2]
+    assert result.joint_reason[1] is None
+    assert set(result.diagnostics["turn_test"]) == {"link1"}  # the joints it turns
+    test = result.diagnostics["turn_test"]["link1"]
+    assert test["statistic"] > 10 * test["threshold"]
+
+
 def test_a_turning_joint_the_wald_test_would_hold_is_kept_turning_by_its_cost():
     # 4 px of noise, joint 1 turning 28 deg: the Wald statistic of its angles is 37.9 against 43.8,
     # but held, the fit costs more than the joint's turn threshold
@@ -839,3 +858,14 @@ def test_joints_whose_angles_are_uncertain_or_whose_links_are_sparse_are_tried_h
     run_holds(replace(taken, joint_reason=(None, None, "held", "held")))
     run_holds(replace(taken, angles_std=None))
     assert runs == [] and chosen == []
+    # a joint whose turn its Wald statistic shows weakly, its angles known well: tried held rigid,
+    # the statistic in the reason; one it shows strongly is not
+    sigmas = np.tile(np.radians([0.0, 1.0, 1.0, 1.0]), (6, 1))
+    tests = {"link1": {"statistic": 3.1 * 20.0, "threshold": 20.0},
+             "link2": {"statistic": 2.9 * 20.0, "threshold": 20.0}, "link3": {"statistic": 500.0, "threshold": 20.0}}
+    weak = replace(taken, angles_std=sigmas, diagnostics={"turn_test": tests})
+    assert [j for j, _ in bundle_search._to_hold(weak, sc.tree, sparse=[])] == [2]
+    starts.clear()
+    run_holds(weak)
+    assert runs == ["fit, joint link2 held rigid", "fit, joint link3 held rigid"]  # link3: sparse
+    assert "Wald statistic 58.0 against 0 (threshold 20.0)" in starts[0][1][2]

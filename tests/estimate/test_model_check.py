@@ -4,7 +4,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from artsfm.estimate.bundle import adjust
+from artsfm.estimate.bundle import BundleOptions, adjust
 from artsfm.estimate.initialize import MirrorStarts
 from artsfm.result import rereference
 from artsfm.simulate import SceneConfig, simulate_scene
@@ -58,3 +58,22 @@ def test_an_exact_fit_leaves_the_test_undefined():
     assert got["statistic"] is None and got["p_value"] is None
     assert got["reason"].startswith("the fit is exact (residual RMS ")
     assert got["reason"].endswith("px, below 1e-06): there is no noise to test it against")
+
+
+def test_a_joint_held_rigid_leaves_the_free_links_its_line_and_angles_to_add():
+    """Held rigid, a joint has no line and no angles: the free links add 4 + one angle per
+    non-reference frame more than against the fit turning it, and the true model of a joint
+    that never turns passes (still-joint seed 37 failed at p 0.0005 with its angles counted)."""
+    scene = simulate_scene(SceneConfig(n_links=3, still_joints=(2,)), 37)
+    held = _test_from(_truth_start(scene, 1.0), scene)
+    axis, point = scene.truth.joint_axis.copy(), scene.truth.joint_point.copy()
+    axis[2], point[2] = (0.6, 0.0, 0.8), scene.truth.joint_point[1]
+    angles = scene.truth.angles.copy()
+    angles[1:, 2] = np.random.default_rng(0).normal(scale=0.01, size=len(angles) - 1)
+    turning_start = replace(_truth_start(scene, 1.0), joint_axis=axis, joint_point=point, angles=angles,
+                            joint_reason=(None,) * 3)
+    turning, _ = adjust(turning_start, scene.observations, scene.camera, scene.tree, BundleOptions(hold_still=False))
+    got = turning.diagnostics["free_links_test"]
+    assert turning.joint_reason[2] is None
+    assert held["dof"] - got["dof"] == 4 + 19
+    assert held["p_value"] > 0.001

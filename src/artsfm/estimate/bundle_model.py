@@ -121,8 +121,13 @@ class Layout:
 
     @property
     def n_params(self) -> int:
-        """Free parameters, less the one scale the depth prior fixes."""
-        return self.n_frames * self.frame_size + self.n_joint_params + 3 * self.n_points - 1
+        """Free parameters, less the one scale the depth prior fixes. A frame's angle slots of
+        joints that are not free hold no parameter (their columns are 0): counted, they took 19
+        degrees of freedom per joint held rigid over 20 frames from the test against free links,
+        which then rejected the true model of a joint that never turns (still-joint seed 37:
+        p 0.0005 over 184 dof, 0.009 over the 203 it has)."""
+        frame_params = 6 + int(np.count_nonzero(self.free_joints))
+        return self.n_frames * frame_params + self.n_joint_params + 3 * self.n_points - 1
 
     def frame_slot(self) -> np.ndarray:
         """(F,) position of each frame among the free frames, -1 where fixed."""

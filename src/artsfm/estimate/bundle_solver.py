@@ -391,7 +391,7 @@ class Problem:
             return cov_struct, cov_frame, None
         cols = slice(6, self.layout.frame_size)
         # frame f with frame g: a_inv_f delta_fg + (a_inv_b_f cov a_inv_b_g^T), per angle column
-        across = np.einsum("fks,gks->kfg", spread[:, cols], a_inv_b[:, cols])
+        across = np.swapaxes(spread[:, cols], 0, 1) @ np.transpose(a_inv_b[:, cols], (1, 2, 0))
         diagonal = np.einsum("fkk->kf", a_inv[:, cols, cols])
         across[:, np.arange(len(a_inv)), np.arange(len(a_inv))] += diagonal
         return cov_struct, cov_frame, across
