@@ -88,16 +88,19 @@ def test_in_the_thorough_search_the_top_down_starts_compete_with_a_fit_the_test_
     assert _angle_rmse_deg(without, scene) > 5 * bound.angle_rmse_deg
 
 
-def test_a_top_down_fit_does_not_hold_rigid_a_joint_the_accepted_fit_turns():
-    # 4 px, seed 40: a top-down start holds joint 1 (turning 40 deg) rigid; its fit costs 516
-    # more than the accepted fit of the links' own motions, and without the rule it won by
-    # joint 1's turn charge
-    scene = simulate_scene(SceneConfig(n_links=3, noise_px=4.0), seed=40)
+def test_each_top_down_fit_beside_an_accepted_fit_is_checked_for_joints_it_holds(monkeypatch):
+    """Beside a fit the test against free links accepts, each top-down fit adjusted is left out
+    where it holds a joint that fit turns (``bundle_search._leave_out_if_held``, its own test in
+    test_bundle.py): it would otherwise win by the turn charge alone."""
+    scene = simulate_scene(SceneConfig(n_links=3, noise_px=1.0, n_frames=8), seed=0)
+    checked = []
+    leave_out = bundle_search._leave_out_if_held
+    monkeypatch.setattr(bundle_search, "_leave_out_if_held",
+                        lambda attempts, accepted, tree: checked.append(attempts[-1][0]) or leave_out(attempts, accepted, tree))
     result = bundle.reconstruct_ba(scene.observations, scene.camera, scene.tree,
                                    options=bundle.BundleOptions(top_down=True))
     assert result.ok and all(reason is None for reason in result.joint_reason)
-    left = [item["why"] for item in result.diagnostics["initializations_left"]]
-    assert "it holds joint(s) link1 rigid, which the fit of the links' own motions the test accepts turns" in left
+    assert checked and all("top-down" in name for name in checked)
 
 
 def test_held_where_turning_names_the_joints_one_fit_holds_and_the_other_turns():

@@ -105,9 +105,11 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
                 # beside a fit the test accepts, a top-down fit competes on the links' motions,
                 # not on whether a joint turns: a joint the top-down start (from the base's rigid
                 # reconstruction alone) holds rigid would win by the turn charge where the
-                # accepted fit turns it (chain3-4px seeds 40, 55, 68: joint 1 or 2 reported
-                # undetermined, each turning 40 deg; robust cost 516 and 602 above the accepted
-                # fit's in 40 and 55, 256 above a turning top-down fit's in 68)
+                # accepted fit turns it (chain3-4px seeds 40, 55, 68 before 54e475b: joint 1 or 2
+                # reported undetermined, each turning 40 deg; robust cost 516 and 602 above the
+                # accepted fit's in 40 and 55, 256 above a turning top-down fit's in 68; since
+                # 54e475b the accepted fit of 40 holds joint 1 itself, and so does the truth's
+                # fit charged as the search charges: its turn shows by less than its threshold)
                 _leave_out_if_held(attempts, best[2], tree)
         if best is None:
             # with no start of the links' own, only a fit at the noise the per-link fits see

@@ -284,11 +284,12 @@ class Problem:
         fs = ne.a.shape[1]
         a = ne.a.copy()
         diagonal = a.reshape(len(a), fs * fs)[:, ::fs + 1]  # views of the diagonals (none without free frames)
-        diagonal += damping * diagonal + 1e-12
-        c_damping = damping * np.diag(ne.c) + 1e-12
-        # silent on non-finite values (a point at the camera, :meth:`normal_equations`), as
-        # LAPACK is: the step is not finite and Levenberg-Marquardt rejects it
+        # silent on non-finite values (a point at the camera, :meth:`normal_equations`; a
+        # damping grown past the float range), as LAPACK is: the step is not finite and
+        # Levenberg-Marquardt rejects it
         with np.errstate(all="ignore"):
+            diagonal += damping * diagonal + 1e-12
+            c_damping = damping * np.diag(ne.c) + 1e-12
             if self.points_first:
                 return self._points_first(ne, a, c_damping)
             c = np.array(ne.c, order="F")  # as BLAS wants it
