@@ -117,6 +117,12 @@ def _converged(result: Result, observations: Observations, camera: Camera, tree:
         return result
     other = fitted[0]
     od = other.diagnostics
+    if set(od["depth_not_observable"]) - set(d["depth_not_observable"]):
+        # the plain run followed the depths the data do not hold out of their reach (a static
+        # base's points: static-base seed 77, 10 base points pushed far in 44 iterations, the
+        # test against free links no longer possible, the angles 0.78 -> 4.37 deg RMSE): that
+        # is no polish of the answer, which stays as the search left it
+        return result
     _carry_left_out(od, d)
     new = dict(d)
     new.update({key: od[key] for key in ("reprojection_rmse_px", "noise_px", "converged", "inlier_observations",
