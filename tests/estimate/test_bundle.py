@@ -168,6 +168,10 @@ def test_the_answer_is_continued_to_its_minimum_on_what_it_keeps(monkeypatch):
     # the search's answer is what reconstruct_ba continues
     monkeypatch.setattr(bundle, "_searched", lambda *args, **kwargs: capped)
     np.testing.assert_array_equal(reconstruct_ba(obs, sc.camera, sc.tree).angles, done.angles)
+    # a continuation that pushes points the answer kept out of the data's reach is not taken
+    pushed = replace(done, diagnostics={**dd, "depth_not_observable": [capped.point_tracks[0]]})
+    monkeypatch.setattr(bundle, "_adjusted_or_none", lambda *args: (pushed, None, None))
+    assert bundle._converged(capped, obs, sc.camera, sc.tree, BundleOptions()) is capped
 
 
 def test_points_pushed_far_in_depth_are_left_out_of_the_answer_in_its_gauge():
