@@ -136,9 +136,10 @@ def evaluate(result: Result, truth: Result) -> Evaluation:
         truth = rereference(truth, result.reference_frame)
 
     determined = np.all(np.isfinite(result.joint_axis), axis=1)
+    truth_turns = np.all(np.isfinite(truth.joint_axis), axis=1)
     joint_pairs = [(result.tree.index(truth.tree.names[j]), j) for j in truth.tree.joints
                    if truth.tree.names[j] in result.tree.names]
-    joint_pairs = [(i, j) for i, j in joint_pairs if determined[i] and np.isfinite(truth.joint_axis[j]).all()]
+    joint_pairs = [(i, j) for i, j in joint_pairs if determined[i] and truth_turns[j]]
     scale, scale_source = _scale(result, truth, joint_pairs)
 
     depth_source = truth.points[:, 2] if len(truth.points) else truth.joint_point[1:, 2]
@@ -155,7 +156,7 @@ def evaluate(result: Result, truth: Result) -> Evaluation:
             joints.append(JointError(name, "missing", reason="the result has no such link"))
             continue
         i = result.tree.index(name)
-        turns = bool(np.isfinite(truth.joint_axis[j]).all())
+        turns = bool(truth_turns[j])
         if not determined[i]:
             joints.append(JointError(name, "undetermined", reason=result.joint_reason[i] or "", truth_turns=turns))
             continue

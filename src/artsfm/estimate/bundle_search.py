@@ -166,10 +166,9 @@ def _run_holds(attempts, fits, observations, camera, tree, options, sparse: list
     if not any(_to_hold(result, tree, sparse) for _, result, _ in attempts if result is not None):
         return  # none could be the one taken: the choice, over every track, is not made twice
     name, taken = _accepted(attempts, fits, (observations, camera, tree))
-    tests = taken.diagnostics.get("turn_test") or {}
     for j, sigma in _to_hold(taken, tree, sparse):
         reasons = list(taken.joint_reason)
-        test = tests.get(tree.names[j])
+        test = _turn_test(taken, tree, j)
         wald = f", Wald statistic {test['statistic']:.1f} against 0 (threshold {test['threshold']:.1f})" if test else ""
         reasons[j] = (f"the joint does not turn as far as the data can tell: turning, its angles were known to "
                       f"{np.degrees(sigma):.0f} deg RMS{wald}, and held rigid the fit costs less, each turning joint "
@@ -184,14 +183,19 @@ def _to_hold(result: Result, tree: KinematicTree, sparse: list[int]) -> list[tup
     """(joint, RMS of its angle sigmas in rad) of ``result``'s turning joints that
     :func:`_run_holds` tries held rigid."""
     sigmas = {j: _angle_sigma(result, j) for j in tree.joints if result.joint_reason[j] is None}
-    tests = result.diagnostics.get("turn_test") or {}
 
     def weak(j):
-        test = tests.get(tree.names[j])
+        test = _turn_test(result, tree, j)
         return test is not None and test["statistic"] < HOLD_WALD_FACTOR * test["threshold"]
 
     return [(j, sigma) for j, sigma in sigmas.items()
             if sigma > 0.0 and (j in sparse or sigma >= HOLD_SIGMA or weak(j))]
+
+
+def _turn_test(result: Result, tree: KinematicTree, j: int) -> dict | None:
+    """The Wald test of joint ``j``'s angles against 0 in ``result`` (diagnostics "turn_test":
+    statistic, threshold), None where the fit did not report it."""
+    return (result.diagnostics.get("turn_test") or {}).get(tree.names[j])
 
 
 def _held_where_turning(result: Result, turning: Result, tree: KinematicTree) -> list[str]:
