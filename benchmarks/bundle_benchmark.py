@@ -587,6 +587,13 @@ def plot_scaling(points, path: Path) -> str:
     return f"log-log slope of the CPU time against the number of frames: {slope:.2f} (1 = linear)"
 
 
+def _save_run(args, rows: list[dict], elapsed_s: float, code: str) -> None:
+    """The rows to ``args.json`` (gzipped where it ends .gz), as :func:`_load_run` reads them."""
+    saved = {"command": args.commands[0], "commit": code, "elapsed_s": elapsed_s, "rows": rows}
+    text = json.dumps(saved, default=lambda o: o.item() if hasattr(o, "item") else str(o), indent=0)
+    args.json.write_bytes(gzip.compress(text.encode()) if args.json.suffix == ".gz" else text.encode())
+
+
 def _load_run(path: Path) -> dict:
     """A run saved by --json (gzipped where it ends .gz)."""
     return json.loads(gzip.decompress(path.read_bytes()) if path.suffix == ".gz" else path.read_text())
@@ -794,7 +801,8 @@ def main(argv=None) -> int:
     parser.add_argument("--thorough", action="store_true",
                         help="ba with its thorough search (reconstruct(..., thorough=True): BundleOptions.top_down)")
     parser.add_argument("--json", type=Path, default=None,
-                        help="also write every trial's row to this JSON file (gzipped where it ends in .gz)")
+                        help="also write every trial's row to this JSON file (gzipped where it ends in .gz); "
+                             "rewritten every 50 trials, so an interrupted run keeps the trials it finished")
     parser.add_argument("--out", type=Path, default=Path(__file__).with_name("RESULTS.md"),
                         help="Markdown file whose bundle adjustment section is replaced ('-': write nothing)")
     parser.add_argument("--from-json", type=Path, nargs="+", default=None,
@@ -846,12 +854,12 @@ def main(argv=None) -> int:
                 if k % 50 == 0 or k == len(jobs):
                     print(f"  {k}/{len(jobs)} reconstructions, {time.perf_counter() - start:.0f} s", file=sys.stderr,
                           flush=True)
+                    if args.json and k < len(jobs):  # an interrupted run keeps the trials it finished
+                        _save_run(args, rows, time.perf_counter() - start, commit_start)
         elapsed = time.perf_counter() - start
         code = _code_note(commit_start, commit())
     if args.json:
-        saved = {"command": args.commands[0], "commit": code, "elapsed_s": elapsed, "rows": rows}
-        text = json.dumps(saved, default=lambda o: o.item() if hasattr(o, "item") else str(o), indent=0)
-        args.json.write_bytes(gzip.compress(text.encode()) if args.json.suffix == ".gz" else text.encode())
+        _save_run(args, rows, elapsed, code)
 
     summary = summarize(rows, scenarios)
     speed, points = speed_table(rows)
