@@ -865,11 +865,14 @@ def test_joints_whose_angles_are_uncertain_or_whose_links_are_sparse_are_tried_h
     # a joint whose turn its Wald statistic shows weakly, its angles known well: tried held rigid,
     # the statistic in the reason; one it shows strongly is not
     sigmas = np.tile(np.radians([0.0, 1.0, 1.0, 1.0]), (6, 1))
-    tests = {"link1": {"statistic": 3.1 * 20.0, "threshold": 20.0},
-             "link2": {"statistic": 2.9 * 20.0, "threshold": 20.0}, "link3": {"statistic": 500.0, "threshold": 20.0}}
+    factor = bundle_search.HOLD_WALD_FACTOR
+    tests = {"link1": {"statistic": (factor + 0.1) * 20.0, "threshold": 20.0},
+             "link2": {"statistic": (factor - 0.1) * 20.0, "threshold": 20.0},
+             "link3": {"statistic": 50.0 * factor * 20.0, "threshold": 20.0}}
     weak = replace(taken, angles_std=sigmas, diagnostics={"turn_test": tests})
     assert [j for j, _ in bundle_search._to_hold(weak, sc.tree, sparse=[])] == [2]
     starts.clear()
     run_holds(weak)
     assert runs == ["fit, joint link2 held rigid", "fit, joint link3 held rigid"]  # link3: sparse
-    assert "Wald statistic 58.0 against 0 (threshold 20.0)" in starts[0][1][2]
+    assert f"Wald statistic {(factor - 0.1) * 20.0:.1f} against 0 (threshold 20.0)" in starts[0][1][2]
+

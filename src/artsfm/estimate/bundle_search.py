@@ -152,10 +152,14 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
 # had beaten its threshold).
 HOLD_SIGMA = np.radians(5.0)
 # So is one whose angles' Wald statistic against 0 (diagnostics "turn_test") is below this many
-# times its threshold: a fit in a wrong basin can turn a joint that never turns by 35 deg with
-# 3 deg sigmas, its statistic 86 against 43.8 over 19 frames, where the joint held rigid costs
-# 65 px^2 less (still-joint seed 1, before its charge).
-HOLD_WALD_FACTOR = 3.0
+# times its threshold: in a wrong basin the statistic says little of whether the joint turns. A
+# fit there can turn a joint that never turns by 35 deg with 3 deg sigmas, its statistic 86
+# against 43.8 over 19 frames, where the joint held rigid costs 65 px^2 less (still-joint seed
+# 1, before its charge), or by 86 deg at 272, 6.2 times the threshold (seed 40: held, 26.8 px^2
+# less, charged). At 3 times, still-joint seeds 0-199 had 199 of 200 held; at 7, 200, with 3%
+# more CPU, and on chain3-4px seeds 0-199 one answer moved (seed 103: 1.73 -> 1.36 times the
+# bound).
+HOLD_WALD_FACTOR = 7.0
 
 
 def _run_holds(attempts, fits, observations, camera, tree, options, sparse: list[int]) -> None:
