@@ -876,3 +876,17 @@ def test_joints_whose_angles_are_uncertain_or_whose_links_are_sparse_are_tried_h
     assert runs == ["fit, joint link2 held rigid", "fit, joint link3 held rigid"]  # link3: sparse
     assert f"Wald statistic {(factor - 0.1) * 20.0:.1f} against 0 (threshold 20.0)" in starts[0][1][2]
 
+
+def test_a_joint_refit_is_left_by_its_cost_only_beside_a_fit_the_test_does_not_reject():
+    """Beside a fit taken in a wrong basin (the test against free links rejects it), a joint
+    refit runs to its end whatever its cost on the way; beside one the test accepts, or cannot
+    be made on, it is left above the best cost so far, as every start is."""
+    truth = simulate_scene(SceneConfig(n_links=3, n_frames=6), 0).truth
+
+    def tested(p_value):
+        return replace(truth, diagnostics={"free_links_test": {"p_value": p_value}})
+
+    attempts = [("a", tested(0.5), 287.0), ("b", None, "why"), ("c", tested(1e-14), 300.0)]
+    assert bundle_search._refit_bar(tested(1e-14), attempts) is None
+    assert bundle_search._refit_bar(tested(FREE_LINKS_P), attempts) == 287.0
+    assert bundle_search._refit_bar(tested(None), attempts) == 287.0

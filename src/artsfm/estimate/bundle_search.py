@@ -134,13 +134,23 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
     taken = _accepted(attempts, fits, (observations, camera, tree))[1]
     refitted = list(tree.joints) if doubted or not _passes(taken) else refitted_links(mirror, options.refit_thin_links)
     for _, start in refit_choices(mirror, attempts, score, screened, most, refitted):
-        _run(*start, observations, options, attempts, _best_cost(attempts), fits)
+        _run(*start, observations, options, attempts, _refit_bar(taken, attempts), fits)
         if doubted:
             _leave_out_if_held(attempts, best[2], tree)
     if options.reversal:  # the object's depth reversal of the fit taken: no start above is near it
         _run_reversals(mirror, attempts, fits, screened, observations, camera, tree, options)
     _run_holds(attempts, fits, observations, camera, tree, options, refitted_links(mirror, False))
     return attempts, fits
+
+
+def _refit_bar(taken: Result, attempts) -> float | None:
+    """The cost a joint refit is left above (as :func:`_run` takes it): the best so far, but none
+    where the test against free links rejects the fit ``taken``. There each refit runs to its
+    end, as the top-down starts do where the first fit is misled: the cost of a wrong basin is
+    no measure to leave one by (missing40 seed 88 on the AMD EPYC: a refit of link1 left after
+    its first robust run at 459.6, 1.6 times the fit taken, in a wrong basin at p 1.6e-14,
+    reaches the truth's basin run to its end, 11.3 -> 0.80 times the bound)."""
+    return None if _wrong_basin(taken) else _best_cost(attempts)
 
 
 # A turning joint whose angles the fit knows to worse than this (rad, the RMS of their sigmas) is
