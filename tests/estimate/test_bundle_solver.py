@@ -199,3 +199,64 @@ def test_held_lines_stay_where_they_are_and_the_angles_move():
     np.testing.assert_array_equal(sol.state.points_on_axis, start.points_on_axis)
     np.testing.assert_array_equal(sol.state.angles[:, 2], start.angles[:, 2])
     assert np.abs(sol.state.angles[:, 1] - start.angles[:, 1]).max() > 0
+
+
+def _smooth(problem, joint=1, n_terms=2, seed=4):
+    """The problem with ``joint``'s angles moving along a random basis of ``n_terms`` columns."""
+    lay = problem.layout
+    basis = np.random.default_rng(seed).normal(size=(len(lay.free_frames), n_terms)) * lay.free_frames[:, None]
+    layout = replace(lay, free_joints=lay.free_joints & (np.arange(len(lay.tree)) != joint), smooth_joint=joint,
+                     smooth_basis=basis)
+    return Problem(layout, problem.observed, problem.scale_px, depth_target=5.0)
+
+
+@pytest.mark.parametrize("points_first", [False, True])
+def test_a_smooth_joint_has_the_normal_equations_of_its_retraction_by_central_differences(points_first):
+    """A joint whose angles move only along a basis (:mod:`artsfm.estimate.smooth_turn`): its
+    line and its coefficients are parameters, and the normal equations and step are those of
+    the residuals' Jacobian through :func:`bundle_model.retract`, by central differences."""
+    problem, state = _problem(7, None)
+    smooth = _smooth(problem)
+    lay = smooth.layout
+    assert lay.n_smooth == 2 and lay.n_joint_params == 4 * 2 + 2 and lay.free_lines[1] and not lay.free_joints[1]
+    smooth.points_first = points_first
+    obs = smooth.observed
+
+    def stacked(s):
+        return np.concatenate([bm.residuals(s, lay.tree, obs.tuple, obs.whiten).ravel(), [smooth._prior(s)[0]]])
+
+    n, fs = lay.n_frames, lay.frame_size
+    size = n * fs + lay.n_joint_params + 3 * lay.n_points
+    step = 1e-6
+    jac = np.stack([(stacked(bm.retract(state, lay, step * e)) - stacked(bm.retract(state, lay, -step * e))) / (2 * step)
+                    for e in np.eye(size)], axis=1)
+    held = (np.arange(n)[:, None] * fs + 6 + np.nonzero(~lay.free_joints[1:])[0]).ravel()
+    jac[:, held] = 0.0  # a joint without free angles holds them: its frame slots are no parameters
+    h, g = jac.T @ jac, jac.T @ stacked(state)
+    ne = smooth.normal_equations(state)
+    blocks = np.zeros_like(h)
+    for f in range(n):
+        blocks[f * fs:(f + 1) * fs, f * fs:(f + 1) * fs] = ne.a[f]
+    blocks[:n * fs, n * fs:] = ne.b.reshape(n * fs, -1)
+    blocks[n * fs:, :n * fs] = ne.b.reshape(n * fs, -1).T
+    blocks[n * fs:, n * fs:] = ne.c
+    np.testing.assert_allclose(blocks, h, rtol=0, atol=1e-6 * np.abs(h).max())
+    np.testing.assert_allclose(np.concatenate([ne.g_frame.ravel(), ne.g_struct]), g, rtol=0, atol=1e-6 * np.abs(g).max())
+    damped = blocks + 1e-3 * np.diag(np.diag(blocks)) + 1e-12 * np.eye(len(h))
+    g_exact = np.concatenate([ne.g_frame.ravel(), ne.g_struct])
+    np.testing.assert_allclose(smooth.solve(ne, 1e-3), np.linalg.solve(damped, -g_exact), rtol=1e-7, atol=1e-12)
+
+
+def test_a_smooth_joint_turns_along_its_basis_alone():
+    """Adjusted, the smooth joint's angles change by a combination of its basis' columns (none
+    in the frames that are not free), and the cost falls."""
+    problem, state = _problem(8, None)
+    smooth = _smooth(problem, n_terms=3, seed=5)
+    sol = levenberg_marquardt(smooth, state, 50)
+    assert sol.cost < smooth.cost(state)
+    change = sol.state.angles[:, 1] - state.angles[:, 1]
+    basis = smooth.layout.smooth_basis
+    coefficients, *_ = np.linalg.lstsq(basis, change, rcond=None)
+    np.testing.assert_allclose(basis @ coefficients, change, atol=1e-12)
+    assert np.abs(change).max() > 1e-6
+    np.testing.assert_array_equal(sol.state.angles[:, 2], state.angles[:, 2])

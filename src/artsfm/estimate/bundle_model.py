@@ -90,6 +90,10 @@ class Layout:
     free_points: (P,) bool
     lines_held: the free joints' angles are free and their lines held (a local adjustment
     inside fixed structure, :mod:`.bundle_local`)
+    smooth_joint, smooth_basis: a joint (not among free_joints) whose line is free and whose
+    angles move only along the columns of smooth_basis (F, K) (rows of frames that are not
+    free 0): ``theta_j += smooth_basis @ c``, its K coefficients c after the lines' parameters
+    (:mod:`.smooth_turn`); 0 and None: no such joint
     """
 
     tree: KinematicTree
@@ -97,6 +101,8 @@ class Layout:
     free_joints: np.ndarray
     free_points: np.ndarray
     lines_held: bool = False
+    smooth_joint: int = 0
+    smooth_basis: np.ndarray | None = None
 
     @property
     def frame_size(self) -> int:
@@ -109,11 +115,20 @@ class Layout:
     @property
     def free_lines(self) -> np.ndarray:
         """(L,) bool: the joints whose lines are free."""
-        return np.zeros_like(self.free_joints) if self.lines_held else self.free_joints
+        if self.lines_held:
+            return np.zeros_like(self.free_joints)
+        if not self.smooth_joint:
+            return self.free_joints
+        return self.free_joints | (np.arange(len(self.free_joints)) == self.smooth_joint)
+
+    @property
+    def n_smooth(self) -> int:
+        """K, the smooth joint's angle coefficients (0 without one)."""
+        return 0 if not self.smooth_joint else self.smooth_basis.shape[1]
 
     @property
     def n_joint_params(self) -> int:
-        return 4 * int(np.count_nonzero(self.free_lines))
+        return 4 * int(np.count_nonzero(self.free_lines)) + self.n_smooth
 
     @property
     def n_points(self) -> int:
@@ -379,10 +394,11 @@ def retract(state: State, layout: Layout, delta, pivots=None, basis=None) -> Sta
     tree = layout.tree
     n_joints = len(tree) - 1
     fs = layout.frame_size
-    nf, nj = layout.n_frames, layout.n_joint_params
+    nf, nl = layout.n_frames, layout.n_joint_params - layout.n_smooth
     d_frame = delta[: nf * fs].reshape(nf, fs)
-    d_joint = delta[nf * fs: nf * fs + nj].reshape(-1, 4)
-    d_point = delta[nf * fs + nj:].reshape(-1, 3)
+    d_joint = delta[nf * fs: nf * fs + nl].reshape(-1, 4)
+    d_smooth = delta[nf * fs + nl: nf * fs + layout.n_joint_params]
+    d_point = delta[nf * fs + layout.n_joint_params:].reshape(-1, 3)
     rot, trans, angles = state.rot.copy(), state.trans.copy(), state.angles.copy()
     ff = layout.free_frames
     turn = so3.exp(d_frame[:, 0:3])
@@ -390,6 +406,8 @@ def retract(state: State, layout: Layout, delta, pivots=None, basis=None) -> Sta
     rot[ff] = turn @ rot[ff]
     trans[ff] = pivot + np.einsum("fij,fj->fi", turn, trans[ff] - pivot) + d_frame[:, 3:6]
     angles[ff, 1:] += d_frame[:, 6:6 + n_joints]
+    if layout.smooth_joint:
+        angles[:, layout.smooth_joint] += layout.smooth_basis @ d_smooth
     axes, points_on_axis = state.axes.copy(), state.points_on_axis.copy()
     fj = layout.free_lines
     if fj.any():

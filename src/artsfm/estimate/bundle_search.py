@@ -1,6 +1,7 @@
 """The search over starts of one sequence (:mod:`.bundle`, step 1): the closed-form starts screened
 and the best adjusted in full, the top-down starts and joint refits where the first fit is
-misled or doubted, the depth reversals of the fit taken."""
+misled or doubted, the depth reversals of the fit taken, its joints held rigid (and the
+smooth-turn test of a held fit it would take, :mod:`.smooth_turn`)."""
 
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ from .bundle_solver import Problem, levenberg_marquardt
 from .initialize import MirrorStarts, initializations
 from .model_check import FREE_LINKS_P
 from .paper import reconstruct_paper
+from .smooth_turn import SMOOTH_TERMS, smooth_turn_test
 
 
 LEFT_OUT = "left out: a higher cost after a short adjustment than the starts adjusted"
@@ -180,6 +182,7 @@ def _run_holds(attempts, fits, observations, camera, tree, options, sparse: list
     if not any(_to_hold(result, tree, sparse) for _, result, _ in attempts if result is not None):
         return  # none could be the one taken: the choice, over every track, is not made twice
     name, taken = _accepted(attempts, fits, (observations, camera, tree))
+    holds = []  # (index in attempts, joint) of each held fit adjusted
     for j, sigma in _to_hold(taken, tree, sparse):
         reasons = list(taken.joint_reason)
         test = _turn_test(taken, tree, j)
@@ -191,6 +194,47 @@ def _run_holds(attempts, fits, observations, camera, tree, options, sparse: list
                               observations, camera, tree, attempts)
         if start is not None:
             _run(*start, observations, options, attempts, _best_cost(attempts), fits)
+            if attempts[-1][1] is not None:
+                holds.append((len(attempts) - 1, j))
+    _leave_out_smooth_turns(attempts, fits, holds, taken, observations, camera, tree, options)
+
+
+def _leave_out_smooth_turns(attempts, fits, holds, turning: Result, observations, camera, tree,
+                            options: BundleOptions) -> None:
+    """While the fit the search takes is one of ``holds`` [(index in attempts, joint), ...],
+    fits of ``turning`` with that joint held rigid, it is left out (with the reason) where the
+    smooth-turn test (:func:`.smooth_turn.smooth_turn_test`) shows the joint turning, and the
+    test's smooth fit, adjusted in full, competes (where it holds the joint again, it is tested
+    in turn); where the test does not show the turn, the held joint's reason says what it found.
+
+    The smooth fit, not only ``turning``: a held fit can be in the truth's basin where the
+    turning fit it came from is not (chain3-4px seed 151: held, 0.91 times the bound; turning,
+    5.1)."""
+    over = (observations, camera, tree)
+    tested = set()
+    while True:
+        name, accepted = _accepted(attempts, fits, over)
+        hold = next(((k, j) for k, j in holds if attempts[k][1] is accepted and k not in tested), None)
+        if hold is None:
+            return
+        k, j = hold
+        tested.add(k)
+        test = smooth_turn_test(accepted, turning, j, *over)
+        if test is None:
+            return
+        found = (f"turning along smooth curves of the frame number ({SMOOTH_TERMS} polynomials) lowers the cost "
+                 f"by {test['cost_drop_px2']:.1f} px^2 (a turn shows above {test['threshold_px2']:.1f})")
+        if not test["shows"]:
+            reasons = list(accepted.joint_reason)
+            reasons[j] = f"{reasons[j]}; {found}"
+            accepted.joint_reason = tuple(reasons)
+            return
+        attempts[k] = (name, None, f"the joint {tree.names[j]} it holds rigid turns: {found}")
+        start = _usable_start(f"{name}, turned along smooth curves", test["fit"], observations, camera, tree, attempts)
+        if start is not None:
+            _run(*start, observations, options, attempts, _best_cost(attempts), fits)
+            if attempts[-1][1] is not None and attempts[-1][1].joint_reason[j] is not None:
+                holds = holds + [(len(attempts) - 1, j)]
 
 
 def _to_hold(result: Result, tree: KinematicTree, sparse: list[int]) -> list[tuple[int, float]]:

@@ -139,6 +139,7 @@ class Problem:
         # link rigid to its parent (its angles stay where they are, 0), it does not turn the
         # link about whatever axis it was left with
         self._held_angles = 6 + np.nonzero(~layout.free_joints[1:])[0]
+        self._smooth_rows = None if not layout.smooth_joint else layout.smooth_basis[self._sorted.frame]
         fs, nj = layout.frame_size, layout.n_joint_params
         self._width = fs + nj + 1 + 3  # the row array of normal_equations: [jf | jj | r | jp]
         self._point_rows = _PointRows(self.point_slot, layout.n_points, self._width)
@@ -243,6 +244,9 @@ class Problem:
         basis = line_bases(state, self._rows.joints) if len(self._rows.joints) else None
         self._linearized = (state, pivots, basis)
         parameter_jacobians(state, lay, self._rows, j_y, p, out=rows, pivots=pivots, basis=basis)
+        if lay.smooth_joint:  # its angles move by basis @ c: each coefficient's column, from the angle's
+            rows[:, :, fs + nj - lay.n_smooth:fs + nj] = (rows[:, :, 5 + lay.smooth_joint, None]
+                                                         * self._smooth_rows[:, None, :])
         rows[:, :, self._held_angles] = 0.0
         rows[:, :, fs + nj] = r
         # frames and joints: one Gram matrix of [jf | jj | r] per frame holds a, the frame-joint
