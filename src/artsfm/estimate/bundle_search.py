@@ -25,6 +25,7 @@ from .smooth_turn import SMOOTH_TERMS, smooth_turn_test
 
 
 LEFT_OUT = "left out: a higher cost after a short adjustment than the starts adjusted"
+BROKE_DOWN = "the adjustment broke down"
 
 
 def _adjusted_starts(observations: Observations, camera: Camera, tree: KinematicTree, reference_frame: int | None,
@@ -66,14 +67,22 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
     # A wrong mirror image can fit nearly as well as the right one, so the costs decide; a
     # short adjustment of each is enough to rank them, and only the best are adjusted in full.
     ranked = screened(initializations(observations, camera, tree, reference_frame, score=score, starts=mirror))
-    for rank, (cost, (name, start)) in enumerate(ranked):
-        if rank >= options.adjusted_starts:
+    # a start whose adjustment broke down is neither one of those adjusted nor the best one the
+    # others are measured by (outliers seed 135 on the AMD EPYC: the best-screened start broke
+    # down in its covariance, a point at a camera, and the next was left out as above 1.5 times
+    # its screened cost, the search failing with every other start left out or broken down)
+    lead, adjusted = None, 0  # the screened cost of the best start adjusted, how many were
+    for cost, (name, start) in ranked:
+        if adjusted >= options.adjusted_starts:
             attempts.append((name, None, LEFT_OUT))
-        elif rank > 0 and options.abandon_ratio is not None and cost > options.abandon_ratio * ranked[0][0]:
+        elif lead is not None and options.abandon_ratio is not None and cost > options.abandon_ratio * lead:
             attempts.append((name, None, f"left out: its cost after a short adjustment is above {options.abandon_ratio} "
                                          "times the best start's"))
         else:
             _run(name, start, observations, options, attempts, _best_cost(attempts), fits)
+            if not str(attempts[-1][2]).startswith(BROKE_DOWN):
+                adjusted += 1
+                lead = cost if lead is None else lead
     if not any(result is not None and _consistent(result) for _, result, _ in attempts):
         paper = reconstruct_paper(observations, camera, tree, reference_frame)
         # compared at the noise the closed-form starts share, not at its own two-view noise: a
@@ -371,7 +380,7 @@ def _run(name, start, observations, options, attempts, best_cost: float | None =
     except (ValueError, np.linalg.LinAlgError) as exc:
         # e.g. outlier rejection left a free frame without observations: a failed start,
         # reported as such rather than raised
-        attempts.append((name, None, f"the adjustment broke down ({exc})"))
+        attempts.append((name, None, f"{BROKE_DOWN} ({exc})"))
         return
     except _Abandoned as left:
         if left.iterations is None:
