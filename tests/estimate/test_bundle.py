@@ -890,3 +890,28 @@ def test_a_joint_refit_is_left_by_its_cost_only_beside_a_fit_the_test_does_not_r
     assert bundle_search._refit_bar(tested(1e-14), attempts) is None
     assert bundle_search._refit_bar(tested(FREE_LINKS_P), attempts) == 287.0
     assert bundle_search._refit_bar(tested(None), attempts) == 287.0
+
+
+def test_a_start_that_broke_down_neither_counts_as_adjusted_nor_leaves_the_next_out(monkeypatch):
+    """The screened starts adjusted in full: the best two, not one above 1.5 times the best
+    adjusted one's screened cost; one whose adjustment broke down is not counted and not the
+    measure (outliers seed 135 failed so: its best start broke down and the next was left out)."""
+    def fake_run(name, start, observations, options, attempts, *args):
+        attempts.append((name, None, "the adjustment broke down (singular)") if start == "breaks" else
+                        (name, object(), 1.0))
+
+    monkeypatch.setattr(bundle_search, "_run", fake_run)
+
+    def adjusted(ranked):
+        attempts = []
+        bundle_search._adjust_ranked([(cost, (name, start)) for cost, name, start in ranked], None, BundleOptions(),
+                                     attempts, {})
+        return [(name, why if result is None else "adjusted") for name, result, why in attempts]
+
+    out = adjusted([(10.0, "a", "breaks"), (20.0, "b", "fits"), (25.0, "c", "fits"), (26.0, "d", "fits")])
+    assert out[0] == ("a", "the adjustment broke down (singular)")
+    assert out[1:3] == [("b", "adjusted"), ("c", "adjusted")] and out[3] == ("d", bundle_search.LEFT_OUT)
+    out = adjusted([(10.0, "a", "fits"), (14.0, "b", "fits"), (16.0, "c", "fits")])
+    assert out == [("a", "adjusted"), ("b", "adjusted"), ("c", bundle_search.LEFT_OUT)]
+    out = adjusted([(10.0, "a", "fits"), (16.0, "b", "fits"), (17.0, "c", "breaks")])
+    assert out[0] == ("a", "adjusted") and all("above 1.5 times the best start's" in why for _, why in out[1:])

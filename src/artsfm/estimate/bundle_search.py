@@ -67,22 +67,7 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
     # A wrong mirror image can fit nearly as well as the right one, so the costs decide; a
     # short adjustment of each is enough to rank them, and only the best are adjusted in full.
     ranked = screened(initializations(observations, camera, tree, reference_frame, score=score, starts=mirror))
-    # a start whose adjustment broke down is neither one of those adjusted nor the best one the
-    # others are measured by (outliers seed 135 on the AMD EPYC: the best-screened start broke
-    # down in its covariance, a point at a camera, and the next was left out as above 1.5 times
-    # its screened cost, the search failing with every other start left out or broken down)
-    lead, adjusted = None, 0  # the screened cost of the best start adjusted, how many were
-    for cost, (name, start) in ranked:
-        if adjusted >= options.adjusted_starts:
-            attempts.append((name, None, LEFT_OUT))
-        elif lead is not None and options.abandon_ratio is not None and cost > options.abandon_ratio * lead:
-            attempts.append((name, None, f"left out: its cost after a short adjustment is above {options.abandon_ratio} "
-                                         "times the best start's"))
-        else:
-            _run(name, start, observations, options, attempts, _best_cost(attempts), fits)
-            if not str(attempts[-1][2]).startswith(BROKE_DOWN):
-                adjusted += 1
-                lead = cost if lead is None else lead
+    _adjust_ranked(ranked, observations, options, attempts, fits)
     if not any(result is not None and _consistent(result) for _, result, _ in attempts):
         paper = reconstruct_paper(observations, camera, tree, reference_frame)
         # compared at the noise the closed-form starts share, not at its own two-view noise: a
@@ -152,6 +137,29 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
         _run_reversals(mirror, attempts, fits, screened, observations, camera, tree, options)
     _run_holds(attempts, fits, observations, camera, tree, options, refitted_links(mirror, False))
     return attempts, fits
+
+
+def _adjust_ranked(ranked, observations: Observations, options: BundleOptions, attempts, fits) -> None:
+    """The best ``options.adjusted_starts`` of the screened starts ``ranked`` [(screened cost,
+    (name, _Start)), ...] (lowest first) adjusted in full into ``attempts``, but not one whose
+    screened cost is above ``options.abandon_ratio`` times the best adjusted one's.
+
+    A start whose adjustment broke down is neither one of those adjusted nor the best one the
+    others are measured by (outliers seed 135 on the AMD EPYC: the best-screened start broke
+    down in its covariance, a point at a camera, and the next was left out as above 1.5 times
+    its screened cost; every other start left out or broken down, the search failed)."""
+    lead, adjusted = None, 0  # the screened cost of the best start adjusted, how many were
+    for cost, (name, start) in ranked:
+        if adjusted >= options.adjusted_starts:
+            attempts.append((name, None, LEFT_OUT))
+        elif lead is not None and options.abandon_ratio is not None and cost > options.abandon_ratio * lead:
+            attempts.append((name, None, f"left out: its cost after a short adjustment is above {options.abandon_ratio} "
+                                         "times the best start's"))
+        else:
+            _run(name, start, observations, options, attempts, _best_cost(attempts), fits)
+            if not str(attempts[-1][2]).startswith(BROKE_DOWN):
+                adjusted += 1
+                lead = cost if lead is None else lead
 
 
 def _refit_bar(taken: Result, attempts) -> float | None:
