@@ -65,6 +65,19 @@ def _dense(problem, state):
     return jac, res
 
 
+def _assembled(ne):
+    """The dense normal matrix of the block normal equations ``ne``."""
+    nf, fs = ne.a.shape[:2]
+    size = nf * fs + len(ne.c)
+    blocks = np.zeros((size, size))
+    for f in range(nf):
+        blocks[f * fs:(f + 1) * fs, f * fs:(f + 1) * fs] = ne.a[f]
+    blocks[:nf * fs, nf * fs:] = ne.b.reshape(nf * fs, -1)
+    blocks[nf * fs:, :nf * fs] = ne.b.reshape(nf * fs, -1).T
+    blocks[nf * fs:, nf * fs:] = ne.c
+    return blocks
+
+
 @pytest.mark.parametrize("points_first", [False, True])
 @pytest.mark.parametrize("seed,scale_px,lines_held", [(0, None, False), (1, 2.0, False), (2, None, False),
                                                       (4, 2.0, True)])
@@ -77,13 +90,7 @@ def test_normal_equations_and_step_match_dense_linear_algebra(seed, scale_px, li
     jac, res = _dense(problem, state)
     h, g = jac.T @ jac, jac.T @ res
     ne = problem.normal_equations(state)
-    nf, fs = ne.a.shape[:2]
-    blocks = np.zeros_like(h)
-    for f in range(nf):
-        blocks[f * fs:(f + 1) * fs, f * fs:(f + 1) * fs] = ne.a[f]
-    blocks[:nf * fs, nf * fs:] = ne.b.reshape(nf * fs, -1)
-    blocks[nf * fs:, :nf * fs] = ne.b.reshape(nf * fs, -1).T
-    blocks[nf * fs:, nf * fs:] = ne.c
+    blocks = _assembled(ne)
     np.testing.assert_allclose(blocks, h, rtol=0, atol=1e-10 * np.abs(h).max())
     np.testing.assert_allclose(np.concatenate([ne.g_frame.ravel(), ne.g_struct]), g, rtol=0,
                                atol=1e-10 * np.abs(g).max())
@@ -234,12 +241,7 @@ def test_a_smooth_joint_has_the_normal_equations_of_its_retraction_by_central_di
     jac[:, held] = 0.0  # a joint without free angles holds them: its frame slots are no parameters
     h, g = jac.T @ jac, jac.T @ stacked(state)
     ne = smooth.normal_equations(state)
-    blocks = np.zeros_like(h)
-    for f in range(n):
-        blocks[f * fs:(f + 1) * fs, f * fs:(f + 1) * fs] = ne.a[f]
-    blocks[:n * fs, n * fs:] = ne.b.reshape(n * fs, -1)
-    blocks[n * fs:, :n * fs] = ne.b.reshape(n * fs, -1).T
-    blocks[n * fs:, n * fs:] = ne.c
+    blocks = _assembled(ne)
     np.testing.assert_allclose(blocks, h, rtol=0, atol=1e-6 * np.abs(h).max())
     np.testing.assert_allclose(np.concatenate([ne.g_frame.ravel(), ne.g_struct]), g, rtol=0, atol=1e-6 * np.abs(g).max())
     damped = blocks + 1e-3 * np.diag(np.diag(blocks)) + 1e-12 * np.eye(len(h))

@@ -159,7 +159,8 @@ def _adjust_ranked(ranked, observations: Observations, options: BundleOptions, a
             _run(name, start, observations, options, attempts, _best_cost(attempts), fits)
             if not str(attempts[-1][2]).startswith(BROKE_DOWN):
                 adjusted += 1
-                lead = cost if lead is None else lead
+                if lead is None:
+                    lead = cost
 
 
 def _refit_bar(taken: Result, attempts) -> float | None:
@@ -224,9 +225,11 @@ def _leave_out_smooth_turns(attempts, fits, holds, turning: Result, observations
     test's smooth fit, adjusted in full, competes (where it holds the joint again, it is tested
     in turn); where the test does not show the turn, the held joint's reason says what it found.
 
-    The smooth fit, not only ``turning``: a held fit can be in the truth's basin where the
-    turning fit it came from is not (chain3-4px seed 151: held, 0.91 times the bound; turning,
-    5.1)."""
+    The smooth fit competes, not only ``turning``: the held fit and the turning fit it came from
+    can be in different basins, and the smooth fit is the cheaper of those from each. With the
+    held fit only left out, chain3-4px seeds 7 and 194 ended at 3.46 and 5.63 times the bound,
+    with the smooth fit adjusted in full at 2.34 and 3.92; chain3-2px seed 120 kept its joint
+    held (the turning fit's smooth fit did not show the turn), 1.46 -> 0.79."""
     over = (observations, camera, tree)
     tested = set()
     while True:
