@@ -226,10 +226,12 @@ def _leave_out_smooth_turns(attempts, fits, holds, turning: Result, observations
     in turn); where the test does not show the turn, the held joint's reason says what it found.
 
     The smooth fit competes, not only ``turning``: the held fit and the turning fit it came from
-    can be in different basins, and the smooth fit is the cheaper of those from each. With the
-    held fit only left out, chain3-4px seeds 7 and 194 ended at 3.46 and 5.63 times the bound,
-    with the smooth fit adjusted in full at 2.34 and 3.92; chain3-2px seed 120 kept its joint
-    held (the turning fit's smooth fit did not show the turn), 1.46 -> 0.79."""
+    can be in different basins, and the smooth fit is the cheaper of those from each. A first
+    version fitted it from ``turning`` alone and only left the held fit out: chain3-4px seeds 7
+    and 194 ended at 3.46 and 5.63 times the bound (2.34 and 3.92 now), and chain3-2px seed 120
+    kept its joint held, the test not showing the turn (1.46; now turned, 0.79)."""
+    if not holds:
+        return  # no held fit to test: the choice is not made an extra time
     over = (observations, camera, tree)
     tested = set()
     while True:
