@@ -482,12 +482,13 @@ def test_a_fit_misled_by_outliers_is_mended_by_solving_again_without_them(monkey
     assert result.diagnostics["outlier_observations"] >= 0.9 * sc.outlier.sum()
 
 
-def test_the_search_again_adjusts_more_starts_in_full():
-    """Outliers seed 134: the screens of the first search rank a start that ends with 3 px of
-    residuals first (7.2 times the bound); the second search, adjusting 6 starts in full, about 1."""
+def test_the_search_again_is_made_without_the_tracks_the_first_fit_relabelled():
+    """Outliers seed 169: the first fit, in a wrong basin (it fails the test against free
+    links), moved 4 tracks to other links; the search again with them on their new links
+    ended at 2.27 times the bound, without them about 0.9."""
     from artsfm.estimate.crb import cramer_rao
 
-    sc = _outliers_scene(134)
+    sc = _outliers_scene(169)
     bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, 1.0)
     result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
     assert "solved_again_without" in result.diagnostics
@@ -725,11 +726,13 @@ def test_the_search_again_runs_on_what_the_fit_kept_and_is_taken_where_it_costs_
     assert options.again_without_outliers is False
     # the second search adjusts more starts in full and leaves none early
     assert options.adjusted_starts == BundleOptions().again_starts and options.abandon_ratio is None
-    assert len(kept.frame) == len(obs.frame) - 2 - n_out
+    # without the outliers, the outlier track and the track the first fit relabelled
+    n_moved = int(np.sum(obs.track == obs.track_ids.index(moved)))
+    assert len(kept.frame) == len(obs.frame) - 2 - n_out - n_moved
     assert not np.any(kept.track == obs.track_ids.index(out_track))
+    assert not np.any(kept.track == obs.track_ids.index(moved))
     pairs = set(zip(kept.frame.tolist(), kept.track.tolist()))
     assert not any((int(obs.frame[k]), int(obs.track[k])) in pairs for k in rows)
-    assert kept.track_links[obs.track_ids.index(moved)] == "base"
     assert obs.track_links[obs.track_ids.index(moved)] != "base"  # the caller's observations unchanged
 
 

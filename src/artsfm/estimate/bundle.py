@@ -35,8 +35,9 @@
    and the whole adjusted again, with the frames they reach, while it gains frames or tracks;
    those that fit no link are reported as outlier tracks.
 7. Again without the outliers: where the fit left out more than 1% of the observations, or
-   any track, or relabelled one, steps 1-6 are made again over the observations it kept (the
-   starts, misled by outliers and wrong labels, can end near the right basin but not in it),
+   any track, or relabelled one, steps 1-6 are made again over the observations it kept,
+   without the tracks it relabelled (the starts, misled by outliers and wrong labels, can end
+   near the right basin but not in it, and a fit in a wrong basin moves tracks wrongly),
    with more of the starts adjusted in full (``BundleOptions.again_starts``),
    that solution adjusted once more over every observation, and the cheaper fit over every
    track kept (:func:`_or_without_outliers`).
@@ -219,8 +220,8 @@ def _solved_again(result: Result, observations: Observations, camera: Camera, tr
                   reference_frame: int | None, options: BundleOptions,
                   searched: Observations | None = None) -> tuple[Result | None, Observations | None]:
     """The solution of the same search over the observations ``result`` keeps (its outlier
-    observations and outlier tracks left out, the tracks it relabelled on their new links),
-    adjusted once more over every observation and grown from there, where that solves as many
+    observations, outlier tracks and the tracks it relabelled left out), adjusted once more
+    over every observation and grown from there, where that solves as many
     frames and costs less over every track (:func:`.bundle_select._compared_costs`, each turning joint charged
     as :func:`.bundle_select._accepted` charges it); its diagnostics["solved_again_without"] then counts what
     that search was made without, and the starts it reports are that search's. None where it
@@ -232,12 +233,21 @@ def _solved_again(result: Result, observations: Observations, camera: Camera, tr
     a basin near the right one but not in it: on outliers seed 65 the fit kept no outlier and
     moved both wrongly labelled tracks to their links, with residuals of 1.44 px at 1 px of
     noise and 4.4 times the bound; solved again without what it left out, 1.02 times the
-    bound (benchmarks/HISTORY.md has the trials it changed)."""
+    bound (benchmarks/HISTORY.md has the trials it changed).
+
+    The tracks it relabelled are left out of that search, not carried on their new links: a
+    fit in a wrong basin moves tracks to the links its wrong motions explain (outliers seeds
+    169 and 127, 2 wrongly labelled tracks each: their first fits, 6.5 and 42 times the bound,
+    moved 4 and 8 tracks), and on their new links they mislead the
+    search again as the wrong labels misled the first (169 and 127 ended at 2.27 and 10.2
+    times the bound; without them, 0.87 and 1.08). The adjustment over every observation and
+    the growth that follow put them back on the links they fit (outliers seeds 0-199: 1.552 ->
+    1.374 times the bound, benchmarks/RESULTS.md)."""
     d = result.diagnostics
     left_out = d["outlier_observations"] > AGAIN_OUTLIER_FRACTION * len(observations.frame)
     if not options.again_without_outliers or not (left_out or d["outlier_tracks"] or d["relabelled_tracks"]):
         return None, searched
-    kept = _kept_by(result, observations)
+    kept = _kept_by(result, observations, relabelled=False)
     if searched is not None and _same_observations(kept, searched):
         return None, searched
     wide = replace(options, again_without_outliers=False, adjusted_starts=max(options.adjusted_starts, options.again_starts),
@@ -267,7 +277,8 @@ def _solved_again(result: Result, observations: Observations, camera: Camera, tr
     od = other.diagnostics
     od.update({key: again.diagnostics.get(key) for key in _START_KEYS})
     od["iterations"] += again.diagnostics["iterations"]
-    od["solved_again_without"] = {"outlier_observations": int(len(observations.frame) - len(kept.frame)),
+    n_outliers = len(observations.frame) - len(_kept_by(result, observations).frame)  # relabelled tracks are no outliers
+    od["solved_again_without"] = {"outlier_observations": int(n_outliers),
                                   "outlier_tracks": len(d["outlier_tracks"]),
                                   "relabelled_tracks": len(d["relabelled_tracks"])}
     return other, kept
@@ -279,9 +290,10 @@ def _same_observations(a: Observations, b: Observations) -> bool:
             and np.array_equal(a.track, b.track))
 
 
-def _kept_by(result: Result, observations: Observations) -> Observations:
+def _kept_by(result: Result, observations: Observations, relabelled: bool = True) -> Observations:
     """The observations ``result`` keeps: without its outlier observations and the observations
-    of its outlier tracks, the tracks it relabelled on their new links."""
+    of its outlier tracks, the tracks it relabelled on their new links (``relabelled`` False:
+    without them too)."""
     d = result.diagnostics
     index = {t: i for i, t in enumerate(observations.track_ids)}
     n_tracks = len(observations.track_ids)
@@ -289,6 +301,8 @@ def _kept_by(result: Result, observations: Observations) -> Observations:
     keep = ~np.isin(observations.frame * n_tracks + observations.track, bad)
     out_tracks = np.zeros(n_tracks, bool)
     out_tracks[[index[t] for t in d["outlier_tracks"]]] = True
+    if not relabelled:
+        out_tracks[[index[move["track"]] for move in d["relabelled_tracks"]]] = True
     keep &= ~out_tracks[observations.track]
     links = list(observations.track_links)
     for move in d["relabelled_tracks"]:
