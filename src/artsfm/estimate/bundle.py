@@ -238,11 +238,11 @@ def _solved_again(result: Result, observations: Observations, camera: Camera, tr
     The tracks it relabelled are left out of that search, not carried on their new links: a
     fit in a wrong basin moves tracks to the links its wrong motions explain (outliers seeds
     169 and 127, 2 wrongly labelled tracks each: their first fits, 6.5 and 42 times the bound,
-    moved 4 and 8 tracks), and on their new links they mislead the
-    search again as the wrong labels misled the first (169 and 127 ended at 2.27 and 10.2
-    times the bound; without them, 0.87 and 1.08). The adjustment over every observation and
-    the growth that follow put them back on the links they fit (outliers seeds 0-199: 1.552 ->
-    1.374 times the bound, benchmarks/RESULTS.md)."""
+    moved 4 and 8 tracks), and on their new links they mislead the search again as the wrong
+    labels misled the first (169 and 127 ended at 2.27 and 10.2 times the bound; without them,
+    0.87 and 1.08). The adjustment over every observation and the growth that follow put them
+    back on the links they fit (outliers seeds 0-199: 1.552 -> 1.374 times the bound,
+    benchmarks/RESULTS.md)."""
     d = result.diagnostics
     left_out = d["outlier_observations"] > AGAIN_OUTLIER_FRACTION * len(observations.frame)
     if not options.again_without_outliers or not (left_out or d["outlier_tracks"] or d["relabelled_tracks"]):
