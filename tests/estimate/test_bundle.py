@@ -524,6 +524,12 @@ def test_a_fit_the_test_accepts_at_a_low_p_value_or_cannot_test_for_a_sparse_lin
     # angles known to better than DOUBT_SIGMA: no wrong basin was found accepted so near
     assert not bundle_select._doubtful(_with_sigmas(_tested(0.05), np.degrees(bundle_select.DOUBT_SIGMA) * 0.99))
     assert not bundle_select._doubtful(_tested(0.05))  # no sigmas at all
+    # accepted at a p-value below DOUBT_CERTAIN_P: doubted whatever its sigmas
+    certain = np.degrees(bundle_select.DOUBT_SIGMA) * 0.5
+    assert [bundle_select._doubtful(_with_sigmas(_tested(p), certain))
+            for p in (1e-4, FREE_LINKS_P, 0.5 * bundle_select.DOUBT_CERTAIN_P, bundle_select.DOUBT_CERTAIN_P)] == [
+        False, True, True, False]
+    assert bundle_select._doubtful(_tested(FREE_LINKS_P))
 
 
 def test_the_angle_sigma_is_the_rms_over_the_turning_joints_and_estimated_frames():

@@ -198,8 +198,11 @@ def _doubtful(result: Result, sparse: bool = False) -> bool:
     3.45 to 8.81 (a wrong basin 11.6 cheaper than the one taken before), at twice the CPU. Not
     where the fit left a link of enough tracks too few (static-base seed 188, the base's depths
     unobservable: the refits of the doubt, from other fits, missed the truth's basin that a
-    refit from the first search's reached, 0.60 -> 11.8 times the bound)."""
+    refit from the first search's reached, 0.60 -> 11.8 times the bound). Below DOUBT_CERTAIN_P
+    the fit is doubted whatever its sigmas."""
     p_value = _p_value(result)
+    if p_value is not None and FREE_LINKS_P <= p_value < DOUBT_CERTAIN_P:
+        return True
     return bool((FREE_LINKS_P <= p_value < DOUBT_P if p_value is not None else sparse)
                 and _angle_sigma(result) >= DOUBT_SIGMA)
 
@@ -234,6 +237,11 @@ DOUBT_P = 0.1
 # 400, 67 of them at 0.67-1.48 deg; no answer moved, at twice the CPU), and every fit it mended
 # had 1.58 deg or more (chain3-2px 10, 94: 1.58, 1.79; static-base 37, 101: 1.78, 3.69).
 DOUBT_SIGMA = np.radians(1.5)
+# ... but not below this p-value, where a wrong basin can be accepted with its angles known to a
+# degree: chain3-2px seed 114, 18.8 deg RMSE at p 0.0011 with the top-down starts and refits
+# never tried (its sigmas under DOUBT_SIGMA), the truth's basin 357 px^2 cheaper; doubted,
+# 5.46 -> 1.18 times the bound.
+DOUBT_CERTAIN_P = 0.01
 
 
 def _exact(result: Result) -> bool:
