@@ -60,10 +60,10 @@ CASES = (
     Case("more top-down starts and refits adjusted in full where the fit is doubted", "chain3-2px", 168,
          {DEFAULT: ({}, None, ("<", 1.3)), "doubted_starts 2": ({"doubted_starts": 2}, None, (">", 3.0))},
          "the screens rank the top-down start of the truth's basin lower"),
-    Case("the same where the first fit is misled", "chain3-2px", 114,
-         {DEFAULT: ({}, None, "cost"), "doubted_starts 2": ({"doubted_starts": 2}, None, "cost")},
-         "the wider search ends at no dearer a fit (5.4 against 1.18 times the bound on the first machine; "
-         "the same wrong basin on the AMD EPYC)"),
+    Case("the doubt below DOUBT_CERTAIN_P whatever the angle sigmas", "chain3-2px", 114,
+         {DEFAULT: ({}, None, ("<", 1.5)), "DOUBT_CERTAIN_P off": ({}, "no_certain_doubt", (">", 3.0))},
+         "accepted at p 0.0011 with angle sigmas of 0.95 deg (under DOUBT_SIGMA), 18.8 deg off; doubted, a "
+         "refit of a top-down fit reaches the truth's basin"),
     Case("the doubt where the test cannot be made", "sparse3", 26,
          {DEFAULT: ({}, None, ("<", 1.3)), "top_down_where_doubtful off": ({"top_down_where_doubtful": False}, None, (">", 3.0))},
          "3 tracks on each non-base link: no link can be fitted alone, so the test is never made"),
@@ -87,10 +87,16 @@ CASES = (
 
 def _patched(patch):
     """Turn off the joint refits (no_refits), or leave them to the links of too few tracks to be
-    fitted alone (sparse_refits: ``basins.refit_choices`` without the links the search asks for)."""
+    fitted alone (sparse_refits: ``basins.refit_choices`` without the links the search asks for),
+    or the doubt of a fit accepted at a low p-value whatever its sigmas (no_certain_doubt)."""
     from artsfm.estimate import basins, bundle_search
 
-    if patch == "no_refits":
+    if patch == "no_certain_doubt":
+        from artsfm.estimate import bundle_select
+        from artsfm.estimate.model_check import FREE_LINKS_P
+
+        bundle_select.DOUBT_CERTAIN_P = FREE_LINKS_P
+    elif patch == "no_refits":
         bundle_search.refit_choices = lambda *args: []
     elif patch == "sparse_refits":
         bundle_search.refit_choices = lambda *args: basins.refit_choices(*args[:5])

@@ -524,12 +524,27 @@ def test_a_fit_the_test_accepts_at_a_low_p_value_or_cannot_test_for_a_sparse_lin
     # angles known to better than DOUBT_SIGMA: no wrong basin was found accepted so near
     assert not bundle_select._doubtful(_with_sigmas(_tested(0.05), np.degrees(bundle_select.DOUBT_SIGMA) * 0.99))
     assert not bundle_select._doubtful(_tested(0.05))  # no sigmas at all
-    # accepted at a p-value below DOUBT_CERTAIN_P: doubted whatever its sigmas
-    certain = np.degrees(bundle_select.DOUBT_SIGMA) * 0.5
-    assert [bundle_select._doubtful(_with_sigmas(_tested(p), certain))
-            for p in (1e-4, FREE_LINKS_P, 0.5 * bundle_select.DOUBT_CERTAIN_P, bundle_select.DOUBT_CERTAIN_P)] == [
-        False, True, True, False]
-    assert bundle_select._doubtful(_tested(FREE_LINKS_P))
+    # accepted with an F p-value below DOUBT_CERTAIN_P: doubted whatever its sigmas
+    known = np.degrees(bundle_select.DOUBT_SIGMA) * 0.5
+    assert [bundle_select._doubtful(_with_sigmas(_tested_by_statistic(p, dof, residual_dof), known))
+            for p, dof, residual_dof in ((5e-4, 180, 950), (0.0011, 180, 950), (0.009, 612, 2582))] == [
+        False, True, False]  # chain3-2px seed 114's first fit, then chain8 seed 48's: F p 0.003, 0.017
+    assert bundle_select._doubtful(_tested_by_statistic(0.0011, 180, 950))  # no sigmas at all
+
+
+def _tested_by_statistic(p_value, dof, residual_dof):
+    """A stand-in fit whose free-links test has chi-square p-value ``p_value`` over ``dof``."""
+    result = _tested(p_value)
+    result.diagnostics["free_links_test"].update(statistic=chi2.isf(p_value, dof), dof=dof, residual_dof=residual_dof)
+    return result
+
+
+def test_the_f_p_value_counts_the_noise_estimates_variance_and_tends_to_the_chi_squares():
+    for dof, residual_dof in ((180, 950), (612, 2582)):
+        f_p = bundle_select._f_p_value(_tested_by_statistic(0.0011, dof, residual_dof))
+        assert 0.0011 < f_p < 0.01
+    assert bundle_select._f_p_value(_tested_by_statistic(0.0011, 180, 10**9)) == pytest.approx(0.0011, rel=1e-3)
+    assert bundle_select._f_p_value(_tested(None)) == 1.0
 
 
 def test_the_angle_sigma_is_the_rms_over_the_turning_joints_and_estimated_frames():
@@ -590,6 +605,20 @@ def test_where_the_fit_is_doubted_more_top_down_starts_and_refits_are_adjusted_i
     result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
     assert "top-down" in result.diagnostics["initialization"]
     assert evaluate(result, sc.truth).angle_rmse_deg < 1.3 * bound
+
+
+def test_a_fit_accepted_below_the_certain_doubt_p_value_is_doubted_whatever_its_sigmas():
+    """Chain3-2px seed 114: the fit of the links' own motions, accepted at p 0.0011 with angle
+    sigmas of 0.95 deg (under DOUBT_SIGMA), is 18.8 deg off (5.5 times the bound, on the AMD
+    EPYC; benchmarks/search_cases.py); doubted, a refit of link1 from a top-down fit reaches
+    the truth's basin (1.18)."""
+    from artsfm.estimate.crb import cramer_rao
+
+    sc = simulate_scene(SceneConfig(n_links=3, noise_px=2.0), 114)
+    bound = cramer_rao(sc.truth, sc.observations, sc.camera, sc.tree, 2.0).angle_rmse_deg
+    result = reconstruct_ba(sc.observations, sc.camera, sc.tree)
+    assert "top-down" in result.diagnostics["initialization"]
+    assert evaluate(result, sc.truth).angle_rmse_deg < 1.5 * bound
 
 
 def test_where_the_test_cannot_be_made_the_fit_is_doubted():
