@@ -8,8 +8,8 @@
    A later start whose first robust run leaves it far above the best one is left there (or
    in that run, once it is clearly above, :func:`.bundle_fit._first_run`). Where
    the cheapest fails the test against free links (:mod:`.model_check`) or passes it at a
-   p-value below DOUBT_P with its angles uncertain to DOUBT_SIGMA or more, or below
-   DOUBT_CERTAIN_P whatever its sigmas (doubted), or none
+   p-value below DOUBT_P with its angles uncertain to DOUBT_SIGMA or more, or at an F
+   p-value below DOUBT_CERTAIN_P whatever its sigmas (doubted), or none
    of them could be adjusted, the top-down starts,
    which take the children's motions from their joints rather than from their own rigid fits,
    are screened and adjusted too; links with too few tracks for a motion of their own, or seen
