@@ -60,10 +60,10 @@ CASES = (
     Case("more top-down starts and refits adjusted in full where the fit is doubted", "chain3-2px", 168,
          {DEFAULT: ({}, None, ("<", 1.3)), "doubted_starts 2": ({"doubted_starts": 2}, None, (">", 3.0))},
          "the screens rank the top-down start of the truth's basin lower"),
-    Case("the doubt below DOUBT_CERTAIN_P whatever the angle sigmas", "chain3-2px", 114,
+    Case("the doubt at an F p-value below DOUBT_CERTAIN_P, whatever the angle sigmas", "chain3-2px", 114,
          {DEFAULT: ({}, None, ("<", 1.5)), "DOUBT_CERTAIN_P off": ({}, "no_certain_doubt", (">", 3.0))},
-         "accepted at p 0.0011 with angle sigmas of 0.95 deg (under DOUBT_SIGMA), 18.8 deg off; doubted, a "
-         "refit of a top-down fit reaches the truth's basin"),
+         "accepted at p 0.0011 (F p 0.003) with angle sigmas of 0.95 deg (under DOUBT_SIGMA), 18.8 deg off; "
+         "doubted, a refit of a top-down fit reaches the truth's basin"),
     Case("the doubt where the test cannot be made", "sparse3", 26,
          {DEFAULT: ({}, None, ("<", 1.3)), "top_down_where_doubtful off": ({"top_down_where_doubtful": False}, None, (">", 3.0))},
          "3 tracks on each non-base link: no link can be fitted alone, so the test is never made"),
