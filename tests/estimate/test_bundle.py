@@ -607,11 +607,11 @@ def test_where_the_fit_is_doubted_more_top_down_starts_and_refits_are_adjusted_i
     assert evaluate(result, sc.truth).angle_rmse_deg < 1.3 * bound
 
 
-def test_a_fit_accepted_below_the_certain_doubt_p_value_is_doubted_whatever_its_sigmas():
-    """Chain3-2px seed 114: the fit of the links' own motions, accepted at p 0.0011 with angle
-    sigmas of 0.95 deg (under DOUBT_SIGMA), is 18.8 deg off (5.5 times the bound, on the AMD
-    EPYC; benchmarks/search_cases.py); doubted, a refit of link1 from a top-down fit reaches
-    the truth's basin (1.18)."""
+def test_a_fit_accepted_at_an_f_p_value_below_the_certain_doubt_level_is_doubted_whatever_its_sigmas():
+    """Chain3-2px seed 114: the fit of the links' own motions, accepted at p 0.0011 (F p 0.003)
+    with angle sigmas of 0.95 deg (under DOUBT_SIGMA), is 18.8 deg off (5.5 times the bound on
+    the AMD EPYC; benchmarks/search_cases.py); doubted, a refit of link1 from a top-down fit
+    reaches the truth's basin (1.18)."""
     from artsfm.estimate.crb import cramer_rao
 
     sc = simulate_scene(SceneConfig(n_links=3, noise_px=2.0), 114)
