@@ -93,9 +93,8 @@ def _patched(patch):
 
     if patch == "no_certain_doubt":
         from artsfm.estimate import bundle_select
-        from artsfm.estimate.model_check import FREE_LINKS_P
 
-        bundle_select.DOUBT_CERTAIN_P = FREE_LINKS_P
+        bundle_select.DOUBT_CERTAIN_P = 0.0  # no p-value is below it
     elif patch == "no_refits":
         bundle_search.refit_choices = lambda *args: []
     elif patch == "sparse_refits":

@@ -539,14 +539,6 @@ def _tested_by_statistic(p_value, dof, residual_dof):
     return result
 
 
-def test_the_f_p_value_counts_the_noise_estimates_variance_and_tends_to_the_chi_squares():
-    for dof, residual_dof in ((180, 950), (612, 2582)):
-        f_p = bundle_select._f_p_value(_tested_by_statistic(0.0011, dof, residual_dof))
-        assert 0.0011 < f_p < 0.01
-    assert bundle_select._f_p_value(_tested_by_statistic(0.0011, 180, 10**9)) == pytest.approx(0.0011, rel=1e-3)
-    assert bundle_select._f_p_value(_tested(None)) == 1.0
-
-
 def test_the_angle_sigma_is_the_rms_over_the_turning_joints_and_estimated_frames():
     result = replace(_tested(0.05), angles_std=np.array([[0.0, 0.0, np.nan], [0.0, 0.03, np.nan], [0.0, 0.04, np.nan]]))
     assert bundle_select._angle_sigma(result) == pytest.approx(np.sqrt((0.03 ** 2 + 0.04 ** 2) / 2))

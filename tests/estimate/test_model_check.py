@@ -3,9 +3,12 @@
 from dataclasses import replace
 
 import numpy as np
+import pytest
+from scipy.stats import chi2
 
 from artsfm.estimate.bundle import BundleOptions, adjust
 from artsfm.estimate.initialize import MirrorStarts
+from artsfm.estimate.model_check import f_p_value
 from artsfm.result import rereference
 from artsfm.simulate import SceneConfig, simulate_scene
 
@@ -77,3 +80,17 @@ def test_a_joint_held_rigid_leaves_the_free_links_its_line_and_angles_to_add():
     assert turning.joint_reason[2] is None
     assert held["dof"] - got["dof"] == 4 + 19
     assert held["p_value"] > 0.001
+
+
+def _by_statistic(p_value, dof, residual_dof) -> dict:
+    """A free-links test's dict whose chi-square p-value is ``p_value`` over ``dof``."""
+    return {"statistic": chi2.isf(p_value, dof), "dof": dof, "p_value": p_value, "reason": None,
+            "residual_dof": residual_dof}
+
+
+def test_the_f_p_value_counts_the_noise_estimates_variance_and_tends_to_the_chi_squares():
+    for dof, residual_dof in ((180, 950), (612, 2582)):
+        f_p = f_p_value(_by_statistic(0.0011, dof, residual_dof))
+        assert 0.0011 < f_p < 0.01
+    assert f_p_value(_by_statistic(0.0011, 180, 10**9)) == pytest.approx(0.0011, rel=1e-3)
+    assert f_p_value({"statistic": None, "dof": None, "p_value": None, "reason": "untested", "residual_dof": None}) == 1.0

@@ -97,8 +97,8 @@ class BundleOptions:
     speed problem (0.8-1.2 s against 2.9-4.2 s, seeds 0-4) and 5 times that of the 200-frame one
     (4.0 s against 19.8 s). top_down_where_doubtful: adjust them, and refit every link
     through its joint, where the test accepts the fit of lowest cost at a p-value below DOUBT_P
-    with angle sigmas of DOUBT_SIGMA or more (at an F p-value below DOUBT_CERTAIN_P, any sigmas), or
-    where the test cannot be made on it for a link of too few tracks
+    with angle sigmas of DOUBT_SIGMA or more (at an F p-value below DOUBT_CERTAIN_P, any
+    sigmas), or where the test cannot be made on it for a link of too few tracks
     (:func:`.bundle_select._doubtful`), where wrong basins gather.
     doubted_starts: there, and where the first fit fails the test (misled), this many of the
     best ranked top-down starts and joint refits are adjusted in full (adjusted_starts

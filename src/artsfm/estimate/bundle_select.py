@@ -7,7 +7,6 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
-from scipy.stats import f as f_dist
 
 from ..camera import Camera
 from ..model import KinematicTree
@@ -17,7 +16,7 @@ from . import robust
 from .bundle_fit import CONSISTENT_NOISE_RATIO, MIN_JOINT_RANGE, _checked, _labels, _prepare, _robust_cost
 from .grow import points_on_links, with_points
 from .keyframes import interpolated
-from .model_check import EXACT_NOISE_PX, FREE_LINKS_P
+from .model_check import EXACT_NOISE_PX, FREE_LINKS_P, f_p_value
 from .sparse_links import turn_threshold
 
 
@@ -200,11 +199,11 @@ def _doubtful(result: Result, sparse: bool = False) -> bool:
     where the fit left a link of enough tracks too few (static-base seed 188, the base's depths
     unobservable: the refits of the doubt, from other fits, missed the truth's basin that a
     refit from the first search's reached, 0.60 -> 11.8 times the bound). Where the test's
-    F p-value (:func:`_f_p_value`) is below DOUBT_CERTAIN_P, the fit is doubted whatever its
-    sigmas."""
-    p_value = _p_value(result)
-    if p_value is not None and p_value >= FREE_LINKS_P and _f_p_value(result) < DOUBT_CERTAIN_P:
+    F p-value (:func:`.model_check.f_p_value`) is below DOUBT_CERTAIN_P, the fit is doubted
+    whatever its sigmas."""
+    if _passes(result) and f_p_value(result.diagnostics["free_links_test"]) < DOUBT_CERTAIN_P:
         return True
+    p_value = _p_value(result)
     return bool((FREE_LINKS_P <= p_value < DOUBT_P if p_value is not None else sparse)
                 and _angle_sigma(result) >= DOUBT_SIGMA)
 
@@ -244,18 +243,8 @@ DOUBT_SIGMA = np.radians(1.5)
 # 0.95 deg; the top-down starts and refits never tried, the truth's basin 357 px^2 cheaper;
 # doubted, 5.46 -> 1.18 times the bound). The F p-value, not the chi-square's: the chi-square's
 # is low too often on many links (chain8 seeds 0-49: 6 first fits below 0.01, each doubt
-# 80-210 s of CPU against about 6, no answer moved; by F, 1).
+# 78-214 s of CPU against about 6, no answer moved; by F, 1).
 DOUBT_CERTAIN_P = 0.01
-
-
-def _f_p_value(result: Result) -> float:
-    """The p-value of the result's free-links statistic under F(dof, residual dof): as the
-    chi-square's, with the variance of the free links' noise estimate counted (its residual
-    degrees of freedom); 1 where the test was not made."""
-    test = result.diagnostics["free_links_test"]
-    if test.get("p_value") is None or not test.get("residual_dof"):
-        return 1.0
-    return float(f_dist.sf(test["statistic"] / test["dof"], test["dof"], test["residual_dof"]))
 
 
 def _exact(result: Result) -> bool:

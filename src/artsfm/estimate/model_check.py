@@ -19,6 +19,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.stats import chi2
+from scipy.stats import f as f_dist
 
 from .bundle_model import ONE_LINK, Layout, State, residuals
 from .bundle_solver import Observed, Problem, levenberg_marquardt
@@ -93,3 +94,12 @@ def free_links_test(state: State, layout: Layout, observed: Observed) -> FreeLin
     sigma2 = rss_free / (n_res - n_free)
     statistic = max(rss_articulated - rss_free, 0.0) / sigma2
     return FreeLinksTest(float(statistic), int(dof), float(chi2.sf(statistic, dof)), residual_dof=int(n_res - n_free))
+
+
+def f_p_value(test: dict) -> float:
+    """The p-value of a free-links test's statistic (``FreeLinksTest.as_dict``) under F(dof,
+    residual dof): the chi-square's, with the variance of the free links' noise estimate
+    counted (its residual degrees of freedom); 1 where the test was not made."""
+    if test.get("p_value") is None or not test.get("residual_dof"):
+        return 1.0
+    return float(f_dist.sf(test["statistic"] / test["dof"], test["dof"], test["residual_dof"]))
