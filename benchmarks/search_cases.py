@@ -76,6 +76,11 @@ CASES = (
          "the first fit finds every outlier and both wrong labels but ends in a basin near the right one; it "
          "fails the test against free links, and refitting its dense links through their joints mends it as "
          "well, so both rows refit the sparse links only (none here), as the test does"),
+    Case("the search made again doubted where the fit taken untested fails the test once grown", "outliers", 194,
+         {DEFAULT: ({}, None, ("<", 2.0)), "not made again": ({}, "no_untested_doubt", (">", 5.0))},
+         "the fit taken holds joint 1 rigid with 2 of link1's 12 tracks given points, so the test cannot be made "
+         "on it; grown to every track it fails the test at p 5e-19; the search made again with its first fit "
+         "doubted reaches the truth's basin"),
     Case("the top-down start where no start can be adjusted", "outliers", 133,
          {DEFAULT: ({}, None, ("<", 1.5)), "again_without_outliers off": ({"again_without_outliers": False}, None, (">", 1.5))},
          "link2's rigid fits are 150-180 deg off; only the top-down start gives a fit, which the search again mends"),
@@ -88,10 +93,14 @@ CASES = (
 def _patched(patch):
     """Turn off the joint refits (no_refits), or leave them to the links of too few tracks to be
     fitted alone (sparse_refits: ``basins.refit_choices`` without the links the search asks for),
-    or the doubt of a fit accepted at a low p-value whatever its sigmas (no_certain_doubt)."""
-    from artsfm.estimate import basins, bundle_search
+    or the doubt of a fit accepted at a low p-value whatever its sigmas (no_certain_doubt), or
+    the search made again doubted where the fit taken untested fails the test once grown
+    (no_untested_doubt: ``bundle``'s only use of ``_wrong_basin``)."""
+    from artsfm.estimate import basins, bundle, bundle_search
 
-    if patch == "no_certain_doubt":
+    if patch == "no_untested_doubt":
+        bundle._wrong_basin = lambda result: False
+    elif patch == "no_certain_doubt":
         from artsfm.estimate import bundle_select
 
         bundle_select.DOUBT_CERTAIN_P = 0.0  # no p-value is below it

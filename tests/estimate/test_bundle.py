@@ -945,3 +945,46 @@ def test_a_start_that_broke_down_neither_counts_as_adjusted_nor_leaves_the_next_
     assert out == [("a", "adjusted"), ("b", "adjusted"), ("c", bundle_search.LEFT_OUT)]
     out = adjusted([(10.0, "a", "fits"), (16.0, "b", "fits"), (17.0, "c", "breaks")])
     assert out[0] == ("a", "adjusted") and all("above 1.5 times the best start's" in why for _, why in out[1:])
+
+
+def _with_test(result: Result, p_value) -> Result:
+    """``result`` with a free-links test of ``p_value`` (None: not made) and nothing left out."""
+    test = {"statistic": None, "dof": None, "p_value": p_value, "reason": None, "residual_dof": None}
+    return replace(result, diagnostics={"free_links_test": test, **KEPT_ALL})
+
+
+@pytest.mark.parametrize("taken_p, grown_p, searches", [(None, 1e-9, 2), (None, 0.3, 1), (0.3, 1e-9, 1)])
+def test_a_fit_taken_untested_that_fails_the_test_once_grown_is_searched_again_doubted(monkeypatch, taken_p, grown_p,
+                                                                                        searches):
+    """Outliers seed 194: the fit taken holds joint 1 rigid with 2 of link1's tracks given points,
+    so the test cannot be made on it; grown to every track, it fails it at p 5e-19 (7.6 times the
+    bound). The search made again with its first fit doubted reaches 1.3."""
+    sc = simulate_scene(SceneConfig(n_links=3, n_frames=8), 0)
+    options_seen = []
+
+    def starts(observations, camera, tree, reference_frame, options):
+        options_seen.append(options)
+        return [("start", sc.truth, 1.0)], {}
+
+    monkeypatch.setattr(bundle, "_adjusted_starts", starts)
+    monkeypatch.setattr(bundle, "_accepted", lambda attempts, fits, over: ("start", _with_test(sc.truth, taken_p)))
+    monkeypatch.setattr(bundle, "_grow", lambda result, *args, **kwargs: _with_test(result, grown_p))
+    monkeypatch.setattr(bundle, "competing_among", lambda *args: [])
+    monkeypatch.setattr(bundle, "_or_without_outliers", lambda result, *args: result)
+    bundle._searched(sc.observations, sc.camera, sc.tree, None, BundleOptions(windows=False, keyframes=None))
+    assert [o.doubt_first_fit for o in options_seen] == [False, True][:searches]
+
+
+def test_a_first_fit_doubted_by_option_gets_the_top_down_starts_and_every_link_refitted(monkeypatch):
+    from artsfm.estimate import basins
+
+    sc = simulate_scene(SceneConfig(n_links=3, n_frames=8), 0)  # its first fit passes the test
+    refitted, top_down = [], []
+    choices, starts = basins.refit_choices, bundle_search.MirrorStarts.top_down_starts
+    monkeypatch.setattr(bundle_search, "refit_choices", lambda *a: refitted.append(a[-1]) or choices(*a))
+    monkeypatch.setattr(bundle_search.MirrorStarts, "top_down_starts", lambda self: top_down.append(1) or starts(self))
+    for doubt in (False, True):
+        refitted.clear(), top_down.clear()
+        result = reconstruct_ba(sc.observations, sc.camera, sc.tree, options=BundleOptions(doubt_first_fit=doubt))
+        assert result.ok and result.diagnostics["free_links_test"]["p_value"] > 0.1
+        assert (refitted[0] == [1, 2] and len(top_down) == 1) == doubt

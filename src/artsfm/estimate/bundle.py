@@ -79,7 +79,7 @@ from ..observations import Observations
 from ..result import Result, canonical_joint_point
 from .bundle_fit import BundleOptions, adjust, far_in_depth, _adjusted_from, _adjusted_or_none, _carry_left_out, _grow
 from .bundle_search import _START_KEYS, _adjusted_starts, _best, _no_start, _starts_report
-from .bundle_select import _accepted, _costs_less, charged_costs, competing_among
+from .bundle_select import _accepted, _costs_less, _p_value, _wrong_basin, charged_costs, competing_among
 from .bundle_windows import _from_window
 from .keyframes import in_frames, interpolated, select_keyframes
 from .windows import start_windows
@@ -181,7 +181,15 @@ def _searched(observations: Observations, camera: Camera, tree: KinematicTree, r
     if _best(attempts) is None:
         return _no_start(attempts, observations, tree, reference_frame)
     name, result = _accepted(attempts, fits, (observations, camera, tree))
+    untested = _p_value(result) is None
     result = _grow(result, observations, camera, tree, options)
+    if untested and _wrong_basin(result) and not options.doubt_first_fit:
+        # the fit was taken where the test could not be made on it (a link left too few tracks
+        # with points), and grown to the tracks it had left out, the test rejects it: a wrong
+        # basin no test had warned of, so the search is made again with its first fit doubted
+        # (outliers seed 194: joint 1 held rigid, 2 of link1's 12 tracks with points, grown
+        # rejected at p 5e-19, 7.6 times the bound; doubted, 1.3, at twice the CPU)
+        return _searched(observations, camera, tree, reference_frame, replace(options, doubt_first_fit=True))
     result.diagnostics.update(_starts_report(name, attempts))
     result.diagnostics["competing_fits"] = competing_among(result, [(n, r) for n, r, _ in attempts if r is not None],
                                                            observations, camera, tree)

@@ -109,7 +109,11 @@ class BundleOptions:
     refit_thin_links: fit again the links seen by too few of their tracks in some frame, with
     their parents (:func:`.basins.refitted_links`). All three off in the windows a sequence of
     short tracks starts from, each of which gets a search of its own (tracks-mid seed 9: 78 s of
-    CPU with the top-down starts, 43 s without; a window's links are thin at its ends)."""
+    CPU with the top-down starts, 43 s without; a window's links are thin at its ends).
+    doubt_first_fit: doubt the first fit whatever the test says of it (the top-down starts and
+    every link refitted, doubted_starts of them adjusted in full); the search sets it on itself
+    where the fit it took could not be tested and fails the test once grown
+    (:func:`.bundle._searched`)."""
 
     max_iterations: int = 50
     final_iterations: int = 50
@@ -131,6 +135,7 @@ class BundleOptions:
     top_down: bool = False
     top_down_where_doubtful: bool = True
     refit_thin_links: bool = True
+    doubt_first_fit: bool = False
 
 
 def _state_from(result: Result, frames: np.ndarray, track_ids, tree: KinematicTree) -> tuple[State, np.ndarray, np.ndarray]:

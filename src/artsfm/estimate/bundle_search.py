@@ -81,7 +81,8 @@ def _adjusted_starts(observations: Observations, camera: Camera, tree: Kinematic
     if best is not None and _exact(best[2]):
         return attempts, fits  # no start can end below an exact fit
     misled = best is None or _wrong_basin(_checked(best[2], fits[id(best[2])]))
-    doubted = not misled and options.top_down_where_doubtful and _doubtful(best[2], bool(refitted_links(mirror, False)))
+    doubted = not misled and (options.doubt_first_fit or (options.top_down_where_doubtful and
+                                                          _doubtful(best[2], bool(refitted_links(mirror, False)))))
     most = options.doubted_starts if misled or doubted else options.adjusted_starts  # top-down starts, refits
     if misled or options.top_down or doubted:
         # children fitted through their joints (dearer) take from a child only its tracks, not
