@@ -984,7 +984,8 @@ def test_a_first_fit_doubted_by_option_gets_the_top_down_starts_and_every_link_r
     monkeypatch.setattr(bundle_search, "refit_choices", lambda *a: refitted.append(a[-1]) or choices(*a))
     monkeypatch.setattr(bundle_search.MirrorStarts, "top_down_starts", lambda self: top_down.append(1) or starts(self))
     for doubt in (False, True):
-        refitted.clear(), top_down.clear()
+        refitted.clear()
+        top_down.clear()
         result = reconstruct_ba(sc.observations, sc.camera, sc.tree, options=BundleOptions(doubt_first_fit=doubt))
         assert result.ok and result.diagnostics["free_links_test"]["p_value"] > 0.1
         assert (refitted[0] == [1, 2] and len(top_down) == 1) == doubt

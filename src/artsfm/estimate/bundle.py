@@ -188,7 +188,7 @@ def _searched(observations: Observations, camera: Camera, tree: KinematicTree, r
         # with points), and grown to the tracks it had left out, the test rejects it: a wrong
         # basin no test had warned of, so the search is made again with its first fit doubted
         # (outliers seed 194: joint 1 held rigid, 2 of link1's 12 tracks with points, grown
-        # rejected at p 5e-19, 7.6 times the bound; doubted, 1.3, at twice the CPU)
+        # rejected at p 5e-19, 7.6 times the bound; doubted, 1.3, at 1.6 times the CPU)
         return _searched(observations, camera, tree, reference_frame, replace(options, doubt_first_fit=True))
     result.diagnostics.update(_starts_report(name, attempts))
     result.diagnostics["competing_fits"] = competing_among(result, [(n, r) for n, r, _ in attempts if r is not None],
