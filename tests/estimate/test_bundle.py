@@ -947,12 +947,6 @@ def test_a_start_that_broke_down_neither_counts_as_adjusted_nor_leaves_the_next_
     assert out[0] == ("a", "adjusted") and all("above 1.5 times the best start's" in why for _, why in out[1:])
 
 
-def _with_test(result: Result, p_value) -> Result:
-    """``result`` with a free-links test of ``p_value`` (None: not made) and nothing left out."""
-    test = {"statistic": None, "dof": None, "p_value": p_value, "reason": None, "residual_dof": None}
-    return replace(result, diagnostics={"free_links_test": test, **KEPT_ALL})
-
-
 @pytest.mark.parametrize("taken_p, grown_p, searches", [(None, 1e-9, 2), (None, 0.3, 1), (0.3, 1e-9, 1)])
 def test_a_fit_taken_untested_that_fails_the_test_once_grown_is_searched_again_doubted(monkeypatch, taken_p, grown_p,
                                                                                         searches):
@@ -964,11 +958,11 @@ def test_a_fit_taken_untested_that_fails_the_test_once_grown_is_searched_again_d
 
     def starts(observations, camera, tree, reference_frame, options):
         options_seen.append(options)
-        return [("start", sc.truth, 1.0)], {}
+        return [("start", _tested(taken_p), 1.0)], {}
 
     monkeypatch.setattr(bundle, "_adjusted_starts", starts)
-    monkeypatch.setattr(bundle, "_accepted", lambda attempts, fits, over: ("start", _with_test(sc.truth, taken_p)))
-    monkeypatch.setattr(bundle, "_grow", lambda result, *args, **kwargs: _with_test(result, grown_p))
+    monkeypatch.setattr(bundle, "_accepted", lambda attempts, fits, over: attempts[0][:2])
+    monkeypatch.setattr(bundle, "_grow", lambda result, *args, **kwargs: _tested(grown_p))
     monkeypatch.setattr(bundle, "competing_among", lambda *args: [])
     monkeypatch.setattr(bundle, "_or_without_outliers", lambda result, *args: result)
     bundle._searched(sc.observations, sc.camera, sc.tree, None, BundleOptions(windows=False, keyframes=None))
